@@ -11,6 +11,26 @@ init) LAM as a control, and the trained variants: ``full`` (proprio-FDM + embodi
 ``no_proprio`` (no proprio-FDM: visual FDM + VQ only), ``no_context`` (proprio-FDM, but every clip
 gets the same dataset index and Hz, so c_e carries nothing). Probe L1 is in units of each dataset's
 action std (targets normalised per dataset), lower is better.
+
+Results (2-core Xeon, tiny preset, 3000 steps x 32 clips per variant, ~15-18 min per run, seeds 0/1/2;
+"seen" = held-out episodes of synth_arm_a/b, "unseen" = synth_arm_c, never in LAM training):
+
+    default world (robots look different)       seed 0   seed 1   seed 2
+    probe L1 seen, pre-VQ:  baseline             0.842    0.843    0.834
+                            full                 0.762    0.708    0.767   beats baseline 3/3
+                            no_proprio           0.800    0.769    0.788   full better 3/3
+    probe L1 seen, post-VQ: full / no_proprio    .766/.825 .741/.783 .762/.802  full better 3/3
+    probe L1 unseen, pre-VQ: full / no_proprio   .903/.855 .898/.829 .893/.859  no_proprio better 3/3
+    val proprio MSE: full / no_context           .377/.361 .356/.367 .403/.395  context better 1/3
+    --same-look world (arm_b drawn like arm_a)
+    probe L1 seen, pre-VQ: full / no_proprio     .565/.640 .512/.629 .564/.672  full better 3/3
+    probe L1 unseen, pre-VQ: full / no_proprio   .830/.736 .854/.822 .859/.825  no_proprio better 3/3
+    val proprio MSE: full / no_context           .217/.326 .204/.334 .253/.341  context better 3/3
+
+So: the probe beats the mean-action baseline; the proprio-FDM makes latents more predictive of the
+actions of the embodiments it was trained on, but *less* of an unseen embodiment with a mirrored
+action convention; the embodiment context lowers the proprio loss only when the video cannot tell
+the embodiments apart (with visually distinct robots the latent already carries the identity).
 """
 from __future__ import annotations
 
@@ -22,7 +42,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from villax_models.lam.synthetic import (SMOKE, ExperimentConfig, comparisons, format_table,  # noqa: E402
+from villax_models.lam.science import (SMOKE, ExperimentConfig, comparisons, format_table,  # noqa: E402
                                          run_experiment)
 
 

@@ -49,12 +49,22 @@ def resolve_dir(path: str | os.PathLike) -> Path:
     root = Path(path)
     if not root.is_dir():
         raise CheckpointError(f"{root}: no such checkpoint directory")
-    for candidate in (root, root / "lam"):
+    sub = root / "lam"
+    for candidate in (root, sub):
         if (candidate / CONFIG_FILE).is_file():
+            if candidate == root and (sub / CONFIG_FILE).is_file() and not _is_lam_config(root / CONFIG_FILE):
+                continue  # a hub root whose own model_config.json belongs to another model
             return candidate
     pickles = sorted(p.name for p in root.iterdir() if p.suffix in PICKLE_SUFFIXES)
     hint = f"; found pickle file(s) {pickles}, which are never loaded" if pickles else ""
     raise CheckpointError(f"{root / CONFIG_FILE}: missing (also looked in {root / 'lam'}){hint}")
+
+
+def _is_lam_config(file: Path) -> bool:
+    try:
+        return json.loads(file.read_text()).get("architecture") == ARCHITECTURE
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        return False
 
 
 def read_config(ckpt_dir: Path) -> tuple[LamConfig, dict[str, Any]]:
@@ -73,7 +83,7 @@ def read_config(ckpt_dir: Path) -> tuple[LamConfig, dict[str, Any]]:
     if not isinstance(raw, dict):
         raise CheckpointError(f"{file}: key 'config' must be an object, got {type(raw).__name__}")
     # The release expands $CONFIG_PATH in string fields to the checkpoint folder.
-    raw = {k: v.replace("$CONFIG_PATH", str(ckpt_dir)) if isinstance(v, str) else v for k, v in raw.items()}
+    raw = {k: v.replace("$CONFIG_PATH", str(ckpt_dir.resolve())) if isinstance(v, str) else v for k, v in raw.items()}
     try:
         cfg = LamConfig.model_validate(raw)
     except ValidationError as exc:
@@ -138,6 +148,9 @@ def load_pretrained(build: Callable[[LamConfig], torch.nn.Module], path: str | o
     has_ext = ext_file.is_file()
     if cfg.use_proprio_fdm and not has_ext:
         log.info("%s: no %s, loading without proprio-FDM/embodiment context", ckpt_dir, EXTENSIONS_FILE)
+    if cfg.use_xformers:
+        log.warning("%s: use_xformers is set; attention runs through torch SDPA, which differs from the "
+                    "release's xformers path by ~1e-6", ckpt_dir)
     cfg = cfg.model_copy(update={"use_proprio_fdm": has_ext})
     weights = read_tensors(ckpt_dir / WEIGHTS_FILE)
     model = build(cfg)  # from the stored config, never from defaults

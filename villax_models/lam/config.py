@@ -25,14 +25,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     "small": dict(
         resolution=64, patch_size=8, d_t=8, encoder_depth=4, encoder_embed_dim=192, encoder_n_heads=6,
         action_latent_dim=32, num_learned_tokens=4, map_heads=6, decoder_depth=4, decoder_embed_dim=192,
-        decoder_n_heads=6, n_codes=32, proprio_hidden_dim=256,
+        decoder_n_heads=6, n_codes=32, proprio_hidden_dim=256, color_jitter=0.2, hue_jitter=0.05,
     ),
     # Paper appendix A: 8x224x224 clips, patch 14, 12 ST blocks of width 768 with 32 heads, codebook 32,
     # a 12-layer ViT-base FDM (ViT-base: width 768, 12 heads). n = 4, d = 128 as in the release.
     "paper": dict(
         resolution=224, patch_size=14, d_t=8, encoder_depth=12, encoder_embed_dim=768, encoder_n_heads=32,
         action_latent_dim=128, num_learned_tokens=4, decoder_depth=12, decoder_embed_dim=768,
-        decoder_n_heads=12, n_codes=32,
+        decoder_n_heads=12, n_codes=32, color_jitter=0.2, hue_jitter=0.05,
     ),
 }
 
@@ -78,6 +78,7 @@ class LamConfig(BaseModel):
     hz_feature_dim: int = 64  # sinusoidal features of the control frequency
     proprio_hidden_dim: int = 512  # width of the proprio-FDM's 2-layer MLP
     color_jitter: float = 0.0  # training-only brightness/contrast/saturation strength; 0 = official
+    hue_jitter: float = 0.0  # training-only hue shift, at most this fraction of a turn (<= 0.5)
     loss_weight_image: float = 1.0
     loss_weight_proprio: float = 1.0
     loss_weight_vq: float = 1.0
@@ -105,6 +106,8 @@ class LamConfig(BaseModel):
         need(self.num_learned_tokens >= 2, "num_learned_tokens", "must be >= 2 (official code fails on 1)")
         need(self.max_stride >= 1, "max_stride", "must be >= 1")
         need(self.hz_feature_dim % 2 == 0, "hz_feature_dim", "must be even (sin and cos halves)")
+        need(0 <= self.color_jitter < 1, "color_jitter", f"{self.color_jitter} must be in [0, 1)")
+        need(0 <= self.hue_jitter <= 0.5, "hue_jitter", f"{self.hue_jitter} must be in [0, 0.5]")
         return self
 
     # ---- derived sizes used by the modules ----

@@ -40,7 +40,7 @@ class ImageFdm(nn.Module):
         super().__init__()
         dim = cfg.decoder_embed_dim
         self.pe = nn.Parameter(torch.zeros(1, cfg.embed_tokens, dim), requires_grad=False)
-        self.embed = PatchEmbed(cfg.patch_size, cfg.in_channels, dim)
+        self.embed = PatchEmbed(cfg.patch_size, 3, dim)  # the release never passes in_channels: always RGB
         self.action_embed = nn.Linear(cfg.latent_dim, dim)
         self.layers = nn.ModuleList(
             AttnBlock(dim, cfg.decoder_n_heads, cfg.mlp_ratio, cfg.use_qk_norm)

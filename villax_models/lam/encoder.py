@@ -45,7 +45,7 @@ class IdmEncoder(nn.Module):
         # saved in and loaded from the checkpoint. Values are written by `initialization.py`.
         self.pe_spatial = nn.Parameter(torch.zeros(1, cfg.embed_tokens, dim), requires_grad=False)
         self.pe_temporal = nn.Parameter(torch.zeros(1, cfg.d_t, dim), requires_grad=False)
-        self.embed = PatchEmbed(cfg.patch_size, cfg.in_channels, dim)
+        self.embed = PatchEmbed(cfg.patch_size, 3, dim)  # the release never passes in_channels: always RGB
         self.layers = nn.ModuleList(
             STBlock(dim, cfg.encoder_n_heads, cfg.mlp_ratio, cfg.st_use_qk_norm)
             for _ in range(cfg.encoder_depth)

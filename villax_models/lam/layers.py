@@ -121,5 +121,7 @@ class PatchEmbed(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         lead = x.shape[:-3]
         y = self.proj(x.reshape(-1, *x.shape[-3:]))  # [M, D, G, G]
-        y = y.flatten(2).transpose(1, 2)  # [M, N, D]
+        # contiguous() as the release's torch.cat does: the final RMSNorm and MAP projection round
+        # differently on the strided view (~3e-6 at width 768), contiguous they are bit-exact.
+        y = y.flatten(2).transpose(1, 2).contiguous()  # [M, N, D]
         return y.reshape(*lead, *y.shape[1:])

@@ -95,7 +95,8 @@ def training_losses(model: "LatentActionModel", batch: dict[str, torch.Tensor],
     with torch.autocast(device_type=dev.type, enabled=False):  # resize + rounding must stay float32
         clips = preprocess(video, cfg.resolution, augment=augment, crop_scale=tuple(cfg.random_crop_scale),
                            crop_ratio=tuple(cfg.random_crop_ratio), level=cfg.augment_level,
-                           jitter=cfg.color_jitter if model.training else 0.0, generator=generator)
+                           jitter=cfg.color_jitter if model.training else 0.0,
+                           hue=cfg.hue_jitter if model.training else 0.0, generator=generator)
     z = model.encoder(clips)  # [B, T-1, 1, n*d] pre-VQ
     z_q, vq_loss, indices = model.vq(z)  # straight-through: the FDMs see ~codebook centres
     pred, labels = model.decoder(clips, z_q.flatten(0, 1))

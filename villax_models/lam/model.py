@@ -55,8 +55,13 @@ class LatentActionModel(nn.Module):
         return self.proprio_fdm is not None
 
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike) -> "LatentActionModel":
-        """Load `path` (holding model_config.json) or `path/lam/`; strict; raises CheckpointError."""
+    def from_pretrained(cls, path: str | os.PathLike, strict: bool = True) -> "LatentActionModel":
+        """Load `path` (holding model_config.json) or `path/lam/`; strict; raises CheckpointError.
+
+        ``strict`` exists for call compatibility with the release's signature; only True is accepted
+        (a partial load would silently leave random weights)."""
+        if strict is not True:
+            raise ValueError("from_pretrained: only strict=True loading is supported")
         return checkpoint.load_pretrained(cls, path)
 
     def save_pretrained(self, path: str | os.PathLike, *, version: int = 0, description: str = "") -> Path:

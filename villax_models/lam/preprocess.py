@@ -48,11 +48,14 @@ def resize(x: torch.Tensor, size: int) -> torch.Tensor:
         return x
     lead = x.shape[:-3]
     flat = x.reshape(-1, *x.shape[-3:])  # interpolate wants [M, C, H, W]
-    y = flat.float() if x.dtype == torch.uint8 else flat
+    # torchvision computes uint8 and half-precision input in float32 and casts back
+    y = flat if x.dtype in (torch.float32, torch.float64) else flat.float()
     y = F.interpolate(y.contiguous(), size=(size, size), mode="bilinear", align_corners=False,
                       antialias=True)
     if x.dtype == torch.uint8:
         y = torch.round(y).clamp(0, 255).to(torch.uint8)
+    elif y.dtype != x.dtype:
+        y = y.to(x.dtype)
     return y.reshape(*lead, *y.shape[-3:])
 
 
@@ -103,23 +106,37 @@ def random_resized_crop(clips: torch.Tensor, size: int, scale: tuple[float, floa
     return torch.stack(out)
 
 
-def color_jitter(clips: torch.Tensor, strength: float, generator: torch.Generator | None = None) -> torch.Tensor:
-    """clips [B, T, C, H, W] in 0..255 -> float32 jittered (brightness, contrast, saturation), one draw
-    per clip so the jitter is constant in time and cannot be mistaken for a latent action. RGB only."""
+def color_jitter(clips: torch.Tensor, strength: float, generator: torch.Generator | None = None,
+                 hue: float = 0.0) -> torch.Tensor:
+    """clips [B, T, C, H, W] in 0..255 -> float32 jittered: brightness, contrast and saturation
+    factors in [1 - strength, 1 + strength], then a hue rotation by up to +-``hue`` of a turn (the
+    paper's four adjustments). One draw per clip, so the jitter is constant in time and cannot be
+    mistaken for a latent action. RGB only."""
     x = clips.float()
     b = x.shape[0]
 
-    def factors() -> torch.Tensor:
-        return (1 + strength * (2 * torch.rand(b, generator=generator) - 1)).to(x.device).view(b, 1, 1, 1, 1)
+    def uniform() -> torch.Tensor:
+        return (2 * torch.rand(b, generator=generator) - 1).to(x.device).view(b, 1, 1, 1, 1)
 
     gray_w = torch.tensor([0.299, 0.587, 0.114], device=x.device).view(1, 1, 3, 1, 1)
-    x = (x * factors()).clamp(0, 255)  # brightness
+    x = (x * (1 + strength * uniform())).clamp(0, 255)  # brightness
     mean = (x * gray_w).sum(2, keepdim=True).mean(dim=(1, 3, 4), keepdim=True)  # clip-mean grey
-    c = factors()
+    c = 1 + strength * uniform()
     x = (c * x + (1 - c) * mean).clamp(0, 255)  # contrast
     gray = (x * gray_w).sum(2, keepdim=True)
-    s = factors()
-    return (s * x + (1 - s) * gray).clamp(0, 255)  # saturation
+    s = 1 + strength * uniform()
+    x = (s * x + (1 - s) * gray).clamp(0, 255)  # saturation
+    if hue > 0:  # rotate the chroma plane of YIQ, which keeps luma: a hue shift without HSV round trips
+        theta = (2 * math.pi * hue * uniform()).view(b)
+        cos, sin = torch.cos(theta), torch.sin(theta)
+        to_yiq = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]],
+                              device=x.device)
+        rot = torch.zeros(b, 3, 3, device=x.device)
+        rot[:, 0, 0] = 1
+        rot[:, 1, 1], rot[:, 1, 2], rot[:, 2, 1], rot[:, 2, 2] = cos, -sin, sin, cos
+        m = torch.linalg.inv(to_yiq) @ rot @ to_yiq  # [B, 3, 3] RGB -> RGB
+        x = torch.einsum("bij,btjhw->btihw", m, x).clamp(0, 255)
+    return x
 
 
 def normalize(x: torch.Tensor) -> torch.Tensor:
@@ -132,12 +149,13 @@ def normalize(x: torch.Tensor) -> torch.Tensor:
 
 def preprocess(clips: torch.Tensor, resolution: int, *, augment: bool = False,
                crop_scale: tuple[float, float] = (0.8, 1.0), crop_ratio: tuple[float, float] = (0.75, 4 / 3),
-               level: str = "clip", jitter: float = 0.0,
+               level: str = "clip", jitter: float = 0.0, hue: float = 0.0,
                generator: torch.Generator | None = None) -> torch.Tensor:
     """Frames/clips (channel-last or -first, uint8 or 0..255 float) -> normalised [..., C, res, res].
 
     augment=False is the release's inference path (plain resize). augment=True needs [B, T, ...]
-    clips and applies the random resized crop (+ optional colour jitter, 0 = off as released).
+    clips and applies the random resized crop (+ optional colour jitter and hue shift, 0 = off as
+    released).
     """
     _check_pixels(clips)
     x = to_channel_first(clips)
@@ -145,8 +163,8 @@ def preprocess(clips: torch.Tensor, resolution: int, *, augment: bool = False,
         if x.ndim != 5:
             raise ValueError(f"augmentation needs clips [B, T, C, H, W], got {tuple(x.shape)}")
         x = random_resized_crop(x, resolution, crop_scale, crop_ratio, level, generator)
-        if jitter > 0:
-            x = color_jitter(x, jitter, generator)
+        if jitter > 0 or hue > 0:
+            x = color_jitter(x, jitter, generator, hue)
     else:
         x = resize(x, resolution)
     return normalize(x)

@@ -97,6 +97,29 @@ def test_hub_layout_and_stored_config_not_defaults(tmp_path):
     assert loaded.config.resolution == 32 and loaded.config.encoder_embed_dim == 64
 
 
+def test_hub_root_holding_another_models_config_falls_back_to_lam(tmp_path):
+    make_model(seed=2).save_pretrained(tmp_path / "hub" / "lam")
+    (tmp_path / "hub" / "model_config.json").write_text(json.dumps({"architecture": "ActPolicy", "config": {}}))
+    assert LatentActionModel.from_pretrained(tmp_path / "hub").config.resolution == 32
+    with pytest.raises(CheckpointError, match="architecture"):  # no lam/ beside it: the root's own error
+        (tmp_path / "hub" / "lam" / "model_config.json").unlink()
+        LatentActionModel.from_pretrained(tmp_path / "hub")
+
+
+def test_from_pretrained_accepts_the_releases_strict_flag(tmp_path):
+    path = make_model(seed=2).save_pretrained(tmp_path / "m")
+    assert LatentActionModel.from_pretrained(path, strict=True).config.resolution == 32
+    with pytest.raises(ValueError, match="strict=True"):
+        LatentActionModel.from_pretrained(path, strict=False)
+
+
+def test_in_channels_changes_only_the_pred_head_as_released():
+    cfg = LamConfig.preset("tiny", in_channels=1, use_proprio_fdm=False)
+    shapes = {k: tuple(v.shape) for k, v in LatentActionModel(cfg).state_dict().items()}
+    assert shapes["encoder.embed.proj.weight"][1] == 3 and shapes["decoder.embed.proj.weight"][1] == 3
+    assert shapes["decoder.pred_head.weight"][0] == 8 * 8 * 1
+
+
 OFFICIAL_FIELDS = ("resolution patch_size in_channels d_t augment_type augment_level random_crop_scale "
                    "random_crop_ratio mlp_ratio use_xformers encoder_depth encoder_embed_dim encoder_n_heads "
                    "action_latent_dim st_use_qk_norm num_learned_tokens map_heads decoder_depth "

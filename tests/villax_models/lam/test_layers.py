@@ -84,6 +84,9 @@ def test_patch_embed_is_linear_over_channel_row_col_patches():
     patch = img[0, 0, :, 2:4, 4:6].reshape(-1)
     ref = emb.proj.weight.reshape(dim, -1) @ patch + emb.proj.bias
     assert torch.allclose(out[0, 0, 5], ref, atol=1e-6)
+    # contiguous like the release's torch.cat output: the strided transpose view rounds the final
+    # RMSNorm / MAP projection differently (measured ~3e-6 at width 768)
+    assert out.is_contiguous()
 
 
 def test_patchify_order_is_row_col_channel_and_inverts():

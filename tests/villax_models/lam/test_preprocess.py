@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -102,3 +103,34 @@ def test_color_jitter_is_constant_in_time_and_off_by_default():
     assert out.min() >= 0 and out.max() <= 255
     plain = preprocess(clip, 8, augment=True, crop_scale=(1.0, 1.0), crop_ratio=(1.0, 1.0), generator=g)
     assert torch.equal(plain, normalize(clip))  # full-frame crop, no jitter = plain normalisation
+
+
+def test_hue_jitter_rotates_colour_and_keeps_luma():
+    g = torch.Generator().manual_seed(1)
+    clip = torch.randint(30, 220, (4, 1, 3, 8, 8), dtype=torch.uint8, generator=g).expand(4, 3, 3, 8, 8)
+    out = color_jitter(clip, 0.0, torch.Generator().manual_seed(0), hue=0.25)
+    luma = torch.tensor([0.299, 0.587, 0.114]).view(1, 1, 3, 1, 1)
+    keep = (out > 0.5) & (out < 254.5)  # where no channel was clamped luma is exact
+    keep = keep.all(2, keepdim=True)
+    assert torch.allclose(((out * luma).sum(2, keepdim=True))[keep], ((clip.float() * luma).sum(2, keepdim=True))[keep],
+                          atol=1e-3)
+    assert torch.equal(out[:, 0], out[:, 2])  # one draw per clip
+    assert (out - clip.float()).abs().mean() > 5  # the colours did move
+    same = color_jitter(clip, 0.0, torch.Generator().manual_seed(0), hue=0.0)
+    assert torch.allclose(same, clip.float())
+
+
+def test_paper_presets_use_the_papers_colour_augmentation():
+    from villax_models.lam import LamConfig
+
+    assert LamConfig.preset("paper").color_jitter > 0 and LamConfig.preset("paper").hue_jitter > 0
+    assert LamConfig.preset("tiny").color_jitter == 0  # tests and the synthetic world: colour identifies a robot
+    with pytest.raises(ValueError, match="hue_jitter"):
+        LamConfig.preset("tiny", hue_jitter=0.7)
+
+
+def test_half_precision_resize_runs_in_float32_like_torchvision():
+    img = torch.rand(1, 3, 20, 20) * 255
+    half = resize(img.to(torch.bfloat16), 8)
+    assert half.dtype == torch.bfloat16
+    assert torch.equal(half, resize(img.to(torch.bfloat16).float(), 8).to(torch.bfloat16))
