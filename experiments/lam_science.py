@@ -55,11 +55,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these sizes)")
     ap.add_argument("--same-look", action="store_true", help="synth_arm_b looks like synth_arm_a (context ablation)")
+    ap.add_argument("--arm-b-rgb", default=None, help="R,G,B body colour of synth_arm_b (e.g. 230,230,40)")
     ap.add_argument("--ray", action="store_true", help="train through Ray Train (1 worker) instead of in-process")
     ap.add_argument("--json", default=None, help="also write the results here")
     args = ap.parse_args(argv)
     kw = dict(SMOKE) if args.smoke else {}
-    kw.update(out=args.out, seed=args.seed, threads=args.threads, use_ray=args.ray, same_look=args.same_look)
+    kw.update(out=args.out, seed=args.seed, threads=args.threads, use_ray=args.ray, same_look=args.same_look,
+              arm_b_rgb=tuple(int(c) for c in args.arm_b_rgb.split(",")) if args.arm_b_rgb else None)
     if args.steps:
         kw["steps"] = args.steps
     if args.variants:

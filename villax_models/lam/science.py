@@ -37,6 +37,7 @@ class ExperimentConfig:
     objects: int = 2                  # static objects per scene
     distractor: bool = True           # a disc that drifts on its own (motion no action explains)
     same_look: bool = False           # render synth_arm_b like synth_arm_a: only the context tells them apart
+    arm_b_rgb: tuple[int, int, int] | None = None  # another body colour for synth_arm_b, e.g. (40, 70, 210)
     clip_frames: int = 4
     clips_per_episode: int = 4
     lam_episodes: dict[str, int] = field(default_factory=lambda: {"synth_arm_a": 200, "synth_arm_b": 200,
@@ -74,6 +75,8 @@ def _embodiment(dataset_id: str, cfg: ExperimentConfig) -> Embodiment:
     emb = EMBODIMENTS[dataset_id]
     if cfg.same_look and dataset_id == "synth_arm_b":
         emb = replace(emb, body_rgb=EMBODIMENTS["synth_arm_a"].body_rgb)
+    elif cfg.arm_b_rgb is not None and dataset_id == "synth_arm_b":
+        emb = replace(emb, body_rgb=tuple(cfg.arm_b_rgb))
     return emb
 
 

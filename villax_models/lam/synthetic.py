@@ -17,9 +17,10 @@ delta. Embodiments (``EMBODIMENTS``) differ in how this is recorded:
 All of them show a frame every 0.2 s, so a transition covers similar motion (up to ~8 px of
 effector travel per frame at 32 px), but the K native actions behind it and their units and axes
 differ. States are (x, y, aperture) in the same conventions. The robots look different (body
-colour), so the video itself can identify the embodiment; with ``ExperimentConfig.same_look``
-synth_arm_b is drawn exactly like synth_arm_a (two labs, same arm, different controllers) and only
-the embodiment context can tell the proprio-FDM which convention a clip uses.
+colour: arm_a white, arm_b yellow, both far brighter than any background), so the video itself can
+identify the embodiment; with ``science.ExperimentConfig.same_look`` synth_arm_b is drawn exactly
+like synth_arm_a (two labs, same arm, different controllers) and only the embodiment context can
+tell the proprio-FDM which convention a clip uses.
 
 Samples are written as mixture shards (``write_shards``: the ``pipeline.mixture.shards`` layout,
 PNG frames) with a stats.json-style ``datasets`` dict (``dataset_stats``), so the experiment trains
@@ -57,7 +58,9 @@ class Embodiment:
 
 EMBODIMENTS: dict[str, Embodiment] = {e.dataset_id: e for e in (
     Embodiment("synth_arm_a", 0, 10.0, 2, True, ((1, 0), (0, 1)), 100.0, False, (225, 225, 225)),
-    Embodiment("synth_arm_b", 1, 20.0, 4, True, ((0, 1), (-1, 0)), 400.0, True, (40, 70, 210)),
+    # Bodies must stand out from the backgrounds (grey level 40..140): a blue arm_b (40, 70, 210),
+    # luma ~77, was camouflaged and its motion barely learned (see science.py's control run).
+    Embodiment("synth_arm_b", 1, 20.0, 4, True, ((0, 1), (-1, 0)), 400.0, True, (230, 230, 40)),
     Embodiment("synth_human", 2, 15.0, 3, False, ((1, 0), (0, 1)), 1.0, False, (224, 172, 140), hand=True),
     Embodiment("synth_arm_c", 3, 5.0, 1, True, ((-1, 0), (0, 1)), 50.0, False, (240, 150, 40)),
 )}

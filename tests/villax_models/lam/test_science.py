@@ -70,6 +70,16 @@ def _transition_features(parts, fn):
     return {k: (np.concatenate([fn(s) for s in v]).astype(np.float32),) for k, v in parts.items()}
 
 
+def test_world_variants_change_only_arm_bs_look():
+    from villax_models.lam.science import _embodiment
+
+    same = _embodiment("synth_arm_b", ExperimentConfig(out="", same_look=True))
+    other = _embodiment("synth_arm_b", ExperimentConfig(out="", arm_b_rgb=(40, 70, 210)))
+    assert same.body_rgb == EMBODIMENTS["synth_arm_a"].body_rgb and other.body_rgb == (40, 70, 210)
+    assert same.rotate == other.rotate == EMBODIMENTS["synth_arm_b"].rotate and same.scale == other.scale == 400.0
+    assert _embodiment("synth_arm_a", ExperimentConfig(out="", arm_b_rgb=(1, 2, 3))) == EMBODIMENTS["synth_arm_a"]
+
+
 def test_probe_protocol_splits_by_episode(smoke_world):
     cfg, world = smoke_world
     parts = probe_split(world["held"], ["synth_arm_a", "synth_arm_b"], cfg)
