@@ -1,8 +1,9 @@
 """The LAM science experiment on the synthetic world (villax_models/lam/synthetic.py): probe, proprio-FDM
 and embodiment-context ablations. Prints the table and whether each of the issue's claims holds.
 
-    .venv/bin/python experiments/lam_science.py --out /tmp/lam_science            # the full run (CPU, ~30 min on 2 cores)
+    .venv/bin/python experiments/lam_science.py --out /tmp/lam_science            # the full run (15-25 min, one core)
     .venv/bin/python experiments/lam_science.py --out /tmp/lam_same --same-look   # arm_b looks like arm_a
+    .venv/bin/python experiments/lam_science.py --out /tmp/lam_blue --arm-b-rgb 40,70,210  # camouflaged arm_b
     .venv/bin/python experiments/lam_science.py --out /tmp/lam_smoke --smoke      # seconds-scale version (as the test)
     .venv/bin/python experiments/lam_science.py --out /tmp/x --steps 1000 --variants full,no_proprio --ray
 
@@ -12,25 +13,7 @@ init) LAM as a control, and the trained variants: ``full`` (proprio-FDM + embodi
 gets the same dataset index and Hz, so c_e carries nothing). Probe L1 is in units of each dataset's
 action std (targets normalised per dataset), lower is better.
 
-Results (2-core Xeon, tiny preset, 3000 steps x 32 clips per variant, ~15-18 min per run, seeds 0/1/2;
-"seen" = held-out episodes of synth_arm_a/b, "unseen" = synth_arm_c, never in LAM training):
-
-    default world (robots look different)       seed 0   seed 1   seed 2
-    probe L1 seen, pre-VQ:  baseline             0.842    0.843    0.834
-                            full                 0.762    0.708    0.767   beats baseline 3/3
-                            no_proprio           0.800    0.769    0.788   full better 3/3
-    probe L1 seen, post-VQ: full / no_proprio    .766/.825 .741/.783 .762/.802  full better 3/3
-    probe L1 unseen, pre-VQ: full / no_proprio   .903/.855 .898/.829 .893/.859  no_proprio better 3/3
-    val proprio MSE: full / no_context           .377/.361 .356/.367 .403/.395  context better 1/3
-    --same-look world (arm_b drawn like arm_a)
-    probe L1 seen, pre-VQ: full / no_proprio     .565/.640 .512/.629 .564/.672  full better 3/3
-    probe L1 unseen, pre-VQ: full / no_proprio   .830/.736 .854/.822 .859/.825  no_proprio better 3/3
-    val proprio MSE: full / no_context           .217/.326 .204/.334 .253/.341  context better 3/3
-
-So: the probe beats the mean-action baseline; the proprio-FDM makes latents more predictive of the
-actions of the embodiments it was trained on, but *less* of an unseen embodiment with a mirrored
-action convention; the embodiment context lowers the proprio loss only when the video cannot tell
-the embodiments apart (with visually distinct robots the latent already carries the identity).
+Results (3 seeds x 3 worlds, with the commands and what holds): experiments/lam_science_results.md.
 """
 from __future__ import annotations
 
