@@ -179,25 +179,34 @@ def _mount_optional() -> None:
             app.command(name)(obj)
 
 
-def main() -> None:
-    import os
-
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # TensorFlow (fixture writing) is noisy on import
-    _mount_optional()
+def run(typer_app: typer.Typer) -> None:
+    """Run a Typer app as a command: VillaxError -> "error: ..." and exit 1, usage errors as click shows them."""
     try:
-        app(standalone_mode=False)
+        typer_app(standalone_mode=False)
     except VillaxError as exc:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(1)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
-    except Exception as exc:  # click usage errors
+    except Exception as exc:  # usage errors: typer raises its vendored click's, not click's own
         import click
 
-        if isinstance(exc, click.ClickException):
+        try:
+            from typer._click.exceptions import ClickException as TyperClickException
+        except ImportError:  # typer versions that use click directly
+            TyperClickException = click.ClickException
+        if isinstance(exc, (click.ClickException, TyperClickException)):
             exc.show()
             sys.exit(exc.exit_code)
         raise
+
+
+def main() -> None:
+    import os
+
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # TensorFlow (fixture writing) is noisy on import
+    _mount_optional()
+    run(app)
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ import pyarrow as pa
 
 from pipeline.errors import BadInput
 from pipeline.labeling.plan import DecodeJob, LabelSequence
+from villax_models.idm_windows import IdmWindow, idm_window_plan
 
 ROW_SCHEMA = pa.schema([
     ("dataset_id", pa.string()), ("unit_id", pa.string()), ("episode_id", pa.string()),
@@ -50,34 +51,7 @@ ROW_SCHEMA = pa.schema([
 ])
 
 
-@dataclass(frozen=True)
-class Window:
-    """Same fields as ``villax_models.lam.IdmWindow`` (kept here so planning needs no torch import)."""
-
-    start: int
-    length: int
-    keep_from: int
-    first_transition: int
-
-    @property
-    def stop(self) -> int:
-        return self.start + self.length
-
-    @property
-    def count(self) -> int:
-        return self.length - 1 - self.keep_from
-
-
-def exact_window_plan(n: int, d_t: int) -> list[Window]:
-    """The release's windowing (spec 7.2), identical to ``villax_models.lam.idm_window_plan``."""
-    if n < 2:
-        return []
-    if n <= d_t:
-        return [Window(0, n, 0, 0)]
-    return [Window(0, d_t, 0, 0)] + [Window(s, d_t, d_t - 2, s + d_t - 2) for s in range(1, n - d_t + 1)]
-
-
-def fast_window_plan(n: int, d_t: int) -> list[Window]:
+def fast_window_plan(n: int, d_t: int) -> list[IdmWindow]:
     """Non-overlapping windows: each pass yields d_t - 1 new transitions (windows share their edge frame).
 
     Window k starts at k*(d_t - 1); the last one is moved back to end at the last frame (so every window
@@ -87,23 +61,23 @@ def fast_window_plan(n: int, d_t: int) -> list[Window]:
     if n < 2:
         return []
     if n <= d_t:
-        return [Window(0, n, 0, 0)]
+        return [IdmWindow(0, n, 0, 0)]
     plan, covered = [], 0
     while covered < n - 1:
         s = min(covered, n - d_t)
-        plan.append(Window(s, d_t, covered - s, covered))
+        plan.append(IdmWindow(s, d_t, covered - s, covered))
         covered = s + d_t - 1
     return plan
 
 
-def window_plan(mode: str, n: int, d_t: int) -> list[Window]:
-    return exact_window_plan(n, d_t) if mode == "exact" else fast_window_plan(n, d_t)
+def window_plan(mode: str, n: int, d_t: int) -> list[IdmWindow]:
+    return idm_window_plan(n, d_t) if mode == "exact" else fast_window_plan(n, d_t)
 
 
-def chunk_plan(plan: list[Window], max_frames: int) -> list[tuple[int, int, list[Window]]]:
+def chunk_plan(plan: list[IdmWindow], max_frames: int) -> list[tuple[int, int, list[IdmWindow]]]:
     """Split a plan into runs of consecutive windows spanning <= max_frames frames: [(lo, hi, windows)]."""
-    chunks: list[tuple[int, int, list[Window]]] = []
-    cur: list[Window] = []
+    chunks: list[tuple[int, int, list[IdmWindow]]] = []
+    cur: list[IdmWindow] = []
     lo = hi = 0
     for w in plan:
         if cur and max(hi, w.stop) - lo > max_frames:
@@ -137,7 +111,7 @@ class _Pending:
 
     unit_id: str
     seq: LabelSequence
-    chunks: list[tuple[int, int, list[Window]]]
+    chunks: list[tuple[int, int, list[IdmWindow]]]
     check: bool
     frames: dict[int, np.ndarray]
 
@@ -151,7 +125,7 @@ def _row(dataset_id: str, resolution: int, unit_id: str, seq: LabelSequence, **k
     return base
 
 
-def chunk_row(dataset_id: str, unit_id: str, seq: LabelSequence, lo: int, hi: int, wins: list[Window],
+def chunk_row(dataset_id: str, unit_id: str, seq: LabelSequence, lo: int, hi: int, wins: list[IdmWindow],
               frames: np.ndarray, check: bool = False, uri: str = "") -> dict[str, Any]:
     """The row for frames [lo, hi) of a sequence (``frames``: uint8 [hi-lo, 3, res, res]) and its windows."""
     if frames.shape[0] != hi - lo or frames.dtype != np.uint8:

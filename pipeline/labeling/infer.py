@@ -109,10 +109,10 @@ class IdmLabeler:
                 pieces.append((len(items) - 1, keep, length - 1 - keep))
             jobs.append((r_i, "main", pieces))
             if r["check"]:  # a whole sequence: also run the release's plan on it
-                from pipeline.labeling.decode import exact_window_plan
+                from villax_models.idm_windows import idm_window_plan
 
                 pieces = []
-                for win in exact_window_plan(r["n_frames"], cfg.d_t):
+                for win in idm_window_plan(r["n_frames"], cfg.d_t):
                     items.append((x, win.start, win.length))
                     pieces.append((len(items) - 1, win.keep_from, win.count))
                 jobs.append((r_i, "check", pieces))

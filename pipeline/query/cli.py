@@ -121,11 +121,9 @@ app.command("query")(query_command)
 
 
 def main() -> None:
-    try:
-        app(standalone_mode=False)
-    except VillaxError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        sys.exit(1)
+    from pipeline.cli import run
+
+    run(app)
 
 
 if __name__ == "__main__":

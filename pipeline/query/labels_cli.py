@@ -6,7 +6,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from typing import Annotated, Optional
 
 import typer
@@ -92,11 +91,9 @@ def probe(root: Annotated[str, typer.Option("--root", help="store root")],
 
 
 def main() -> None:
-    try:
-        labels_app(standalone_mode=False)
-    except VillaxError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        sys.exit(1)
+    from pipeline.cli import run
+
+    run(labels_app)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.labeling.decode import chunk_plan, exact_window_plan, fast_window_plan, is_check_sample
+from pipeline.labeling.decode import chunk_plan, fast_window_plan, is_check_sample, window_plan
 from pipeline.labeling.plan import (NOT_ELIGIBLE_SHORT, LabelSequence, decode_jobs, first_check_key, plan_dataset,
                                     resolve_phases)
 
@@ -61,7 +61,7 @@ def test_missing_episode_is_planned_for_quarantine():
 def test_window_plans(n, d_t):
     from villax_models.lam import idm_window_plan
 
-    ex = exact_window_plan(n, d_t)
+    ex = window_plan("exact", n, d_t)  # the labeller's exact mode is the model's (release) rule
     assert [(w.start, w.length, w.keep_from, w.first_transition) for w in ex] == \
            [(w.start, w.length, w.keep_from, w.first_transition) for w in idm_window_plan(n, d_t)]
     fa = fast_window_plan(n, d_t)
