@@ -13,11 +13,8 @@ inputs' fingerprints. A completion marker stores it; a rerun skips nodes whose m
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import re
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +22,8 @@ import yaml
 from pydantic import ValidationError
 
 from pipeline.errors import ConfigError
+from pipeline.fingerprint import bytes_digest, code_version
+from pipeline.fingerprint import fingerprint as make_fingerprint
 from pipeline.stages import STAGES
 
 _REF = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)\}")
@@ -166,23 +165,6 @@ def _check_cycles(dag: Dag) -> None:
         visit(n, [])
 
 
-@lru_cache(maxsize=1)
-def code_version() -> str:
-    """Hash of the package sources: any code change reruns every node (safe rather than clever)."""
-    import pipeline
-    import schemas
-    import villax_models
-
-    h = hashlib.sha256()
-    for pkg in (pipeline, villax_models, schemas):
-        base = Path(pkg.__file__).parent
-        for f in sorted(base.rglob("*")):
-            if f.suffix in {".py", ".json", ".yaml"} and "__pycache__" not in f.parts:
-                h.update(str(f.relative_to(base.parent)).encode())
-                h.update(f.read_bytes())
-    return h.hexdigest()[:16]
-
-
 def _file_contents(config: Any) -> dict[str, str]:
     """Content hashes of the files a node reads its settings from (fields marked ``input_file`` in the
     stage's Config): editing a YAML in place must rerun the node although its path did not change."""
@@ -190,12 +172,11 @@ def _file_contents(config: Any) -> dict[str, str]:
     for name, spec in type(config).model_fields.items():
         value = getattr(config, name)
         if (spec.json_schema_extra or {}).get("input_file") and isinstance(value, str) and Path(value).is_file():
-            found[name] = hashlib.sha256(Path(value).read_bytes()).hexdigest()[:16]
+            found[name] = bytes_digest(Path(value).read_bytes())
     return found
 
 
 def fingerprint(node: Node, input_fps: list[str]) -> str:
     params = node.config.model_dump(mode="json")
-    payload = json.dumps(dict(stage=node.stage, params=params, files=_file_contents(node.config), code=code_version(),
-                              inputs=input_fps), sort_keys=True)
-    return hashlib.sha256(payload.encode()).hexdigest()[:20]
+    return make_fingerprint(dict(stage=node.stage, params=params, files=_file_contents(node.config),
+                                 code=code_version(), inputs=input_fps), length=20)

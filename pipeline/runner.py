@@ -1,9 +1,10 @@
 """Execute a validated DAG: skip what is complete, run the rest, write a run record.
 
-State lives under ``<workdir>/.villax/``: ``dags/<dag>/<node>.json`` completion markers (fingerprint +
-result) and ``runs/<run_id>.parquet`` run records (schema: run_record), with ``runs/LATEST`` naming
-the newest. A node is marked complete only after its stage returned, so a run killed anywhere is
-rerun by running the same command again.
+The DAG is a plan of work units for the engine (:mod:`pipeline.engine`), one per node, run in
+topological order in this process: a node's marker (``<workdir>/.villax/dags/<dag>/_units/<node>.json``,
+fingerprint + stage result) is written only after its stage returned, so a run killed anywhere is
+rerun by running the same command again. Each run writes a run record (schema run_record) beside,
+``runs/LATEST`` naming the newest (paths: :class:`pipeline.layout.RunLayout`).
 """
 from __future__ import annotations
 
@@ -17,16 +18,14 @@ from typing import Any
 
 from pipeline import schema, storage
 from pipeline.dag import Dag, fingerprint
+from pipeline.engine import UnitLedger, UnitOutcome, WorkUnit, commit_unit
 from pipeline.errors import VillaxError
+from pipeline.layout import RunLayout
 from pipeline.stages import STAGES, RunContext, StageResult
 
 
-def state_dir(workdir: str) -> str:
-    return storage.join(workdir, ".villax")
-
-
-def marker_uri(workdir: str, dag: str, node: str) -> str:
-    return storage.join(state_dir(workdir), "dags", dag, f"{node}.json")
+def node_ledger(workdir: str, dag: str) -> UnitLedger:
+    return UnitLedger(RunLayout(workdir).node_units(dag))
 
 
 def _row(run_id: str, dag: Dag, node: str, status: str, fp: str, started: str, wall: float,
@@ -50,6 +49,7 @@ def run_dag(dag: Dag, ctx: RunContext, force: set[str] = frozenset(), until: str
     fps: dict[str, str] = {}
     rows: list[dict[str, Any]] = []
     failed: set[str] = set()
+    ledger = node_ledger(ctx.workdir, dag.name)
     for nid in dag.order():
         if nid not in selected:
             continue
@@ -61,16 +61,22 @@ def run_dag(dag: Dag, ctx: RunContext, force: set[str] = frozenset(), until: str
             failed.add(nid)
             rows.append(_row(run_id, dag, nid, "not_run", fp, started, 0.0, None, "an input failed"))
             continue
-        muri = marker_uri(ctx.workdir, dag.name, nid)
-        marker = json.loads(storage.read_text(muri)) if storage.exists(muri) else None
-        if marker and marker["fingerprint"] == fp and nid not in force:
+        unit = WorkUnit(nid, nid, fp)
+        marker = ledger.current(unit)
+        if marker and nid not in force:
             log(f"[skip] {nid} ({node.stage}): complete, fingerprint {fp}")
-            rows.append(_row(run_id, dag, nid, "skipped", fp, started, 0.0, StageResult.from_dict(marker["result"])))
+            rows.append(_row(run_id, dag, nid, "skipped", fp, started, 0.0, StageResult.from_dict(marker["details"])))
             continue
         log(f"[run ] {nid} ({node.stage})")
         t0 = time.monotonic()
+        box: dict[str, StageResult] = {}
+
+        def work(_: WorkUnit, node=node) -> UnitOutcome:
+            box["result"] = STAGES[node.stage]().run(node.config, ctx)
+            return UnitOutcome(details=box["result"].to_dict())
         try:
-            result = STAGES[node.stage]().run(node.config, ctx)
+            commit_unit(ledger, work, unit)
+            result = box["result"]
         except Exception as exc:  # recorded, not raised: the run record must say what failed and why
             wall = time.monotonic() - t0
             failed.add(nid)
@@ -81,8 +87,6 @@ def run_dag(dag: Dag, ctx: RunContext, force: set[str] = frozenset(), until: str
             rows.append(_row(run_id, dag, nid, "failed", fp, started, wall, None, msg))
             continue
         wall = time.monotonic() - t0
-        storage.write_text(muri, json.dumps(dict(fingerprint=fp, node=nid, stage=node.stage, run_id=run_id,
-                                                 result=result.to_dict()), sort_keys=True, default=str))
         rate = f", {result.throughput:.1f} {result.throughput_unit}" if result.throughput else ""
         log(f"[done] {nid}: in {result.count_in}, out {result.count_out}, dropped {result.count_dropped}, "
             f"quarantined {result.count_quarantined}, {wall:.1f}s{rate}")
@@ -92,15 +96,16 @@ def run_dag(dag: Dag, ctx: RunContext, force: set[str] = frozenset(), until: str
 
 
 def write_run_record(workdir: str, run_id: str, rows: list[dict[str, Any]]) -> str:
-    uri = storage.join(state_dir(workdir), "runs", f"{run_id}.parquet")
+    runs = RunLayout(workdir)
+    uri = runs.run_record(run_id)
     schema.write(schema.table_from_rows(rows, "run_record", uri), uri, "run_record")
-    storage.write_text(storage.join(state_dir(workdir), "runs", "LATEST"), run_id)
+    storage.write_text(runs.latest(), run_id)
     return uri
 
 
 def last_run(workdir: str) -> list[dict[str, Any]]:
-    latest = storage.join(state_dir(workdir), "runs", "LATEST")
-    if not storage.exists(latest):
-        raise VillaxError(f"{workdir}: no DAG run recorded here (looked for {latest})")
-    run_id = storage.read_text(latest).strip()
-    return schema.read(storage.join(state_dir(workdir), "runs", f"{run_id}.parquet"), "run_record").to_pylist()
+    runs = RunLayout(workdir)
+    if not storage.exists(runs.latest()):
+        raise VillaxError(f"{workdir}: no DAG run recorded here (looked for {runs.latest()})")
+    run_id = storage.read_text(runs.latest()).strip()
+    return schema.read(runs.run_record(run_id), "run_record").to_pylist()

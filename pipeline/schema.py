@@ -93,13 +93,19 @@ def load(schema_id: str) -> VersionedSchema:
     return VersionedSchema(doc["id"], doc["version"], pa.schema(fields), added)
 
 
-def validate(table: pa.Table, schema_id: str, source: str) -> pa.Table:
-    """Return ``table`` with exactly the schema's columns, order and types, or raise SchemaError.
+def validate(table: pa.Table, schema_id: str, source: str, columns: Iterable[str] | None = None) -> pa.Table:
+    """Return ``table`` with exactly the schema's columns (or ``columns`` of it), order and types, or raise
+    SchemaError.
 
     Extra columns are refused (a typo would otherwise silently vanish); integer/float widths are cast
     only when the cast is lossless.
     """
     schema = load(schema_id).arrow
+    if columns is not None:
+        unknown = [c for c in columns if c not in schema.names]
+        if unknown:
+            raise SchemaError(source, unknown[0], f"not in schema '{schema_id}'")
+        schema = pa.schema([schema.field(c) for c in columns])
     extra = set(table.column_names) - set(schema.names)
     if extra:
         raise SchemaError(source, sorted(extra)[0], f"not in schema '{schema_id}'")
@@ -149,21 +155,36 @@ def write(table: pa.Table, uri: str, schema_id: str, **parquet_kwargs: Any) -> N
     """Validate, stamp the schema id/version into the file metadata and write atomically."""
     table = validate(table, schema_id, uri)
     table = table.replace_schema_metadata({**(table.schema.metadata or {}), **load(schema_id).metadata()})
-    with storage.atomic_output(uri) as (fs, tmp):
-        pq.write_table(table, tmp, filesystem=fs, **parquet_kwargs)
+    storage.write_with(uri, lambda fs, path: pq.write_table(table, path, filesystem=fs, **parquet_kwargs))
 
 
-def read(uri: str, schema_id: str, columns: Iterable[str] | None = None) -> pa.Table:
-    """Read one Parquet file written under ``schema_id``, upgrading older minor versions."""
+def open_parquet(uri: str, schema_id: str) -> pq.ParquetFile:
+    """A Parquet file checked to hold ``schema_id``. Storage failures raise StorageError (after retries),
+    a missing file FileNotFoundError, unreadable content SchemaError naming the file."""
     fs, path = storage.filesystem(uri)
     try:
-        pf = pq.ParquetFile(path, filesystem=fs)
+        pf = storage.call("read", uri, lambda: pq.ParquetFile(path, filesystem=fs))
+    except (storage.StorageError, FileNotFoundError):
+        raise
     except (OSError, pa.ArrowInvalid) as exc:
         raise SchemaError(uri, None, f"cannot read Parquet: {exc}") from None
     check_metadata(pf.schema_arrow.metadata or {}, schema_id, uri)
-    table = pf.read()
-    table = validate(table, schema_id, uri)
-    return table.select(list(columns)) if columns else table
+    return pf
+
+
+def read(uri: str, schema_id: str, columns: Iterable[str] | None = None, filters: Any = None) -> pa.Table:
+    """Read one Parquet file written under ``schema_id``, upgrading older minor versions.
+
+    ``columns`` selects (and validates) only those columns; ``filters`` (a pyarrow compute expression)
+    is pushed into the scan, so row groups that cannot match are not read."""
+    pf = open_parquet(uri, schema_id)
+    if columns is None and filters is None:
+        return validate(storage.call("read", uri, pf.read), schema_id, uri)
+    names = list(columns) if columns is not None else load(schema_id).arrow.names
+    present = [c for c in names if c in pf.schema_arrow.names]
+    fs, path = storage.filesystem(uri)
+    table = storage.call("read", uri, lambda: pq.read_table(path, filesystem=fs, columns=present, filters=filters))
+    return validate(table, schema_id, uri, columns=names)
 
 
 def check_metadata(meta: dict[bytes, bytes], schema_id: str, source: str) -> None:

@@ -1,22 +1,53 @@
-"""Shared fixtures: one local Ray for the whole session, temporary store roots."""
+"""Shared fixtures: one loopback S3 server and one local Ray for the whole session, temporary roots."""
 from __future__ import annotations
 
 import os
+import uuid
 
 import pytest
 
 
 @pytest.fixture(scope="session")
-def ray_cluster():
+def s3_server():
+    """A real S3-compatible server (moto_server subprocess) on loopback, its variables in os.environ.
+
+    Set for the whole session (before Ray starts, so Ray's workers inherit them): code that reaches for
+    S3 anywhere in the suite talks to this server and never to the internet."""
+    from pipeline.fixtures.s3 import LoopbackS3
+
+    with LoopbackS3(buckets=["villax-test"]) as s3:
+        saved = {k: os.environ.get(k) for k in s3.env()}
+        os.environ.update(s3.env())
+        os.environ.setdefault("VILLAX_STORAGE_BACKOFF_S", "0.1")
+        yield s3
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@pytest.fixture()
+def s3_root(s3_server):
+    """A fresh store root in the loopback bucket: s3://villax-test/<random>."""
+    return f"s3://villax-test/{uuid.uuid4().hex[:12]}"
+
+
+@pytest.fixture(scope="session")
+def ray_cluster(s3_server):
     """One embedded Ray for the whole test run (starting Ray costs ~5 s).
 
     num_cpus=4 oversubscribes the 2-core CI machine on purpose: Ray Data actor pools that hold whole
-    CPUs would otherwise starve the read tasks and hang (see docs/decisions.md).
+    CPUs would otherwise starve the read tasks and hang (see docs/decisions.md). The job's workers get
+    the loopback S3 settings the way ``villax`` forwards them (pipeline.ray_env.job_env).
     """
     import ray
 
+    from pipeline.ray_env import job_env
+
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
-    ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False, configure_logging=False,
+             runtime_env={"env_vars": job_env()})
     yield ray
     ray.shutdown()
 

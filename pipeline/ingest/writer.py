@@ -36,13 +36,14 @@ def check_episode(ep: RawEpisode) -> None:
 
 
 class EpisodeWriter:
-    """Turns one unit's RawEpisodes into rows (and MP4s) for :meth:`EpisodeStore.commit_unit`."""
+    """Turns one unit's RawEpisodes into rows (and MP4s) for :meth:`EpisodeStore.write_parts`."""
 
     def __init__(self, store: EpisodeStore, spec: DatasetSpec, unit: str, *, crf: int = 18, preset: str = "veryfast"):
         self.store, self.spec, self.unit, self.crf, self.preset = store, spec, unit, crf, preset
         self.episodes: list[dict[str, Any]] = []
         self.steps: list[dict[str, Any]] = []
         self.frames_written = 0
+        self.videos: list[str] = []   # the MP4s this unit encoded (listed in its marker)
 
     def add(self, ep: RawEpisode) -> str:
         from pipeline import video
@@ -60,6 +61,7 @@ class EpisodeWriter:
         for cam, frames in ep.frames.items():
             uri = self.store.video_uri(self.spec.dataset_id, cam, eid)
             video.encode_mp4(frames, uri, fps=hz, crf=self.crf, preset=self.preset)
+            self.videos.append(uri)
             refs.append(dict(camera=cam, uri=uri, start_s=0.0, end_s=n / hz, num_frames=n, encoded=True))
             self.frames_written += n
         for cam, ref in ep.videos.items():

@@ -150,7 +150,7 @@ def dataset_stats(root: str, dataset_id: str, segments, episode_ids: set[str], b
     from pipeline import storage
     from pipeline.store import EpisodeStore
 
-    parts = storage.list_files(EpisodeStore(root).table_dir(dataset_id, "steps"), ".parquet")
+    parts = EpisodeStore(root).files(dataset_id, "steps")
     segs = segments.filter(pc.is_in(segments["episode_id"], pa.array(sorted(episode_ids), pa.string()))) \
         .select(["episode_id", "start_step", "end_step"])
     wanted = pa.array(sorted(episode_ids), pa.string())

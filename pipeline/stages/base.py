@@ -55,6 +55,24 @@ class RunContext:
 
         ensure_ray(self.ray_address)
 
+    def tasks(self, num_cpus: float = 1.0, *, local_source: str | None = None, max_in_flight: int | None = None,
+              in_process: bool = False):
+        """The executor for a stage's units: Ray tasks (or this process, ``in_process``).
+
+        A stage that reads a *local* source folder pins its tasks to the driver's node: on a cluster of
+        several machines no other node can read that folder (docs/cluster.md)."""
+        from pipeline import storage
+        from pipeline.engine import InProcess, RayTasks, driver_node_id
+
+        if in_process:
+            return InProcess()
+        self.ensure_ray()
+        import ray
+
+        nodes = sum(1 for n in ray.nodes() if n.get("Alive"))
+        pin = local_source is not None and not storage.is_remote(local_source) and nodes > 1
+        return RayTasks(num_cpus=num_cpus, max_in_flight=max_in_flight, node_id=driver_node_id() if pin else None)
+
 
 class Stage:
     name: ClassVar[str]

@@ -1,0 +1,102 @@
+"""The work-unit engine: plan -> skip what is complete -> fan out -> commit each unit -> reconcile.
+
+    units = [WorkUnit(stable_id(k), k, fingerprint(settings, k), payload) for k in keys]
+    result = run_units(units, work, UnitLedger(layout.ingest_units(ds)), RayTasks(num_cpus=1),
+                       description=f"ingest {ds}", item_name="frames")
+    result.counts          # Counts over every unit of the plan (reused ones too), checked to reconcile
+
+``work(unit) -> UnitOutcome`` runs where the executor puts it (a Ray task on any node, or this process);
+it writes the unit's files, each atomically. The engine, in the same process, first takes the unit's
+old marker away and afterwards writes the new one (:mod:`pipeline.engine.ledger`). A unit that raises
+fails the run at once with its key and error (units already committed stay committed; a rerun skips
+them); content problems never raise, they are counted as dropped or quarantined by ``work`` itself.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from pipeline.engine.executors import Executor, InProcess
+from pipeline.engine.ledger import UnitLedger
+from pipeline.engine.units import Counts, UnitOutcome, WorkUnit
+from pipeline.errors import VillaxError
+from pipeline.progress import progress
+
+
+class UnitFailed(VillaxError):
+    """A unit raised: infrastructure failures (after retries) and bugs end here, loudly."""
+
+    def __init__(self, description: str, unit_key: str, error: str):
+        self.unit_key, self.error = unit_key, error
+        super().__init__(f"{description}: unit {unit_key} failed: {error}")
+
+
+@dataclass
+class UnitRun:
+    """What :func:`run_units` did: a marker for every unit of the plan, and the totals."""
+
+    markers: dict[str, dict[str, Any]]
+    counts: Counts
+    ran: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    elapsed_s: float = 0.0
+    items_run: int = 0
+
+    @property
+    def rate(self) -> float | None:
+        return self.items_run / self.elapsed_s if self.items_run and self.elapsed_s else None
+
+
+def commit_unit(ledger: UnitLedger, work: Callable[[WorkUnit], UnitOutcome], unit: WorkUnit) -> dict[str, Any]:
+    """begin -> work -> reconcile -> publish, in one process. Returns the marker."""
+    ledger.begin(unit)
+    outcome = work(unit)
+    outcome.counts.check(f"{ledger.units_dir}: unit {unit.key}")
+    return ledger.publish(unit, outcome)
+
+
+def run_units(units: list[WorkUnit], work: Callable[[WorkUnit], UnitOutcome], ledger: UnitLedger,
+              executor: Executor | None = None, *, description: str, item_name: str = "items",
+              quiet: bool = False, force: bool = False, prune: bool = False,
+              on_commit: Callable[[WorkUnit, dict[str, Any]], None] | None = None) -> UnitRun:
+    """Run the units of a plan that are not complete; see the module docstring.
+
+    ``force`` redoes every unit; ``prune`` deletes markers and files of units the plan no longer has
+    (a changed plan) before anything runs."""
+    ids = [u.id for u in units]
+    if len(set(ids)) != len(ids):
+        raise AssertionError(f"{description}: duplicate unit ids in the plan")
+    existing = ledger.markers(None if prune else ids)
+    if prune:
+        ledger.prune(set(ids), existing)
+    markers: dict[str, dict[str, Any]] = {}
+    todo: list[WorkUnit] = []
+    for u in units:
+        m = existing.get(u.id)
+        if m is not None and m.get("fingerprint") == u.fingerprint and not force:
+            markers[u.id] = m
+        else:
+            todo.append(u)
+    run = UnitRun(markers, Counts(), skipped=[u.id for u in units if u.id in markers])
+    if todo:
+        executor = executor or InProcess()
+        t0 = time.monotonic()
+        by_id = {u.id: u for u in todo}
+        with progress(description, len(todo), item_name, quiet) as bar:
+            for unit_id, marker, error in executor.map(commit_unit, ledger, work, todo):
+                if error is not None:
+                    executor.cancel()
+                    raise UnitFailed(description, by_id[unit_id].key, error)
+                markers[unit_id] = marker
+                run.ran.append(unit_id)
+                run.items_run += int(marker.get("items", 0))
+                bar.advance(1, items=int(marker.get("items", 0)))
+                if on_commit is not None:
+                    on_commit(by_id[unit_id], marker)
+        run.elapsed_s = time.monotonic() - t0
+    total = Counts()
+    for u in units:
+        total = total + Counts.from_dict(markers[u.id]["counts"])
+    run.counts = total.check(description)
+    return run
