@@ -12,6 +12,10 @@ import traceback
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Protocol
 
+import ray
+import ray.exceptions
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
 from pipeline.errors import VillaxError
 
 Result = tuple[str, Any, str | None]
@@ -20,13 +24,8 @@ Result = tuple[str, Any, str | None]
 def describe_error(exc: BaseException) -> str:
     """One line for a unit's failure: the cause's own message for our errors, else type, message, origin."""
     cause = exc
-    try:
-        import ray.exceptions
-
-        if isinstance(exc, ray.exceptions.RayTaskError) and exc.cause is not None:
-            cause = exc.cause
-    except ImportError:   # pragma: no cover - ray is a core dependency
-        pass
+    if isinstance(exc, ray.exceptions.RayTaskError) and exc.cause is not None:
+        cause = exc.cause
     if isinstance(cause, VillaxError):
         return str(cause)
     frames = traceback.extract_tb(cause.__traceback__) if cause.__traceback__ else []
@@ -56,8 +55,6 @@ class InProcess:
 
 
 def driver_node_id() -> str:
-    import ray
-
     return ray.get_runtime_context().get_node_id()
 
 
@@ -83,14 +80,10 @@ class RayTasks:
         if self.memory:
             opts["memory"] = self.memory
         if self.node_id:
-            from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
-
             opts["scheduling_strategy"] = NodeAffinitySchedulingStrategy(self.node_id, soft=False)
         return opts
 
     def map(self, fn: Callable, ledger: Any, work: Callable, units: list) -> Iterator[Result]:
-        import ray
-
         remote = ray.remote(fn).options(**self._options())
         shared_ledger, shared_work = ray.put(ledger), ray.put(work)
         window = self.max_in_flight or max(2, int(2 * ray.cluster_resources().get("CPU", 2) / self.num_cpus))
@@ -113,8 +106,6 @@ class RayTasks:
             yield unit_id, result, error
 
     def cancel(self) -> None:
-        import ray
-
         for ref in self._pending:
             try:
                 ray.cancel(ref)
