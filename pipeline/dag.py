@@ -21,7 +21,7 @@ from typing import Any
 import yaml
 from pydantic import ValidationError
 
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, config_error
 from pipeline.fingerprint import bytes_digest, code_version
 from pipeline.fingerprint import fingerprint as make_fingerprint
 from pipeline.stages import STAGES
@@ -141,9 +141,7 @@ def load_dag(path: str | Path, workdir: str, overrides: dict[str, str] | None = 
         try:
             node.config = STAGES[node.stage].Config.model_validate(values)
         except ValidationError as exc:
-            err = exc.errors()[0]
-            loc = ".".join(str(p) for p in err["loc"])
-            raise ConfigError(path, f"nodes.{node.id}.params.{loc}", err["msg"]) from None
+            raise config_error(exc, path, f"nodes.{node.id}.params") from None
     return dag
 
 

@@ -34,3 +34,13 @@ class BadInput(VillaxError):
     def __init__(self, reason: str, message: str, path: str = "", episode: str = ""):
         self.reason, self.message, self.path, self.episode = reason, message, str(path), episode
         super().__init__(f"{reason}: {message}")
+
+
+def config_error(exc, source: str, prefix: str = "") -> ConfigError:
+    """The one mapping from a pydantic ``ValidationError`` to a ConfigError naming the file and the field.
+
+    ``prefix`` is where the validated object sits inside ``source`` (``nodes.ingest.params``, ``reader``),
+    so the field reads as the user wrote it: ``<source>: field 'nodes.ingest.params.crf': ...``."""
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in err["loc"]) or "<root>"
+    return ConfigError(source, f"{prefix}.{loc}" if prefix else loc, err["msg"])

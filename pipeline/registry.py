@@ -16,7 +16,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, config_error
 
 SourceFormat = Literal["rlds", "agibot", "mcap", "lerobot", "ego4d", "epic_kitchens", "ssv2", "video_manifest"]
 
@@ -89,9 +89,7 @@ def _load_file(path: str, text: str) -> list[DatasetSpec]:
         try:
             specs.append(DatasetSpec.model_validate(entry))
         except ValidationError as exc:
-            err = exc.errors()[0]
-            loc = ".".join(str(p) for p in err["loc"])
-            raise ConfigError(path, f"datasets[{i}] ({name}).{loc}", err["msg"]) from None
+            raise config_error(exc, path, f"datasets[{i}] ({name})") from None
     return specs
 
 
