@@ -27,6 +27,7 @@ import sys
 import time
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -69,8 +70,6 @@ def gpu_peak_tflops(name: str, bf16: bool) -> float | None:
 def window_flops(model: LatentActionModel, x: torch.Tensor) -> int:
     """FLOPs of one window through what idm_windows runs (encoder pass + VQ), counted outside
     inference_mode (FlopCounterMode's module tracker needs autograd); the forward FLOPs are the same."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     with FlopCounterMode(display=False) as fc:  # grad mode on: the tracker hooks need grad_fns
         model.vq(model._encode(x[:1]))
     return fc.get_total_flops()
@@ -139,7 +138,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         n_idm = sum(p.numel() for n, p in model.named_parameters() if n.startswith(("encoder.", "vq.")))
         x1 = torch.randn(1, cfg.d_t, 3, cfg.resolution, cfg.resolution, device=device)
         flops = window_flops(model, x1)
-        batches = [int(b) for b in args.batch_sizes.split(",")] if args.batch_sizes else DEFAULT_BATCHES[device.type][name]
+        batches = ([int(b) for b in args.batch_sizes.split(",")] if args.batch_sizes
+                   else DEFAULT_BATCHES[device.type][name])
         for bf16 in precisions:
             if device.type == "cuda":
                 t = gpu_peak_tflops(hw, bf16)

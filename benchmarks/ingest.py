@@ -3,6 +3,7 @@ read-and-decode of the same files, measured in the same run.
 
     .venv/bin/python benchmarks/ingest.py                    # defaults below, ~3-5 min on 2 busy cores
     .venv/bin/python benchmarks/ingest.py --size 256 --repeats 3 --ray
+    .venv/bin/python benchmarks/ingest.py --size 32 --repeats 1 --scale 0.1     # smoke run, ~1 min
 
 Fixtures (written once into a temp dir by the project's fixture writers, ``--size`` px square frames):
 * rlds     ``demo_rlds``: 16 episodes x 50 steps, 4 shards (registry camera ``image_0``; the first step is
@@ -17,9 +18,10 @@ Measured per format, repeats interleaved (format order reversed on odd repeats),
 * raw: ``reader.read_unit`` over all units, and every frame they refer to fully decoded: ``frames``
   arrays are already decoded by the reader; ``videos`` refs are decoded with ``video.read_frames``
   over the clip's time range;
-* ingest: ``pipeline.stages.ingest.ingest_unit`` over all units into a fresh store, in this process
-  (no Ray: same cores, so the ratio is the pipeline's own cost); ratio = raw time / ingest time
-  (= ingest frames/s / raw frames/s for the same frames);
+* ingest: each unit's ``pipeline.stages.ingest.IngestWork`` committed with ``pipeline.engine.commit_unit``
+  (old marker removed, parts + MP4s written, marker written last: what a Ray task does per unit) into a
+  fresh store, in this process (no Ray: same cores, so the ratio is the pipeline's own cost);
+  ratio = raw time / ingest time (= ingest frames/s / raw frames/s for the same frames);
 * for rlds and mcap extra ingest rows with ``preset=ultrafast`` and ``crf=28`` (the trade for encoding),
   and ``enc-only``: ``video.encode_mp4`` of the same decoded frames at that setting, its share of
   the ingest time shown in the last column;
@@ -40,42 +42,50 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
+from pipeline import video  # noqa: E402  (after the sys.path line: run as a script from a checkout)
+from pipeline.engine import WorkUnit, commit_unit  # noqa: E402
+from pipeline.errors import BadInput  # noqa: E402
+from pipeline.fixtures.agibot import write_agibot  # noqa: E402
+from pipeline.fixtures.lerobot import write_lerobot_v3  # noqa: E402
+from pipeline.fixtures.mcap_logs import write_mcap  # noqa: E402
+from pipeline.fixtures.rlds import write_rlds  # noqa: E402
+from pipeline.fixtures.video import write_egocentric_dataset  # noqa: E402
+from pipeline.ingest import reader_for  # noqa: E402
+from pipeline.registry import load_registry  # noqa: E402
+from pipeline.stages import RunContext  # noqa: E402
+from pipeline.stages.ingest import IngestConfig, IngestStage, IngestWork  # noqa: E402
+from pipeline.store import EpisodeStore, unit_id_for  # noqa: E402
+
 DATASETS = {"rlds": "demo_rlds", "agibot": "agibot_world_beta", "mcap": "mcap_robot",
             "lerobot": "lerobot_dataset", "video_manifest": "demo_ego"}
 ENCODING = ("rlds", "mcap")
 VARIANTS = [("veryfast", 18), ("ultrafast", 18), ("veryfast", 28), ("ultrafast", 28)]   # (preset, crf)
 
 
-def make_fixtures(base: str, size: int) -> dict[str, str]:
-    from pipeline.fixtures.agibot import write_agibot
-    from pipeline.fixtures.lerobot import write_lerobot_v3
-    from pipeline.fixtures.mcap_logs import write_mcap
-    from pipeline.fixtures.rlds import write_rlds
-    from pipeline.fixtures.video import write_egocentric_dataset
+def make_fixtures(base: str, size: int, scale: float = 1.0) -> dict[str, str]:
+    """The benchmark's sources; ``scale`` < 1 shrinks episode and video lengths (smoke runs)."""
+    def n(x: float) -> int:
+        return max(2, int(round(x * scale)))
 
     src = {}
-    src["rlds"] = str(write_rlds("demo_rlds", os.path.join(base, "rlds"), num_episodes=16, steps_per_episode=50,
+    src["rlds"] = str(write_rlds("demo_rlds", os.path.join(base, "rlds"), num_episodes=16, steps_per_episode=n(50),
                                  image_size=size, seed=1, episodes_per_shard=4))
     src["agibot"] = os.path.join(base, "agibot")
-    write_agibot(src["agibot"], seed=2, episodes={327: [648640 + i for i in range(6)]}, num_steps=100, size=size)
+    write_agibot(src["agibot"], seed=2, episodes={327: [648640 + i for i in range(6)]}, num_steps=n(100), size=size)
     src["mcap"] = os.path.join(base, "mcap")
     for i in range(6):
-        write_mcap(os.path.join(src["mcap"], f"run{i}.mcap"), seed=10 + i, duration_s=10.0, camera_hz=10.0,
-                   wrist_hz=None, size=size)
+        write_mcap(os.path.join(src["mcap"], f"run{i}.mcap"), seed=10 + i, duration_s=max(1.0, 10.0 * scale),
+                   camera_hz=10.0, wrist_hz=None, size=size)
     src["lerobot"] = os.path.join(base, "lerobot")
-    write_lerobot_v3(src["lerobot"], seed=4, lengths=(100,) * 8, size=size)
+    write_lerobot_v3(src["lerobot"], seed=4, lengths=(n(100),) * 8, size=size)
     src["video_manifest"] = os.path.join(base, "ego")
     write_egocentric_dataset(src["video_manifest"], "video_manifest", num_videos=4, clips_per_video=5, seed=5,
-                             size=(size, size), seconds=20.0)
+                             size=(size, size), seconds=max(8.0, 20.0 * scale))
     return src
 
 
 def raw_pass(spec, fmt: str, units: list[str], keep: list | None = None) -> tuple[float, int, int]:
     """Read every unit and decode every frame; returns (seconds, episodes, camera-frames)."""
-    from pipeline import video
-    from pipeline.errors import BadInput
-    from pipeline.ingest import reader_for
-
     t0 = time.perf_counter()
     reader = reader_for(spec, fmt)
     eps = frames = 0
@@ -94,14 +104,15 @@ def raw_pass(spec, fmt: str, units: list[str], keep: list | None = None) -> tupl
 
 
 def ingest_pass(spec, fmt: str, units: list[str], root: str, preset: str, crf: int) -> tuple[float, int, int]:
-    from pipeline.stages.ingest import ingest_unit
-
-    spec_json = spec.model_dump_json()
+    """Every unit through IngestWork + commit_unit (the work of one ingest Ray task); (seconds, episodes, frames)."""
+    work = IngestWork(root, spec.model_dump_json(), fmt, crf, preset)
+    ledger = EpisodeStore(root).ledger(spec.dataset_id)
     t0 = time.perf_counter()
     eps = frames = quarantined = 0
-    for unit in units:
-        m = ingest_unit(root, spec_json, fmt, unit, crf, "bench", preset)
-        eps, frames, quarantined = eps + m["written"], frames + m["frames"], quarantined + m["quarantined"]
+    for key in units:
+        m = commit_unit(ledger, work, WorkUnit(unit_id_for(key), key, "bench"))
+        c = m["counts"]
+        eps, frames, quarantined = eps + c["written"], frames + int(m["items"]), quarantined + c["quarantined"]
     dt = time.perf_counter() - t0
     if quarantined:
         raise RuntimeError(f"{fmt}: {quarantined} quarantined episode(s) in the benchmark fixture")
@@ -109,8 +120,6 @@ def ingest_pass(spec, fmt: str, units: list[str], root: str, preset: str, crf: i
 
 
 def encode_pass(clips: list, out_dir: str, preset: str, crf: int) -> float:
-    from pipeline import video
-
     t0 = time.perf_counter()
     for i, (arr, hz) in enumerate(clips):
         video.encode_mp4(arr, os.path.join(out_dir, f"e{i}.mp4"), fps=hz, crf=crf, preset=preset)
@@ -118,9 +127,6 @@ def encode_pass(clips: list, out_dir: str, preset: str, crf: int) -> float:
 
 
 def ray_pass(dataset: str, source: str, root: str) -> tuple[float, int, float | None]:
-    from pipeline.stages import RunContext
-    from pipeline.stages.ingest import IngestConfig, IngestStage
-
     t0 = time.perf_counter()
     r = IngestStage().run(IngestConfig(dataset=dataset, source=source, root=root), RunContext(workdir=root, quiet=True))
     return time.perf_counter() - t0, r.count_out, r.throughput
@@ -132,17 +138,15 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--formats", default=",".join(DATASETS))
     ap.add_argument("--ray", action="store_true", help="also run the full IngestStage on a local Ray")
+    ap.add_argument("--scale", type=float, default=1.0, help="episode/video length factor (e.g. 0.1 for a smoke run)")
     args = ap.parse_args()
     formats = [f for f in args.formats.split(",") if f]
-
-    from pipeline.registry import load_registry
-    from pipeline.ingest import reader_for
 
     reg = load_registry()
     base = tempfile.mkdtemp(prefix="bench_ingest_")
     try:
         t0 = time.perf_counter()
-        sources = make_fixtures(base, args.size)
+        sources = make_fixtures(base, args.size, args.scale)
         print(f"fixtures written in {time.perf_counter() - t0:.1f}s under {base} ({args.size}x{args.size} frames)",
               flush=True)
         specs = {f: reg.get(DATASETS[f]) for f in formats}
@@ -168,7 +172,8 @@ def main() -> None:
                     if f in ENCODING:
                         enc_dir = os.path.join(base, f"enc{n}")
                         os.makedirs(enc_dir)
-                        times.setdefault((f, "enc", preset, crf), []).append(encode_pass(clips[f], enc_dir, preset, crf))
+                        enc = encode_pass(clips[f], enc_dir, preset, crf)
+                        times.setdefault((f, "enc", preset, crf), []).append(enc)
                         shutil.rmtree(enc_dir, ignore_errors=True)
             print(f"repeat {rep + 1}/{args.repeats} done", flush=True)
 

@@ -181,7 +181,10 @@ def tree_sample(pid: int, cpu: dict[int, float]) -> tuple[int, int]:
 
 
 def run_cli(info: dict, ds: str, label_set: str, extra: list[str]) -> dict:
-    shutil.rmtree(Path(info["root"]) / "labels" / label_set, ignore_errors=True)
+    from pipeline import storage
+    from pipeline.layout import StoreLayout
+
+    storage.delete_tree(StoreLayout(info["root"]).label_set_dir(label_set))
     cmd = [sys.executable, "-m", "pipeline.cli", "label", "--checkpoint", info["ckpt"], "--root", info["root"],
            "--label-set", label_set, "--datasets", ds, "--registry", info["registry"], "--quiet", *extra]
     env = {**os.environ, "PYTHONPATH": str(REPO)}

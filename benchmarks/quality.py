@@ -9,12 +9,13 @@ human clips referencing source MP4s), then, per episode and alternating to share
 * decode-only: ``pipeline.video.iter_frames`` plus :func:`pipeline.quality.metrics.downscale` to the
   analysis size (exactly the frames the scorer consumes, made the same way), nothing else;
 * scored: ``pipeline.quality.scan.measure_episode`` (the stage's pass-1 work: same decode plus every
-  metric, hashes, cut detection, low-dimensional checks).
+  metric, hashes, cut detection, low-dimensional checks; states/actions read as the stage reads them,
+  from the step parts its plan takes from the ingest markers, ``pipeline.quality.job.plan_dataset``).
 
 Both run in this one process (the decoder's own threads included); reported is frames/s of each, wall
 clock and per CPU-second (``time.process_time``, all threads: steadier on a shared machine), best of
-``--repeat`` rounds, and the ratio scored / decode-only (goal >= 0.8: scoring costs little beyond decoding). ``--stage`` also runs
-the whole quality stage under Ray on the store and reports its end-to-end frames/s.
+``--repeat`` rounds, and the ratio scored / decode-only (goal >= 0.8: scoring costs little beyond decoding).
+``--stage`` also runs the whole quality stage under Ray on the store and reports its end-to-end frames/s.
 """
 from __future__ import annotations
 
@@ -25,20 +26,35 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
+import yaml
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # run from a checkout: the pipeline below
+
+from pipeline import frames as F  # noqa: E402
+from pipeline import video  # noqa: E402
+from pipeline.engine import RunContext  # noqa: E402
+from pipeline.ingest.base import RawEpisode, VideoRef  # noqa: E402
+from pipeline.ingest.writer import EpisodeWriter  # noqa: E402
+from pipeline.quality.config import Analysis, QualityConfig, load_config  # noqa: E402
+from pipeline.quality.job import plan_dataset  # noqa: E402
+from pipeline.quality.metrics import analysis_size, downscale  # noqa: E402
+from pipeline.quality.scan import measure_episode, read_lowdim  # noqa: E402
+from pipeline.registry import load_registry  # noqa: E402
+from pipeline.stages.quality import QualityStage, QualityStageConfig  # noqa: E402
+from pipeline.store import EpisodeStore  # noqa: E402
 
 REGISTRY = """
 datasets:
-  - {dataset_id: bench_robot, index: 9801, kind: robot, source_format: rlds, control_hz: 10, embodiment: arm, cameras: [image]}
-  - {dataset_id: bench_human, index: 9802, kind: human, source_format: video_manifest, control_hz: 30, embodiment: human, cameras: [ego]}
+  - {dataset_id: bench_robot, index: 9801, kind: robot, source_format: rlds, control_hz: 10, embodiment: arm,
+     cameras: [image]}
+  - {dataset_id: bench_human, index: 9802, kind: human, source_format: video_manifest, control_hz: 30,
+     embodiment: human, cameras: [ego]}
 """
 
 
 def _texture(rng, h, w):
-    import cv2
-
     acc = np.zeros((h, w, 3), np.float32)
     for s, wt in ((16.0, 1.0), (5.0, 0.5), (1.2, 0.25)):
         acc += wt * s * cv2.GaussianBlur(rng.standard_normal((h, w, 3)).astype(np.float32), (0, 0), s)
@@ -47,12 +63,6 @@ def _texture(rng, h, w):
 
 def build(tmp: Path, robot_eps: int, robot_steps: int, robot_hw: tuple[int, int], human_clips: int,
           human_frames: int, human_hw: tuple[int, int]) -> dict:
-    from pipeline import video
-    from pipeline.ingest.base import RawEpisode, VideoRef
-    from pipeline.ingest.writer import EpisodeWriter
-    from pipeline.registry import load_registry
-    from pipeline.store import EpisodeStore
-
     rng = np.random.default_rng(0)
     reg_file = tmp / "registry.yaml"
     reg_file.write_text(REGISTRY)
@@ -85,7 +95,8 @@ def build(tmp: Path, robot_eps: int, robot_steps: int, robot_hw: tuple[int, int]
     src = tmp / "src"
     for c in range(human_clips):
         a, b = _texture(rng, hh + 40, hw_ + 2 * human_frames), _texture(rng, hh + 40, hw_ + 2 * human_frames)
-        frames = np.stack([(a if i < human_frames // 2 else b)[20 + int(3 * np.sin(i / 5)):20 + int(3 * np.sin(i / 5)) + hh,
+        top = [20 + int(3 * np.sin(i / 5)) for i in range(human_frames)]
+        frames = np.stack([(a if i < human_frames // 2 else b)[top[i]:top[i] + hh,
                                                               2 * i:2 * i + hw_] for i in range(human_frames)])
         uri = str(src / f"clip{c}.mp4")
         video.encode_mp4(frames, uri, fps=30.0, crf=23)
@@ -96,10 +107,6 @@ def build(tmp: Path, robot_eps: int, robot_steps: int, robot_hw: tuple[int, int]
 
 
 def decode_only(ep: dict, analysis) -> int:
-    from pipeline import frames as F
-    from pipeline import video
-    from pipeline.quality.metrics import analysis_size, downscale
-
     ref = F.video_ref(ep, analysis.camera)
     info = video.probe(ref["uri"], check_tail=False) if "hw" not in ep else None
     hw = ep.get("hw") or analysis_size(info.height, info.width, analysis.short_side)
@@ -112,6 +119,86 @@ def decode_only(ep: dict, analysis) -> int:
             downscale(f, hw)    # the same downscale the scorer does: decode-only = the frames it consumes
             n += 1
     return n
+
+
+def _analysis(cfg: QualityConfig, ds: str, kind: str, overrides: list[str]) -> Analysis:
+    analysis = cfg.resolve(ds, kind).analysis
+    if not overrides:
+        return analysis
+    over = {k: yaml.safe_load(v) for k, v in (a.split("=", 1) for a in overrides)}
+    return type(analysis).model_validate({**analysis.model_dump(), **over})
+
+
+def bench_dataset(b: dict, ds: str, cfg: QualityConfig, args: argparse.Namespace) -> dict:
+    """Decode-only vs scored frames/s of one dataset's episodes, best of ``args.repeat`` rounds."""
+    spec = b["reg"].get(ds)
+    analysis = _analysis(cfg, ds, spec.kind, args.analysis)
+    eps = b["store"].episodes(ds).to_pylist()
+    plan = plan_dataset(b["root"], spec, cfg, per_unit=32)
+    lowdim = {}
+    for iu in sorted({e["ingest_unit"] for e in eps}):
+        lowdim.update(read_lowdim(plan.steps.get(iu, []), [e["episode_id"] for e in eps if e["has_state"]]))
+    for e in eps:            # warm-up: file cache, imports (scipy for phash, scenedetect), decoder init
+        decode_only(e, analysis)
+    measure_episode(eps[0], analysis, lowdim.get(eps[0]["episode_id"], (None, None)))
+    best_dec = best_sc = best_cdec = best_csc = 0.0
+    frames = 0
+    for _ in range(args.repeat):
+        td = ts = cd = cs = 0.0
+        frames = 0
+        for e in eps:        # alternate per episode so machine noise hits both alike
+            t, c = time.perf_counter(), time.process_time()
+            frames += decode_only(e, analysis)
+            td += time.perf_counter() - t
+            cd += time.process_time() - c
+            t, c = time.perf_counter(), time.process_time()
+            rec = measure_episode(e, analysis, lowdim.get(e["episode_id"], (None, None)))
+            ts += time.perf_counter() - t
+            cs += time.process_time() - c
+            assert rec["error"] is None, rec["error"]
+        best_dec, best_sc = max(best_dec, frames / td), max(best_sc, frames / ts)
+        best_cdec, best_csc = max(best_cdec, frames / cd), max(best_csc, frames / cs)
+    size = args.robot_size if ds == "bench_robot" else args.human_size
+    return dict(episodes=len(eps), frames=frames, size=list(size), analysis_short_side=analysis.short_side,
+                cuts=analysis.detect_cuts, decode_fps=round(best_dec, 1), scored_fps=round(best_sc, 1),
+                ratio=round(best_sc / best_dec, 3), decode_fps_per_cpu_s=round(best_cdec, 1),
+                scored_fps_per_cpu_s=round(best_csc, 1), cpu_ratio=round(best_csc / best_cdec, 3))
+
+
+def _all(results: dict) -> dict:
+    tot_frames = sum(r["frames"] for r in results.values())
+    dec_s = sum(r["frames"] / r["decode_fps"] for r in results.values())
+    sc_s = sum(r["frames"] / r["scored_fps"] for r in results.values())
+    cdec_s = sum(r["frames"] / r["decode_fps_per_cpu_s"] for r in results.values())
+    csc_s = sum(r["frames"] / r["scored_fps_per_cpu_s"] for r in results.values())
+    return dict(frames=tot_frames, decode_fps=round(tot_frames / dec_s, 1), scored_fps=round(tot_frames / sc_s, 1),
+                ratio=round(dec_s / sc_s, 3), decode_fps_per_cpu_s=round(tot_frames / cdec_s, 1),
+                scored_fps_per_cpu_s=round(tot_frames / csc_s, 1), cpu_ratio=round(cdec_s / csc_s, 3))
+
+
+def run_stage(b: dict, workdir: str, frames: int) -> dict:
+    """The whole quality stage under Ray on the store (both passes, units of 4 episodes)."""
+    ctx = RunContext(workdir=workdir, registry_files=(b["registry"],), quiet=True)
+    ctx.ensure_ray()
+    t = time.perf_counter()
+    res = QualityStage().run(QualityStageConfig(root=b["root"], episodes_per_unit=4), ctx)
+    wall = time.perf_counter() - t
+    return dict(wall_s=round(wall, 2), episodes=res.count_in, decisions=res.details["decisions"],
+                frames_per_s_end_to_end=round(frames / wall, 1), measure_frames_per_s=round(res.throughput or 0, 1))
+
+
+def _print(results: dict) -> None:
+    print(f"{'dataset':<12} {'frames':>7} {'size':>9} {'decode fr/s':>12} {'scored fr/s':>12} {'ratio':>6}"
+          f" {'decode fr/cpu-s':>16} {'scored fr/cpu-s':>16} {'cpu ratio':>9}")
+    for ds in ("bench_robot", "bench_human", "all"):
+        r = results[ds]
+        size = "x".join(map(str, r.get("size", []))) or "-"
+        print(f"{ds:<12} {r['frames']:>7} {size:>9} {r['decode_fps']:>12} {r['scored_fps']:>12} {r['ratio']:>6}"
+              f" {r['decode_fps_per_cpu_s']:>16} {r['scored_fps_per_cpu_s']:>16} {r['cpu_ratio']:>9}")
+    print(f"ratio scored/decode-only (all files, wall clock): {results['all']['ratio']}  (goal >= 0.8); "
+          f"per CPU-second: {results['all']['cpu_ratio']}")
+    if "stage" in results:
+        print("stage under Ray:", json.dumps(results["stage"]))
 
 
 def main() -> None:
@@ -128,94 +215,22 @@ def main() -> None:
     ap.add_argument("--analysis", action="append", default=[], metavar="KEY=VALUE",
                     help="override an analysis setting for both datasets (e.g. cut_every=2, cut_detector=content)")
     args = ap.parse_args()
-
-    import cv2
-
-    from pipeline.quality.config import load_config
-    from pipeline.quality.scan import measure_episode, read_lowdim
-
-    cv2.setNumThreads(1)   # as the stage's tasks do (pipeline.quality.scan.measure_unit); same for both paths
-
+    cv2.setNumThreads(1)   # as the stage's tasks do (pipeline.quality.scan.MeasureWork); same for both paths
     with tempfile.TemporaryDirectory(prefix="villax-bench-quality-") as d:
         t0 = time.perf_counter()
         b = build(Path(d), args.robot_episodes, args.robot_steps, tuple(args.robot_size), args.human_clips,
                   args.human_frames, tuple(args.human_size))
         build_s = time.perf_counter() - t0
         cfg = load_config()
-        results = {}
-        for ds in ("bench_robot", "bench_human"):
-            spec = b["reg"].get(ds)
-            analysis = cfg.resolve(ds, spec.kind).analysis
-            if args.analysis:
-                import yaml
-
-                over = {k: yaml.safe_load(v) for k, v in (a.split("=", 1) for a in args.analysis)}
-                analysis = type(analysis).model_validate({**analysis.model_dump(), **over})
-            eps = b["store"].episodes(ds).to_pylist()
-            lowdim = {}
-            for iu in sorted({e["ingest_unit"] for e in eps}):
-                lowdim.update(read_lowdim(b["root"], ds, iu, [e["episode_id"] for e in eps if e["has_state"]]))
-            for e in eps:            # warm-up: file cache, imports (scipy for phash, scenedetect), decoder init
-                decode_only(e, analysis)
-            measure_episode(eps[0], analysis, lowdim.get(eps[0]["episode_id"], (None, None)))
-            best_dec = best_sc = best_cdec = best_csc = 0.0
-            frames = 0
-            for _ in range(args.repeat):
-                td = ts = cd = cs = 0.0
-                frames = 0
-                for e in eps:        # alternate per episode so machine noise hits both alike
-                    t, c = time.perf_counter(), time.process_time()
-                    frames += decode_only(e, analysis)
-                    td += time.perf_counter() - t
-                    cd += time.process_time() - c
-                    t, c = time.perf_counter(), time.process_time()
-                    rec = measure_episode(e, analysis, lowdim.get(e["episode_id"], (None, None)))
-                    ts += time.perf_counter() - t
-                    cs += time.process_time() - c
-                    assert rec["error"] is None, rec["error"]
-                best_dec, best_sc = max(best_dec, frames / td), max(best_sc, frames / ts)
-                best_cdec, best_csc = max(best_cdec, frames / cd), max(best_csc, frames / cs)
-            results[ds] = dict(episodes=len(eps), frames=frames, size=list(args.robot_size if ds == "bench_robot" else args.human_size),
-                               analysis_short_side=analysis.short_side, cuts=analysis.detect_cuts,
-                               decode_fps=round(best_dec, 1), scored_fps=round(best_sc, 1), ratio=round(best_sc / best_dec, 3),
-                               decode_fps_per_cpu_s=round(best_cdec, 1), scored_fps_per_cpu_s=round(best_csc, 1),
-                               cpu_ratio=round(best_csc / best_cdec, 3))
-        tot_frames = sum(r["frames"] for r in results.values())
-        dec_s = sum(r["frames"] / r["decode_fps"] for r in results.values())
-        sc_s = sum(r["frames"] / r["scored_fps"] for r in results.values())
-        cdec_s = sum(r["frames"] / r["decode_fps_per_cpu_s"] for r in results.values())
-        csc_s = sum(r["frames"] / r["scored_fps_per_cpu_s"] for r in results.values())
-        results["all"] = dict(frames=tot_frames, decode_fps=round(tot_frames / dec_s, 1),
-                              scored_fps=round(tot_frames / sc_s, 1), ratio=round(dec_s / sc_s, 3),
-                              decode_fps_per_cpu_s=round(tot_frames / cdec_s, 1),
-                              scored_fps_per_cpu_s=round(tot_frames / csc_s, 1), cpu_ratio=round(cdec_s / csc_s, 3))
+        results = {ds: bench_dataset(b, ds, cfg, args) for ds in ("bench_robot", "bench_human")}
+        results["all"] = _all(results)
         if args.stage:
-            from pipeline.stages import RunContext
-            from pipeline.stages.quality import QualityStage, QualityStageConfig
-
-            ctx = RunContext(workdir=d, registry_files=(b["registry"],), quiet=True)
-            ctx.ensure_ray()
-            t = time.perf_counter()
-            res = QualityStage().run(QualityStageConfig(root=b["root"], episodes_per_unit=4), ctx)
-            wall = time.perf_counter() - t
-            results["stage"] = dict(wall_s=round(wall, 2), episodes=res.count_in, decisions=res.details["decisions"],
-                                    frames_per_s_end_to_end=round(tot_frames / wall, 1),
-                                    measure_frames_per_s=round(res.throughput or 0, 1))
+            results["stage"] = run_stage(b, d, results["all"]["frames"])
         results["build_s"] = round(build_s, 1)
     if args.json:
         print(json.dumps(results, indent=1))
-        return
-    print(f"{'dataset':<12} {'frames':>7} {'size':>9} {'decode fr/s':>12} {'scored fr/s':>12} {'ratio':>6}"
-          f" {'decode fr/cpu-s':>16} {'scored fr/cpu-s':>16} {'cpu ratio':>9}")
-    for ds in ("bench_robot", "bench_human", "all"):
-        r = results[ds]
-        size = "x".join(map(str, r.get("size", []))) or "-"
-        print(f"{ds:<12} {r['frames']:>7} {size:>9} {r['decode_fps']:>12} {r['scored_fps']:>12} {r['ratio']:>6}"
-              f" {r['decode_fps_per_cpu_s']:>16} {r['scored_fps_per_cpu_s']:>16} {r['cpu_ratio']:>9}")
-    print(f"ratio scored/decode-only (all files, wall clock): {results['all']['ratio']}  (goal >= 0.8); "
-          f"per CPU-second: {results['all']['cpu_ratio']}")
-    if "stage" in results:
-        print("stage under Ray:", json.dumps(results["stage"]))
+    else:
+        _print(results)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ first run of each, the figures are the best of ``--repeat`` runs):
              do not fit in memory); every result is checked equal to DuckDB's
     join     a selective filter-join: the labels of one dataset whose code sequence equals a pattern,
              joined with their episode's language instruction
-    reader   villax_models.act.ActDataset samples/s on a small world with frames, vs the decode limit
+    reader   pipeline.act.ActDataset samples/s on a small world with frames, vs the decode limit
              (pipeline.frames.read_episode_frames of the same single frames, nothing else)
 
 Disk: ~6 bytes/row (int16 codes compress well, strings are dictionary-encoded): ~0.3 GB for 50M.
@@ -43,12 +43,22 @@ LABEL_SET = "bench"
 
 # ----------------------------------------------------------------------------------------------- data
 def generate(root: str, rows: int, datasets: int, chunk: int = 2_500_000, seed: int = 0) -> dict:
-    """Write the label table (and a matching episodes table) under ``root``; returns what was written."""
+    """Write the label table (and a matching episodes table) under ``root``, each part committed by its
+    unit's marker as the stages do; returns what was written."""
     from pipeline import schema, storage
-    from pipeline.store import unit_id_for
+    from pipeline.engine import Counts, UnitOutcome, WorkUnit, commit_unit
+    from pipeline.labeling import labelset
+    from pipeline.layout import StoreLayout
+    from pipeline.store import EpisodeStore, unit_id_for
+
+    def commit(ledger, key: str, table_name: str, tbl: pa.Table, uri: str, schema_id: str, **kw) -> None:
+        def work(_: WorkUnit) -> UnitOutcome:
+            schema.write(tbl, uri, schema_id, **kw)
+            return UnitOutcome(files={table_name: [uri]}, counts=Counts(read=len(tbl), written=len(tbl)))
+        commit_unit(ledger, work, WorkUnit(unit_id_for(key), key, "bench"))
 
     marker = os.path.join(root, "_bench.json")
-    want = dict(rows=rows, datasets=datasets, chunk=chunk, seed=seed, n=N_TOK, K=N_CODES, ep_len=EP_LEN, v=3)
+    want = dict(rows=rows, datasets=datasets, chunk=chunk, seed=seed, n=N_TOK, K=N_CODES, ep_len=EP_LEN, v=4)
     if os.path.exists(marker) and json.loads(open(marker).read()).get("want") == want:
         return json.loads(open(marker).read())
     shutil.rmtree(root, ignore_errors=True)
@@ -81,8 +91,9 @@ def generate(root: str, rows: int, datasets: int, chunk: int = 2_500_000, seed: 
                 "checkpoint_hash": pa.DictionaryArray.from_arrays(np.zeros(m, np.int8), pa.array(["bench"])).cast(pa.string()),
                 "unit": pa.DictionaryArray.from_arrays(np.zeros(m, np.int8), pa.array([f"{ds}/{k}"])).cast(pa.string()),
             })
-            uri = f"{root}/labels/{LABEL_SET}/dataset_id={ds}/part-{unit_id_for(f'{ds}/{k}')}.parquet"
-            schema.write(tbl, uri, "latent_label", use_dictionary=True)
+            uri = StoreLayout(root).label_part(LABEL_SET, ds, unit_id_for(f"{ds}/{k}"))
+            commit(labelset.ledger(root, LABEL_SET), f"{ds}/{k}", labelset.LABELS, tbl, uri, "latent_label",
+                   use_dictionary=True)
         n = len(eids)
         ep = pa.table({
             "dataset_id": pa.array([ds] * n), "episode_id": pa.array(eids), "dataset_index": pa.array(np.full(n, d, np.int32)),
@@ -96,10 +107,11 @@ def generate(root: str, rows: int, datasets: int, chunk: int = 2_500_000, seed: 
             "videos": pa.array([[]] * n, schema.load("episode").arrow.field("videos").type),
             "extra_json": pa.array(["{}"] * n), "ingest_unit": pa.array([f"{ds}/u"] * n),
             "ingest_version": pa.array(["bench"] * n)})
-        schema.write(ep, f"{root}/episodes/{ds}/episodes/part-{unit_id_for(ds)}.parquet", "episode")
+        store = EpisodeStore(root)
+        commit(store.ledger(ds), ds, "episodes", ep, store.part_uri(ds, "episodes", ds), "episode")
     # the label-set manifest (pipeline.labeling.manifest layout): the codebook fixes K = 32
     book = np.random.default_rng(1).normal(size=(N_CODES, 8)).astype(np.float32)
-    storage.write_text(f"{root}/labels/{LABEL_SET}/manifest.json", json.dumps(dict(
+    storage.write_text(StoreLayout(root).label_manifest(LABEL_SET), json.dumps(dict(
         manifest_version=1, label_set=LABEL_SET, mode="exact", checkpoint=dict(path="", hash="bench"),
         n_tokens=N_TOK, code_dim=8, codebook=dict(n_codes=N_CODES, dim=8, vectors=book.tolist()),
         datasets={f"ds{d:02d}": dict(labeled=n) for d, n in enumerate(per_ds)})))
@@ -285,7 +297,7 @@ def bench_reader(workdir: str, samples: int, size: int) -> list[dict]:
 
     from pipeline.fixtures.video import _texture
     from pipeline.frames import read_episode_frames
-    from villax_models.act import ActConfig, ActDataset, MixtureSampler
+    from pipeline.act import ActConfig, ActDataset, MixtureSampler
     from tests.pipeline.query import factory as F
 
     root = os.path.join(workdir, "reader-root")

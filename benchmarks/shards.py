@@ -14,8 +14,9 @@ Measured (each in a fresh subprocess, so RSS and caches do not leak between runs
 * decode-only: ``read_episode_frames`` of every drawn clip at the output size, in shard order
   (the exact frame reads the build does); decode and build passes alternate (4 decode, 3 build) and
   the best of each counts, because the machine is shared;
-* build: the shard-writing phase of ``build_mixture(use_ray=False)`` (decode + resize + JPEG +
-  steps + tar + sha256), single process like decode-only; ratio = build clips/s / decode clips/s;
+* build: the shard-writing phase of ``build_mixture`` in process (decode + resize + JPEG + steps + tar +
+  sha256 + member index, through the engine's units), single process like decode-only; ratio = build
+  clips/s / decode clips/s;
 * paired: per shard, decode-only then ``write_shard`` of the same samples back to back, 3 rounds;
   the ratio of the sums per round (robust to other users' load, which drifts slower than a shard);
 * memory: peak RSS (``ru_maxrss``) of a build of the 1x and the 10x store; goal 10x <= 1.2 x 1x.
@@ -26,19 +27,34 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
 import time
 
+import numpy as np
+
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from pipeline import video  # noqa: E402  (after the path: the benchmark runs from a checkout)
+from pipeline.engine import RunContext  # noqa: E402
+from pipeline.frames import read_episode_frames  # noqa: E402
+from pipeline.ingest.base import RawEpisode, VideoRef  # noqa: E402
+from pipeline.ingest.writer import EpisodeWriter  # noqa: E402
+from pipeline.layout import MixtureLayout  # noqa: E402
+from pipeline.mixture.build import build_mixture, in_process  # noqa: E402
+from pipeline.mixture.draws import SPLITS, SplitShards, plan_mixture  # noqa: E402
+from pipeline.mixture.prepare import prepare_in_memory  # noqa: E402
+from pipeline.mixture.shards import frame_indices, write_shard  # noqa: E402
+from pipeline.mixture.spec import parse_spec  # noqa: E402
+from pipeline.registry import load_registry  # noqa: E402
+from pipeline.store import EpisodeStore  # noqa: E402
 
 H, W = 240, 320
 
 
 def _frames(n: int, seed: int):
-    import numpy as np
-
     rng = np.random.default_rng(seed)
     fy, fx = np.fft.fftfreq(H)[:, None], np.fft.fftfreq(W)[None, :]
     amp = 1.0 / np.maximum(np.hypot(fy, fx), 1.0 / W) ** 1.3
@@ -50,14 +66,6 @@ def _frames(n: int, seed: int):
 
 
 def make_store(root: str, episodes: int, steps: int, videos: int = 6) -> None:
-    import numpy as np
-
-    from pipeline import video
-    from pipeline.ingest.base import RawEpisode, VideoRef
-    from pipeline.ingest.writer import EpisodeWriter
-    from pipeline.registry import load_registry
-    from pipeline.store import EpisodeStore
-
     reg, store = load_registry(), EpisodeStore(root)
     src = os.path.join(root, "_videos")
     os.makedirs(src, exist_ok=True)
@@ -103,73 +111,66 @@ def _rss_mb() -> float:
 
 def child(mode: str, root: str, out: str, shard_samples: int, use_ray: bool, reps: int = 3) -> dict:
     """One measurement in this (fresh) process."""
-    import shutil
-
-    import numpy as np  # noqa: F401  (imports before the baseline RSS)
-    import webdataset  # noqa: F401
-
-    from pipeline.frames import read_episode_frames
-    from pipeline.mixture.build import ShardSampler, build_mixture, gather_inputs, to_plan_inputs
-    from pipeline.mixture.sample import SPLITS, plan_mixture
-    from pipeline.mixture.spec import parse_spec
-    from pipeline.mixture.shards import frame_indices
-    from pipeline.registry import load_registry
-
     reg = load_registry()
     spec = parse_spec(spec_text(shard_samples), "bench.yaml", reg)
     base_rss = _rss_mb()
 
+    def split_shards() -> dict[str, SplitShards]:
+        """The shards' samples as the build draws them (planned in memory, nothing written)."""
+        prepared = prepare_in_memory(spec, reg, root, out)
+        plan = plan_mixture(spec, reg, {k: p.inputs() for k, p in prepared.items()})
+        episodes = {k: p.episodes for k, p in prepared.items() if p.episodes is not None}
+        return {split: SplitShards(plan, split, episodes) for split in SPLITS}
+
+    def decode(smp) -> None:
+        read_episode_frames(smp["episode"], frame_indices(smp["t0"], smp["clip_frames"], smp["stride"]),
+                            camera=smp["camera"], size=tuple(spec.image.size))
+
     def decode_pass() -> tuple[int, float, float]:
-        prepared = gather_inputs(spec, reg, root, out, write=False, with_stats=False)
-        plan = plan_mixture(spec, reg, to_plan_inputs(prepared))
+        shards = split_shards()
         n, t0, c0 = 0, time.perf_counter(), time.process_time()
-        for split in SPLITS:
-            s = ShardSampler(plan, split, prepared)
+        for s in shards.values():
             for k in range(len(s)):
                 for smp in s.samples(k):
-                    read_episode_frames(smp["episode"], frame_indices(smp["t0"], smp["clip_frames"], smp["stride"]),
-                                        camera=smp["camera"], size=tuple(spec.image.size))
+                    decode(smp)
                     n += 1
         return n, time.perf_counter() - t0, time.process_time() - c0
 
     res: dict = dict(mode=mode, base_rss_mb=base_rss)
-    if use_ray:
-        from pipeline.ray_env import ensure_ray
-
-        ensure_ray()
+    ctx = RunContext(workdir=out, quiet=True)
+    executors = (lambda cpus: ctx.tasks(num_cpus=cpus, local_source=root)) if use_ray else in_process
 
     def build_pass():
         shutil.rmtree(out, ignore_errors=True)
         t0 = time.perf_counter()
-        rep = build_mixture(spec, reg, root, out, use_ray=use_ray, log=lambda m: None)
+        rep = build_mixture(spec, reg, root, out, executors=executors, log=lambda m: None)
         return rep, time.perf_counter() - t0
 
-    def paired(plan, prepared, rounds: int = 3) -> list[float]:
+    def paired(rounds: int = 3) -> list[float]:
         """Per shard, decode-only then write_shard of the same samples, back to back: the ratio of
         the sums per round. Pairs cancel most of the load other users put on a shared machine."""
-        from pipeline.mixture.shards import write_shard
-
         image = dict(size=list(spec.image.size), encoding=spec.image.encoding, quality=spec.image.quality)
+        layout = MixtureLayout(out)
+        shards = split_shards()
         ratios = []
         for _ in range(rounds):
             td = tb = 0.0
-            for split in SPLITS:
-                sm = ShardSampler(plan, split, prepared)
+            for split, sm in shards.items():
                 for k in range(len(sm)):
                     samples = sm.samples(k)
                     t0 = time.perf_counter()
                     for smp in samples:
-                        read_episode_frames(smp["episode"], frame_indices(smp["t0"], smp["clip_frames"], smp["stride"]),
-                                            camera=smp["camera"], size=tuple(spec.image.size))
+                        decode(smp)
                     t1 = time.perf_counter()
-                    write_shard(os.path.join(out, "paired.tar"), samples, root=root, image=image, mixture="bench", split=split)
+                    write_shard(layout.shard("paired"), layout.shard_index("paired"), samples, root=root, image=image,
+                                mixture="bench", split=split)
                     td, tb = td + t1 - t0, tb + time.perf_counter() - t1
             ratios.append(td / tb)
         return ratios
 
     if mode == "throughput":      # alternate decode / build passes on a shared machine; best of each
         dec, builds = [], []
-        for i in range(reps):
+        for _ in range(reps):
             dec.append(decode_pass())
             builds.append(build_pass())
         dec.append(decode_pass())
@@ -182,11 +183,12 @@ def child(mode: str, root: str, out: str, shard_samples: int, use_ray: bool, rep
         res["ratio"] = res["build_clips_per_s"] / res["decode_clips_per_s"]
         res.update(decode_cpu_s=[d[2] for d in dec], build_cpu_s=[b[0].shard_cpu_s for b in builds])
         res["ratio_cpu"] = min(res["decode_cpu_s"]) / min(res["build_cpu_s"])
-        res["paired_ratios"] = paired(rep.plan, gather_inputs(spec, reg, root, out, write=False, with_stats=False))
+        res["paired_ratios"] = paired()
 
     else:
         rep, wall = build_pass()
-        res.update(build_wall_s=wall, clips=rep.samples_written, build_clips_per_s=rep.samples_written / rep.shard_wall_s)
+        res.update(build_wall_s=wall, clips=rep.samples_written,
+                   build_clips_per_s=rep.samples_written / rep.shard_wall_s)
     res.update(shard_wall_s=rep.shard_wall_s, shards=len(rep.manifest["shards"]),
                bytes=sum(s["bytes"] for s in rep.manifest["shards"]))
     res["peak_rss_mb"] = _rss_mb()
@@ -228,7 +230,8 @@ def main() -> None:
           f"{min(tp['build_shard_s']):.2f}s = {tp['build_clips_per_s']:.1f} clips/s "
           f"({tp['shards']} shards, {tp['bytes'] / 1e6:.1f} MB)")
     print(f"decode-only:        {tp['decode_clips_per_s']:.1f} clips/s (best of passes "
-          f"{', '.join(f'{x:.2f}s' for x in tp['decode_s'])}; build passes {', '.join(f'{x:.2f}s' for x in tp['build_shard_s'])})")
+          f"{', '.join(f'{x:.2f}s' for x in tp['decode_s'])}; "
+          f"build passes {', '.join(f'{x:.2f}s' for x in tp['build_shard_s'])})")
     print(f"ratio build/decode: {tp['ratio']:.2f} wall-clock (goal >= 0.8); {tp['ratio_cpu']:.2f} by process CPU time "
           f"(decode {min(tp['decode_cpu_s']):.2f}s, build {min(tp['build_cpu_s']):.2f}s: less sensitive to other load)")
     pr = sorted(tp["paired_ratios"])
@@ -240,7 +243,8 @@ def main() -> None:
           f"{m10['peak_rss_mb'] - m10['base_rss_mb']:.0f} MB")
     if a.ray:
         rr = run_child("memory", r1, os.path.join(work, "out-ray"), str(a.shard_samples), "1")
-        print(f"build (Ray tasks):  {rr['clips']} clips in {rr['shard_wall_s']:.2f}s = {rr['build_clips_per_s']:.1f} clips/s")
+        print(f"build (Ray tasks):  {rr['clips']} clips in {rr['shard_wall_s']:.2f}s = "
+              f"{rr['build_clips_per_s']:.1f} clips/s")
     print(json.dumps(dict(throughput=tp, memory_1x=m1, memory_scaled=m10), default=str))
 
 

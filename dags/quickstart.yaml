@@ -30,7 +30,7 @@ nodes:
   train_lam:
     stage: lam_train
     inputs: [mixture]
-    params: {root: "${root}", mixture: quickstart, config: tiny, steps: "${lam_steps}", out: "${root}/lam/quickstart"}
+    params: {root: "${root}", mixture: quickstart, preset: tiny, steps: "${lam_steps}", out: "${root}/lam/quickstart"}
   label:
     stage: label
     inputs: [train_lam]

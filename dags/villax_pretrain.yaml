@@ -115,7 +115,7 @@ nodes:
   train_lam:
     stage: lam_train
     inputs: [mixture]
-    params: {root: "${root}", mixture: villax_pretrain, config: paper, steps: "${lam_steps}", batch_size: 64, warmup_steps: 2000, checkpoint_every: 1000, out: "${root}/lam/villax_pretrain"}
+    params: {root: "${root}", mixture: villax_pretrain, preset: paper, steps: "${lam_steps}", batch_size: 64, warmup_steps: 2000, checkpoint_every: 1000, out: "${root}/lam/villax_pretrain"}
   label:
     stage: label
     inputs: [train_lam]

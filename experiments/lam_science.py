@@ -1,4 +1,4 @@
-"""The LAM science experiment on the synthetic world (villax_models/lam/synthetic.py): probe, proprio-FDM
+"""The LAM science experiment on the synthetic world (experiments/lam/synthetic.py): probe, proprio-FDM
 and embodiment-context ablations. Prints the table and whether each of the issue's claims holds.
 
     .venv/bin/python experiments/lam_science.py --out /tmp/lam_science            # the full run (15-25 min, one core)
@@ -23,10 +23,11 @@ import os
 import sys
 import time
 
+import ray
+
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from villax_models.lam.science import (SMOKE, ExperimentConfig, comparisons, format_table,  # noqa: E402
-                                         run_experiment)
+from experiments.lam.science import SMOKE, ExperimentConfig, comparisons, format_table, run_experiment
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -51,8 +52,6 @@ def main(argv: list[str] | None = None) -> dict:
         kw["variants"] = tuple(args.variants.split(","))
     cfg = ExperimentConfig(**kw)
     if cfg.use_ray:
-        import ray
-
         ray.init(num_cpus=max(2, os.cpu_count() or 1), include_dashboard=False, log_to_driver=False)
     t0 = time.monotonic()
     results = run_experiment(cfg, log=lambda m: print(m, flush=True))

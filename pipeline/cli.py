@@ -161,9 +161,9 @@ def _mount_optional() -> None:
     """Commands of stages that live in their own packages (mounted lazily to keep `--help` fast)."""
     import importlib
 
-    for module, attr, name, kind in (("pipeline.quality.cli", "quality_app", "quality", "app"),
-                                     ("pipeline.mixture.cli", "mixture_app", "mixture", "app"),
-                                     ("villax_models.lam.cli", "lam_app", "lam", "app"),
+    for module, attr, name, kind in (("pipeline.stages.quality", "quality_app", "quality", "app"),
+                                     ("pipeline.stages.mixture", "mixture_app", "mixture", "app"),
+                                     ("pipeline.stages.lam_train", "lam_app", "lam", "app"),
                                      ("pipeline.labeling.cli", "label_command", "label", "command"),
                                      ("pipeline.query.cli", "query_command", "query", "command"),
                                      ("pipeline.query.labels_cli", "labels_app", "labels", "app")):

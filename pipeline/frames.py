@@ -9,6 +9,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from pipeline import video
 from pipeline.errors import BadInput
 
 
@@ -29,9 +30,10 @@ def video_ref(episode: dict[str, Any], camera: str | None = None) -> dict[str, A
 
 def read_episode_frames(episode: dict[str, Any], indices: Sequence[int] | None = None, *,
                         camera: str | None = None, size: tuple[int, int] | None = None) -> np.ndarray:
-    """uint8 [N, H, W, 3] RGB frames at the given step indices (all steps if None)."""
-    from pipeline import video
+    """uint8 [N, H, W, 3] RGB frames at the given step indices (all steps if None).
 
+    The video may be a local file or an object-store URI (decoded from the node's cache); a video that
+    cannot be fetched raises StorageError, one that does not decode BadInput."""
     ref = video_ref(episode, camera)
     out = video.read_frames(ref["uri"], list(indices) if indices is not None else None,
                             start_s=ref["start_s"], end_s=ref["end_s"], size=size)

@@ -34,7 +34,11 @@ TEMPLATES: dict[str, tuple[str, str]] = {
     "mixtures.manifest": ("mixtures/<mixture>/manifest.json", "schema mixture_manifest, written last"),
     "mixtures.stats": ("mixtures/<mixture>/stats.json", "per-dataset normalisation statistics"),
     "mixtures.shard": ("mixtures/<mixture>/shards/<shard>.tar", "WebDataset shards <split>-NNNNNN"),
-    "mixtures.units": ("mixtures/<mixture>/_units/<shard>.json", "shard markers: fingerprint, size, sha256"),
+    "mixtures.shard_index": ("mixtures/<mixture>/shards/<shard>.index.json",
+                             "each shard's member offsets, written with it (random access without a scan)"),
+    "mixtures.units": ("mixtures/<mixture>/_units/<shard>.json", "shard markers: fingerprint, files, sha256, counts"),
+    "mixtures.dataset_units": ("mixtures/<mixture>/_datasets/<dataset>.json",
+                               "per-dataset preparation markers: clip index file, statistics, clip report"),
     "mixtures.clip_index": ("mixtures/<mixture>/clip_index/<dataset>-<fingerprint>.parquet",
                             "per-dataset clip index (a cache: safe to delete)"),
     "lam.run": ("lam/<run>/", "LAM training runs: step-NNNNNN/ and final/ checkpoints, metrics.jsonl, tb/"),
@@ -216,6 +220,20 @@ class MixtureLayout:
     def shards_dir(self) -> str:
         return storage.parent(self.shard("x"))
 
+    def shard_index(self, shard: str) -> str:
+        return self._p("mixtures.shard_index", shard=shard)
+
+    @property
+    def dataset_units(self) -> str:
+        return storage.parent(self._p("mixtures.dataset_units", dataset="x"))
+
+    def rel(self, uri: str) -> str:
+        """A path inside the mixture folder, relative to it (what the manifest records)."""
+        prefix = self.dir.rstrip("/") + "/"
+        if not uri.startswith(prefix):
+            raise ValueError(f"{uri} is not inside the mixture folder {self.dir}")
+        return uri[len(prefix):]
+
     def resolve(self, rel: str) -> str:
         """A path a manifest names, relative to the mixture folder (absolute paths and URIs as they are)."""
         if storage.is_remote(rel) or rel.startswith("/"):
@@ -251,3 +269,15 @@ def unit_id_of(path: str) -> str:
     """'.../part-<id>.parquet' or '.../<id>.json' -> '<id>'."""
     base = storage.basename(path).split(".", 1)[0]
     return base[5:] if base.startswith("part-") else base
+
+
+def shard_index_of(shard_uri: str) -> str:
+    """The member index written beside a shard (templates ``mixtures.shard`` and ``mixtures.shard_index``
+    share their folder), for a shard anywhere: a mixture's, or a list of tars given by hand."""
+    shard_tail = TEMPLATES["mixtures.shard"][0].rsplit("/", 1)[1]          # <shard>.tar
+    index_tail = TEMPLATES["mixtures.shard_index"][0].rsplit("/", 1)[1]    # <shard>.index.json
+    suffix = shard_tail.replace("<shard>", "")
+    name = storage.basename(shard_uri)
+    if not name.endswith(suffix):
+        raise ValueError(f"{shard_uri}: a shard's name ends in '{suffix}'")
+    return storage.join(storage.parent(shard_uri), index_tail.replace("<shard>", name[: -len(suffix)]))

@@ -32,4 +32,5 @@ def ensure_ray(address: str | None = None) -> None:
     if address:
         ray.init(address=address, **kwargs)
     else:
-        ray.init(num_cpus=max(4, 2 * (os.cpu_count() or 1)), **kwargs)
+        # address="local": always a new embedded cluster, never whatever `ray start` left on this machine
+        ray.init(address="local", num_cpus=max(4, 2 * (os.cpu_count() or 1)), **kwargs)

@@ -46,7 +46,7 @@ def ray_cluster(s3_server):
     from pipeline.ray_env import job_env
 
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
-    ray.init(num_cpus=4, include_dashboard=False, log_to_driver=False, configure_logging=False,
+    ray.init(address="local", num_cpus=4, include_dashboard=False, log_to_driver=False, configure_logging=False,
              runtime_env={"env_vars": job_env()})
     yield ray
     ray.shutdown()
@@ -57,3 +57,15 @@ def store_root(tmp_path):
     root = tmp_path / "root"
     root.mkdir()
     return root
+
+
+@pytest.fixture(scope="session")
+def quickstart_local(tmp_path_factory):
+    """One uninterrupted quickstart run on a local root (tests/test_quickstart.py and tests/test_cluster.py
+    compare against it): its workdir, holding sample/ and root/."""
+    from tests.quickstart_run import run_quickstart
+
+    w = tmp_path_factory.mktemp("quickstart")
+    r = run_quickstart(w)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return w

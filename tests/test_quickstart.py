@@ -17,14 +17,9 @@ import pytest
 from pipeline import schema, storage
 from pipeline.store import EpisodeStore
 
-DAG = str(Path(__file__).parents[1] / "dags" / "quickstart.yaml")
-VILLAX = [sys.executable, "-m", "pipeline.cli"]
-STEPS = "24"
+from tests.quickstart_run import DAG, LAM_STEPS, VILLAX, run_quickstart
 
-
-def _run(workdir, *extra, timeout=900):
-    return subprocess.run([*VILLAX, "dag", "run", DAG, "--workdir", str(workdir), "--param", f"lam_steps={STEPS}", *extra],
-                          capture_output=True, text=True, timeout=timeout)
+_run = run_quickstart
 
 
 def _status(workdir):
@@ -53,12 +48,9 @@ def _outputs(workdir):
     return json.loads(json.dumps(out, default=str).replace(str(workdir), "<W>"))
 
 
-@pytest.fixture(scope="module")
-def finished(tmp_path_factory):
-    w = tmp_path_factory.mktemp("quickstart")
-    r = _run(w)
-    assert r.returncode == 0, r.stderr[-3000:]
-    return w
+@pytest.fixture()
+def finished(quickstart_local):
+    return quickstart_local
 
 
 def test_quickstart_runs_every_stage(finished):
@@ -104,7 +96,7 @@ def test_sigkill_half_way_then_rerun_equals_uninterrupted(finished, tmp_path):
     import shutil
 
     shutil.copytree(Path(finished) / "sample", w / "sample")
-    cmd = [*VILLAX, "dag", "run", DAG, "--workdir", str(w), "--param", f"lam_steps={STEPS}"]
+    cmd = [*VILLAX, "dag", "run", DAG, "--workdir", str(w), "--param", f"lam_steps={LAM_STEPS}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     ckpt = w / "root" / "lam" / "quickstart"
     deadline = time.monotonic() + 600

@@ -54,6 +54,11 @@ class InProcess:
         pass
 
 
+def _call(fn: Callable, ledger: Any, work: Callable, unit: Any) -> Any:
+    """The Ray task: ``fn`` travels through the object store like ``ledger`` and ``work`` (once per map)."""
+    return fn(ledger, work, unit)
+
+
 def driver_node_id() -> str:
     return ray.get_runtime_context().get_node_id()
 
@@ -84,8 +89,8 @@ class RayTasks:
         return opts
 
     def map(self, fn: Callable, ledger: Any, work: Callable, units: list) -> Iterator[Result]:
-        remote = ray.remote(fn).options(**self._options())
-        shared_ledger, shared_work = ray.put(ledger), ray.put(work)
+        remote = ray.remote(_call).options(**self._options())
+        shared_fn, shared_ledger, shared_work = ray.put(fn), ray.put(ledger), ray.put(work)
         window = self.max_in_flight or max(2, int(2 * ray.cluster_resources().get("CPU", 2) / self.num_cpus))
         queue = list(units)[::-1]
         ids: dict[Any, str] = {}
@@ -93,7 +98,7 @@ class RayTasks:
         while queue or self._pending:
             while queue and len(self._pending) < window:
                 u = queue.pop()
-                ref = remote.remote(shared_ledger, shared_work, u)
+                ref = remote.remote(shared_fn, shared_ledger, shared_work, u)
                 ids[ref] = u.id
                 self._pending.append(ref)
             done, self._pending = ray.wait(self._pending, num_returns=1)

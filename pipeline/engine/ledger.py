@@ -99,8 +99,12 @@ class UnitLedger:
         return marker
 
     def prune(self, keep: set[str], markers: dict[str, dict[str, Any]] | None = None) -> int:
-        """Delete the markers, then the files, of units not in ``keep`` (a plan that no longer has them)."""
+        """Delete the markers, then the files, of units not in ``keep`` (a plan that no longer has them).
+
+        A file that a kept unit lists too (a source video several units reference) stays."""
         ms = self.markers() if markers is None else markers
+        kept_files = {f["path"] for uid, m in ms.items() if uid in keep
+                      for fs in m.get("files", {}).values() for f in fs}
         n = 0
         for uid, m in sorted(ms.items()):
             if uid in keep:
@@ -108,7 +112,8 @@ class UnitLedger:
             storage.delete(self.marker_uri(uid))
             for fs in m.get("files", {}).values():
                 for f in fs:
-                    storage.delete(self.resolve(f["path"]))
+                    if f["path"] not in kept_files:
+                        storage.delete(self.resolve(f["path"]))
             n += 1
         return n
 

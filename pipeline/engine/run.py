@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any, Callable
 
 from pipeline.engine.executors import Executor, InProcess
@@ -48,9 +49,13 @@ class UnitRun:
         return self.items_run / self.elapsed_s if self.items_run and self.elapsed_s else None
 
 
-def commit_unit(ledger: UnitLedger, work: Callable[[WorkUnit], UnitOutcome], unit: WorkUnit) -> dict[str, Any]:
-    """begin -> work -> reconcile -> publish, in one process. Returns the marker."""
-    ledger.begin(unit)
+def commit_unit(ledger: UnitLedger, work: Callable[[WorkUnit], UnitOutcome], unit: WorkUnit,
+                begin: bool = True) -> dict[str, Any]:
+    """begin -> work -> reconcile -> publish, in one process. Returns the marker.
+
+    ``begin=False`` when the caller already took the old marker away (or knows there is none)."""
+    if begin:
+        ledger.begin(unit)
     outcome = work(unit)
     outcome.counts.check(f"{ledger.units_dir}: unit {unit.key}")
     return ledger.publish(unit, outcome)
@@ -83,8 +88,13 @@ def run_units(units: list[WorkUnit], work: Callable[[WorkUnit], UnitOutcome], le
         executor = executor or InProcess()
         t0 = time.monotonic()
         by_id = {u.id: u for u in todo}
+        # The driver takes away the old markers of units it redoes (it read them anyway), so a worker
+        # spends no request on a unit that never had one.
+        for u in todo:
+            if u.id in existing:
+                ledger.begin(u)
         with progress(description, len(todo), item_name, quiet) as bar:
-            for unit_id, marker, error in executor.map(commit_unit, ledger, work, todo):
+            for unit_id, marker, error in executor.map(partial(commit_unit, begin=False), ledger, work, todo):
                 if error is not None:
                     executor.cancel()
                     raise UnitFailed(description, by_id[unit_id].key, error)

@@ -8,6 +8,9 @@ Layout read (``<root>`` = the ``source`` given to :meth:`AgibotReader.list_units
 
 Units are ``"<abs root>#<task>/<episode>"``, one per record of the task_info files (episodes that have
 no task_info record carry no language and are not listed). ``source_key`` is ``"<task>/<episode>"``.
+The root may be an object-store URI: per unit, the task_info JSON is read once per worker (a HEAD
+per unit to see that it is unchanged), ``proprio_stats.h5`` with one GET (h5py reads it from memory),
+and each camera MP4 with a HEAD and, when ``check_videos`` probes it, one GET into the node's cache.
 
 Canonical vectors (default ``reader.state`` / ``reader.action``, as LeRobot's AgiBot port):
 
@@ -34,19 +37,29 @@ Timestamps: the HDF5 ``timestamp`` (unit auto-detected from the median step: ns,
 """
 from __future__ import annotations
 
+import fnmatch
+import io
 import json
 import os
 import re
 from functools import lru_cache
-from pathlib import Path
 from typing import Any, ClassVar, Iterator, Literal
 
+import h5py
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from pipeline import storage, video
 from pipeline.errors import BadInput
-from pipeline.ingest.base import RawEpisode, VideoRef
-from pipeline.ingest.base import inside_root as _inside, reader_options as _options  # noqa: E402
+from pipeline.ingest.base import (
+    RawEpisode,
+    file_size,
+    file_version,
+    inside_root,
+    reader_options,
+    source_root,
+    video_ref,
+)
 from pipeline.registry import DatasetSpec
 
 
@@ -152,10 +165,12 @@ def timestamps_to_seconds(raw: np.ndarray, unit: str = "auto") -> np.ndarray:
 
 
 @lru_cache(maxsize=16)
-def _task_info_cached(path: str, mtime_ns: int) -> dict[str, dict]:
+def _task_info_cached(path: str, mtime_ns: int, size: int) -> dict[str, dict]:
     try:
-        records = json.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
+        records = json.loads(storage.read_text(path))
+    except FileNotFoundError:
+        raise BadInput("missing_file", f"{path}: task_info file not found", path) from None
+    except ValueError as exc:   # invalid JSON or UTF-8 (storage failures raise StorageError instead)
         raise BadInput("bad_json", f"{path}: cannot read task_info ({exc})", path) from None
     if not isinstance(records, list):
         raise BadInput("bad_json", f"{path}: expected a list of episode records", path)
@@ -163,12 +178,25 @@ def _task_info_cached(path: str, mtime_ns: int) -> dict[str, dict]:
 
 
 def load_task_info(path: str) -> dict[str, dict]:
-    """episode id -> task_info record (read-only; cached per process, so a Ray worker parses a task's JSON once)."""
+    """episode id -> task_info record (read-only; cached per process and file version, so a Ray worker
+    parses a task's JSON once)."""
+    v = file_version(path)
+    if v is None:
+        raise BadInput("missing_file", f"{path}: task_info file not found", path)
+    return _task_info_cached(path, v[1], v[0])
+
+
+def _open_h5(path: str, key: str) -> h5py.File:
+    """The HDF5 file ``path``: opened in place when local, from memory after one GET when remote."""
+    if file_size(path) is None:
+        raise BadInput("missing_file", f"{path}: proprio_stats.h5 not found", path, key)
+    src = io.BytesIO(storage.read_bytes(path)) if storage.is_remote(path) else path
     try:
-        mtime = os.stat(path).st_mtime_ns
-    except OSError:
-        raise BadInput("missing_file", f"{path}: task_info file not found", path) from None
-    return _task_info_cached(path, mtime)
+        return h5py.File(src, "r")
+    except OSError as exc:
+        if storage.is_infrastructure(exc):
+            raise
+        raise BadInput("corrupt_hdf5", f"{path}: cannot open HDF5 ({exc})", path, key) from None
 
 
 def _natural(s: str) -> tuple:
@@ -180,19 +208,22 @@ class AgibotReader:
 
     def __init__(self, spec: DatasetSpec):
         self.spec = spec
-        self.opts: AgibotOptions = _options(spec, AgibotOptions)
+        self.opts: AgibotOptions = reader_options(spec, AgibotOptions)
 
     # --- listing --------------------------------------------------------------------------------------
     def list_units(self, source: str) -> list[str]:
-        root = os.path.abspath(source)
-        info_dir = Path(root) / "task_info"
-        if not info_dir.is_dir():
+        root = source_root(source)
+        info_dir = storage.join(root, "task_info")
+        local_dir = not storage.is_remote(info_dir) and os.path.isdir(info_dir)
+        files = storage.list_files(info_dir) if local_dir or storage.is_remote(info_dir) else []
+        if not files and not local_dir:   # on an object store a folder exists when something is in it
             raise BadInput("missing_file",
-                           f"{info_dir}: no task_info folder (is {root} an AgiBot World root?)", str(info_dir))
+                           f"{info_dir}: no task_info folder (is {root} an AgiBot World root?)", info_dir)
+        names = sorted((n for n in map(storage.basename, files) if fnmatch.fnmatchcase(n, "task_*.json")), key=_natural)
         units = []
-        for path in sorted(info_dir.glob("task_*.json"), key=lambda p: _natural(p.name)):
-            task = path.stem[len("task_"):]
-            for ep in sorted(load_task_info(str(path)), key=_natural):
+        for name in names:
+            task = name[len("task_"):-len(".json")]
+            for ep in sorted(load_task_info(storage.join(info_dir, name)), key=_natural):
                 units.append(f"{root}#{task}/{ep}")
         return units
 
@@ -202,24 +233,25 @@ class AgibotReader:
         if not sep or key.count("/") != 1:
             raise BadInput("bad_unit", f"'{unit}' is not '<root>#<task>/<episode>'", unit)
         task, ep = key.split("/")
-        info_path = _inside(root, f"task_info/task_{task}.json", key)
+        info_path = inside_root(root, f"task_info/task_{task}.json", key)
         record = load_task_info(info_path).get(ep)
         if record is None:
             raise BadInput("missing_key", f"{info_path}: no record for episode {ep}", info_path, key)
-        h5 = _inside(root, f"proprio_stats/{task}/{ep}/proprio_stats.h5", key)
+        h5 = inside_root(root, f"proprio_stats/{task}/{ep}/proprio_stats.h5", key)
         states, actions, ts, filled = self._read_h5(h5, key)
         n = len(states)
 
         videos, fps = {}, None
         for cam in self.spec.cameras:
-            uri = _inside(root, f"observations/{task}/{ep}/{self.opts.video_dir}/{cam}{self.opts.video_ext}", key)
-            if not os.path.isfile(uri):
+            uri = inside_root(root, f"observations/{task}/{ep}/{self.opts.video_dir}/{cam}{self.opts.video_ext}", key)
+            size = file_size(uri)
+            if size is None:
                 raise BadInput("missing_file", f"{uri}: camera '{cam}' video not found", uri, key)
-            if os.path.getsize(uri) == 0:
+            if size == 0:
                 raise BadInput("zero_byte", f"{uri}: camera '{cam}' video is empty", uri, key)
             if self.opts.check_videos:
                 fps = self._check_video(uri, cam, n, key) or fps
-            videos[cam] = VideoRef(uri=uri, start_s=0.0, end_s=None)
+            videos[cam] = video_ref(root, uri)
 
         labels = record.get("label_info") or record.get("lable_info") or {}
         segments = [dict(start_frame=int(s.get("start_frame", 0)), end_frame=int(s.get("end_frame", 0)),
@@ -236,13 +268,13 @@ class AgibotReader:
             fps=fps if fps and abs(fps - self.spec.control_hz) > 1e-3 else None, extra=extra)
 
     def _check_video(self, uri: str, cam: str, n: int, key: str) -> float | None:
-        from pipeline import video
-
         try:
             info = video.probe(uri)
         except BadInput as exc:
             raise BadInput(exc.reason, exc.message, exc.path or uri, key) from None
         except Exception as exc:   # decoder errors of any kind: the file is unusable
+            if storage.is_infrastructure(exc):
+                raise   # could not be fetched: says nothing about the file
             raise BadInput("undecodable_video", f"{uri}: cannot probe camera '{cam}' ({exc})", uri, key) from None
         if abs(int(info.num_frames) - n) > self.opts.max_frame_diff:
             raise BadInput("length_mismatch", f"{uri}: camera '{cam}' has {info.num_frames} frames, "
@@ -250,15 +282,7 @@ class AgibotReader:
         return float(info.fps) if info.fps else None
 
     def _read_h5(self, path: str, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
-        import h5py
-
-        if not os.path.isfile(path):
-            raise BadInput("missing_file", f"{path}: proprio_stats.h5 not found", path, key)
-        try:
-            f = h5py.File(path, "r")
-        except OSError as exc:
-            raise BadInput("corrupt_hdf5", f"{path}: cannot open HDF5 ({exc})", path, key) from None
-        with f:
+        with _open_h5(path, key) as f:
             def load(k: str) -> np.ndarray:
                 if k not in f or not isinstance(f[k], h5py.Dataset):
                     raise BadInput("missing_key", f"{path}: HDF5 dataset '{k}' not found", path, key)

@@ -7,15 +7,27 @@ handle) into canonical :class:`RawEpisode` records. It never writes anything; th
 Readers raise :class:`pipeline.errors.BadInput` for a bad episode; the ingest stage turns it into a
 quarantine row and goes on. A reader that can tell several episodes apart inside one unit may instead
 yield ``BadInput`` instances (not raise them) so the good episodes of the unit still land.
+
+Sources may be local folders or object-store URIs (``s3://bucket/prefix``): readers list and read
+through :mod:`pipeline.storage` with a constant number of requests per unit (one GET per file, not per
+step or frame). A storage failure (:class:`pipeline.storage.StorageError`, or any error that
+:func:`pipeline.storage.is_infrastructure` classifies as one) is never turned into BadInput: it
+propagates and fails the unit.
 """
 from __future__ import annotations
 
+import os
+import stat
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Iterator, Protocol
 
 import numpy as np
+import pyarrow.fs as pafs
+from pydantic import BaseModel, ValidationError
 
-from pipeline.errors import BadInput
+from pipeline import storage
+from pipeline.errors import BadInput, config_error
+from pipeline.paths import relative_to_root, resolve_inside
 
 
 @dataclass(frozen=True)
@@ -23,12 +35,15 @@ class VideoRef:
     """A time range of an existing video file: used as is, never re-encoded (human video, AgiBot, LeRobot).
 
     ``uri`` is absolute (already checked to lie inside its dataset root). ``start_s``/``end_s`` bound the
-    clip in the file's own timeline; ``end_s=None`` means to the end of the file.
+    clip in the file's own timeline; ``end_s=None`` means to the end of the file. ``rel`` is the file's
+    path relative to the dataset root: where its byte copy goes when a local source is ingested into a
+    remote store (:class:`pipeline.ingest.writer.EpisodeWriter`); see :func:`video_ref`.
     """
 
     uri: str
     start_s: float = 0.0
     end_s: float | None = None
+    rel: str = ""
 
 
 @dataclass
@@ -82,25 +97,47 @@ class SourceReader(Protocol):
         ...
 
 
-def reader_options(spec, model):
+def reader_options(spec, model: type[BaseModel]):
     """Validate ``spec.reader`` with a reader's pydantic options model; errors name dataset and field."""
-    from pydantic import ValidationError
-
-    from pipeline.errors import ConfigError
-
     try:
         return model.model_validate(spec.reader)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        loc = ".".join(str(p) for p in err["loc"])
-        raise ConfigError(f"registry dataset '{spec.dataset_id}'", f"reader.{loc}", err["msg"]) from None
+        raise config_error(exc, f"registry dataset '{spec.dataset_id}'", "reader") from None
+
+
+def source_root(source: str) -> str:
+    """A source folder as unit keys spell it: a URI without its trailing '/', a local path made absolute."""
+    return source.rstrip("/") if storage.is_remote(source) else os.path.abspath(source)
 
 
 def inside_root(root: str, rel: str, episode: str) -> str:
     """``pipeline.paths.resolve_inside`` with the episode named in the BadInput (path_escape)."""
-    from pipeline.paths import resolve_inside
-
     try:
         return str(resolve_inside(root, rel))
     except BadInput as exc:
         raise BadInput(exc.reason, exc.message, exc.path, episode) from None
+
+
+def video_ref(root: str, uri: str, start_s: float = 0.0, end_s: float | None = None) -> VideoRef:
+    """A VideoRef to ``uri`` (a result of :func:`inside_root` under ``root``) that knows its path in the root."""
+    return VideoRef(uri=uri, start_s=start_s, end_s=end_s, rel=relative_to_root(root, uri))
+
+
+def file_version(uri: str) -> tuple[int, int] | None:
+    """(size, mtime_ns) of a source file, None when there is none: what per-process caches are keyed by.
+
+    A stat locally, one HEAD on object stores (StorageError when the store cannot answer)."""
+    if storage.is_remote(uri):
+        info = storage.info(uri)
+        return (int(info.size), int(info.mtime_ns or 0)) if info.type == pafs.FileType.File else None
+    try:
+        st = os.stat(uri)
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    return (int(st.st_size), int(st.st_mtime_ns)) if stat.S_ISREG(st.st_mode) else None
+
+
+def file_size(uri: str) -> int | None:
+    """Size of a source file, None when there is none (see :func:`file_version`)."""
+    v = file_version(uri)
+    return None if v is None else v[0]

@@ -25,6 +25,10 @@ from ``list_units``. Encoding policy: :mod:`pipeline.ingest.manifests`. Captions
 
 The parsed manifest is cached per process (keyed by path, mtime and size), so the per-video units of
 one dataset parse it once per worker, not once per video.
+
+The dataset root may be an object-store URI. Then the manifest costs a HEAD per unit (is the cached
+parse current?) and one GET per worker, finding each video's extension one LIST of ``video_dir`` (not a
+request per video), and each video a HEAD plus one GET into the node's cache (probe and frame times).
 """
 from __future__ import annotations
 
@@ -32,14 +36,17 @@ import functools
 import os
 import posixpath
 import urllib.parse
-from typing import Any, ClassVar, Iterator
+from dataclasses import replace
+from typing import Any, Callable, ClassVar, Iterator
 
 import numpy as np
+import pyarrow.fs as pafs
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from pipeline.errors import BadInput, ConfigError
+from pipeline import storage, video
+from pipeline.errors import BadInput, config_error
 from pipeline.ingest import manifests as mf
-from pipeline.ingest.base import RawEpisode, VideoRef
+from pipeline.ingest.base import RawEpisode, VideoRef, file_size, file_version, source_root, video_ref
 from pipeline.paths import resolve_inside
 from pipeline.registry import DatasetSpec
 
@@ -98,9 +105,24 @@ def _norm(rel: str) -> str:
     return posixpath.normpath(rel.replace(os.sep, "/"))
 
 
-def _with_ext(root: str, rel: str, exts: list[str]) -> str:
+def _file_exists(root: str, folder: str) -> Callable[[str], bool]:
+    """``exists(rel)`` for files under ``root``: a stat per call locally; on an object store one recursive
+    LIST of ``root/folder`` (made on the first call), not a request per video."""
+    if not storage.is_remote(root):
+        return lambda rel: os.path.isfile(os.path.join(root, rel))
+    listed: list[set[str]] = []
+
+    def exists(rel: str) -> bool:
+        if not listed:
+            base = root.rstrip("/") + "/"
+            listed.append({u[len(base):] for u in storage.list_files(storage.join(root, folder), recursive=True)})
+        return _norm(rel) in listed[0]
+    return exists
+
+
+def _with_ext(exists: Callable[[str], bool], rel: str, exts: list[str]) -> str:
     for ext in exts:
-        if os.path.isfile(os.path.join(root, rel + ext)):
+        if exists(rel + ext):
             return _norm(rel + ext)
     return _norm(rel + (exts[0] if exts else ""))
 
@@ -131,9 +153,7 @@ class _EgoReader:
         try:
             self.opts = self.Options.model_validate(spec.reader)
         except ValidationError as exc:
-            err = exc.errors()[0]
-            loc = ".".join(str(p) for p in err["loc"])
-            raise ConfigError("registry", f"{spec.dataset_id}.reader.{loc}", err["msg"]) from None
+            raise config_error(exc, "registry", f"{spec.dataset_id}.reader") from None
         self.camera = spec.primary_camera or "ego"
 
     @staticmethod
@@ -144,24 +164,26 @@ class _EgoReader:
         return resolve_inside(root, self.opts.manifest)
 
     def _rows(self, root: str) -> dict[str, tuple[mf.ClipRow, ...]]:
-        if not os.path.isdir(root):
+        is_dir = (storage.info(root).type == pafs.FileType.Directory if storage.is_remote(root)
+                  else os.path.isdir(root))
+        if not is_dir:
             raise BadInput("missing_file", f"{root}: dataset root is not a folder", root)
         path = self.manifest_path(root)
-        if not os.path.isfile(path):
+        v = file_version(path)
+        if v is None:
             raise BadInput("missing_file", f"{path}: manifest not found", path)
-        st = os.stat(path)
-        return _index(self.format, root, path, st.st_mtime_ns, st.st_size, self.opts.model_dump_json())
+        return _index(self.format, root, path, v[1], v[0], self.opts.model_dump_json())
 
     def list_units(self, source: str) -> list[str]:
-        root = os.path.abspath(source)
+        root = source_root(source)
         return [make_unit(root, v) for v in sorted(self._rows(root))]
 
     def read_unit(self, unit: str) -> Iterator[RawEpisode | BadInput]:
-        root, video = split_unit(unit)
-        rows = self._rows(root).get(video)
+        root, rel = split_unit(unit)
+        rows = self._rows(root).get(rel)
         if rows is None:
-            raise BadInput("bad_unit", f"{unit}: the manifest lists no clips for '{video}'", unit)
-        keys = {r.clip_id: f"{video}#{r.clip_id}" for r in rows}
+            raise BadInput("bad_unit", f"{unit}: the manifest lists no clips for '{rel}'", unit)
+        keys = {r.clip_id: f"{rel}#{r.clip_id}" for r in rows}
         pending = []
         for r in rows:
             if r.error:
@@ -171,7 +193,7 @@ class _EgoReader:
         if not pending:
             return
         try:
-            uri, info, times = self._open(root, video)
+            ref, info, times = self._open(root, rel)   # StorageError (cannot fetch) propagates: not bad data
         except BadInput as bad:
             for r in pending:
                 yield BadInput(bad.reason, bad.message, bad.path, keys[r.clip_id])
@@ -180,11 +202,11 @@ class _EgoReader:
         for r in pending:
             key = keys[r.clip_id]
             if key in seen:
-                yield BadInput("duplicate_key", f"{self._manifest_or(root)}: clip id '{r.clip_id}' of {video} "
+                yield BadInput("duplicate_key", f"{self._manifest_or(root)}: clip id '{r.clip_id}' of {rel} "
                                "appears twice", self._manifest_or(root), key)
                 continue
             seen.add(key)
-            yield self._episode(r, key, video, uri, info, times)
+            yield self._episode(r, key, rel, ref, info, times)
 
     def _manifest_or(self, root: str) -> str:
         try:
@@ -192,17 +214,14 @@ class _EgoReader:
         except BadInput:
             return root
 
-    def _open(self, root: str, video: str):
-        from pipeline import video as vid
+    def _open(self, root: str, rel: str) -> tuple[VideoRef, video.VideoInfo, np.ndarray]:
+        uri = resolve_inside(root, rel)
+        info = video.probe(uri, check_tail=self.opts.check_tail)
+        return video_ref(root, uri), info, video.frame_times(uri)
 
-        uri = resolve_inside(root, video)
-        info = vid.probe(uri, check_tail=self.opts.check_tail)
-        return uri, info, vid.frame_times(uri)
-
-    def _episode(self, r: mf.ClipRow, key: str, video: str, uri: str, info, times: np.ndarray
+    def _episode(self, r: mf.ClipRow, key: str, rel: str, ref: VideoRef, info: video.VideoInfo, times: np.ndarray
                  ) -> RawEpisode | BadInput:
-        from pipeline.video import clip_range
-
+        uri = ref.uri
         fps = float(info.fps)
         dur = float(times[-1]) + 1.0 / fps if len(times) else 0.0
         tol = 1.0 / fps
@@ -217,17 +236,17 @@ class _EgoReader:
         if start >= dur - 1e-6 or (end is not None and end > dur + tol):
             return BadInput("bad_range", f"{uri}: clip [{start}, {end}) s lies outside the video (0-{dur:.3f} s)",
                             uri, key)
-        a, b = clip_range(times, start, end)
+        a, b = video.clip_range(times, start, end)
         if b == a:
             return BadInput("bad_range", f"{uri}: clip [{start}, {end}) s holds no frame", uri, key)
         ts = np.asarray(times[a:b], dtype=np.float64) - float(times[a])
-        extra = dict(r.extra, clip_id=r.clip_id, video=video, clip_start_s=start, clip_end_s=end,
+        extra = dict(r.extra, clip_id=r.clip_id, video=rel, clip_start_s=start, clip_end_s=end,
                      first_frame_s=float(times[a]), num_frames=int(b - a), video_fps=fps,
                      video_num_frames=int(len(times)), video_duration_s=dur, width=info.width, height=info.height,
                      codec=info.codec)
         return RawEpisode(dataset_id=self.spec.dataset_id, source_key=key, source_uri=f"{uri}#{r.clip_id}",
                           split=self.opts.split, language=r.caption, timestamps=ts,
-                          videos={self.camera: VideoRef(uri=uri, start_s=float(start), end_s=end)}, fps=fps,
+                          videos={self.camera: replace(ref, start_s=float(start), end_s=end)}, fps=fps,
                           extra=extra)
 
 
@@ -239,8 +258,9 @@ class Ego4DReader(_EgoReader):
 
     @staticmethod
     def parse(root: str, manifest: str, opts: Ego4DOptions) -> list[mf.ClipRow]:
+        exists = _file_exists(root, opts.video_dir)
         return mf.parse_ego4d(manifest, list(opts.passes),
-                              lambda uid: _with_ext(root, posixpath.join(opts.video_dir, uid), opts.video_exts),
+                              lambda uid: _with_ext(exists, posixpath.join(opts.video_dir, uid), opts.video_exts),
                               strip_tags=opts.strip_tags)
 
 
@@ -252,8 +272,9 @@ class EpicKitchensReader(_EgoReader):
 
     @staticmethod
     def parse(root: str, manifest: str, opts: EpicOptions) -> list[mf.ClipRow]:
+        exists = _file_exists(root, opts.video_dir)
         return mf.parse_epic(manifest, lambda pid, vid: _with_ext(
-            root, posixpath.join(opts.video_dir, pid, "videos", vid), opts.video_exts))
+            exists, posixpath.join(opts.video_dir, pid, "videos", vid), opts.video_exts))
 
 
 class SSv2Reader(_EgoReader):
@@ -265,7 +286,8 @@ class SSv2Reader(_EgoReader):
     @staticmethod
     def parse(root: str, manifest: str, opts: SSv2Options) -> list[mf.ClipRow]:
         labels = resolve_inside(root, opts.labels) if opts.labels else None
-        return mf.parse_ssv2(manifest, lambda vid: _with_ext(root, posixpath.join(opts.video_dir, vid),
+        exists = _file_exists(root, opts.video_dir)
+        return mf.parse_ssv2(manifest, lambda vid: _with_ext(exists, posixpath.join(opts.video_dir, vid),
                                                              opts.video_exts), labels)
 
 
@@ -279,12 +301,20 @@ class VideoManifestReader(_EgoReader):
         if self.opts.manifest:
             return resolve_inside(root, self.opts.manifest)
         for name in ("manifest.csv", "manifest.jsonl"):
-            if os.path.isfile(os.path.join(root, name)):
+            if file_size(storage.join(root, name)) is not None:
                 return resolve_inside(root, name)
         raise BadInput("missing_file", f"{root}: no manifest.csv or manifest.jsonl", root)
 
     @staticmethod
     def parse(root: str, manifest: str, opts: ManifestOptions) -> list[mf.ClipRow]:
+        if storage.is_remote(root):
+            prefix = root.rstrip("/") + "/"
+
+            def locate_uri(p: str) -> str:   # object stores: a URI under the root, else as written (escapes)
+                if storage.is_remote(p):
+                    return _norm(p[len(prefix):]) if p.startswith(prefix) else p
+                return p if p.startswith("/") else _norm(posixpath.join(opts.video_dir, p))
+            return mf.parse_generic(manifest, locate_uri)
         real_root = os.path.realpath(root)
 
         def locate(p: str) -> str:

@@ -7,7 +7,10 @@ Tasks: ``meta/tasks.parquet``. v2.x: ``meta/episodes.jsonl``, ``meta/tasks.jsonl
 mp4 per camera per episode; the chunk is ``episode_index // chunks_size``. Paths come from the
 ``data_path``/``video_path`` templates of info.json and must stay inside the dataset root.
 
-Units are ``"<abs root>#<episode_index>"``; ``source_key`` is ``episode_<index:06d>``. ``control_hz`` =
+Units are ``"<abs root>#<episode_index>"`` (the root may be an object-store URI); ``source_key`` is
+``episode_<index:06d>``. Requests per unit on an object store: one LIST of ``meta/`` (is the cached
+metadata current?), a HEAD and one GET per data file and video not yet in the node's cache (v3 files,
+shared by many episodes, are fetched once per node), nothing per frame. ``control_hz`` =
 info.json ``fps``; ``states`` = ``reader.state_key`` (``observation.state``), ``actions`` =
 ``reader.action_key`` (``action``), ``timestamps`` = the ``timestamp`` column; language = the episode's
 task string(s) (joined with " | " when there are several). Cameras = the ``video`` features, named by
@@ -20,6 +23,7 @@ the clip must lie inside the file; v2: all the file's frames). AV1 video is left
 """
 from __future__ import annotations
 
+import fnmatch
 import json
 import os
 import re
@@ -27,12 +31,25 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, ClassVar, Iterator
 
+import cv2
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 from pydantic import BaseModel, ConfigDict, Field
 
+from pipeline import storage, video
 from pipeline.errors import BadInput
-from pipeline.ingest.base import RawEpisode, VideoRef
-from pipeline.ingest.base import inside_root as _inside, reader_options as _options  # noqa: E402
+from pipeline.ingest.base import (
+    RawEpisode,
+    VideoRef,
+    file_size,
+    file_version,
+    inside_root,
+    reader_options,
+    source_root,
+    video_ref,
+)
 from pipeline.registry import DatasetSpec
 
 
@@ -54,9 +71,6 @@ class LerobotOptions(BaseModel):
 
 def column_matrix(col, name: str, where: str) -> np.ndarray:
     """A list / fixed-size-list / scalar Arrow column -> float64 [N, D]."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
     arr = col.combine_chunks() if hasattr(col, "combine_chunks") else col
     if arr.null_count:
         raise BadInput("non_finite", f"{where}: column '{name}' has {arr.null_count} null row(s)", where)
@@ -71,16 +85,23 @@ def column_matrix(col, name: str, where: str) -> np.ndarray:
     return arr.to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(arr), 1)
 
 
+def _parquet(uri: str) -> pq.ParquetFile:
+    """A Parquet file of the source: in place when local, from memory after one GET when remote."""
+    return pq.ParquetFile(pa.BufferReader(storage.read_bytes(uri)) if storage.is_remote(uri) else uri)
+
+
+def _jsonl(text: str) -> list[dict]:
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
 @lru_cache(maxsize=4)
 def _load_meta(root: str, signature: tuple) -> dict[str, Any]:
     """info.json, the episode rows (by index) and the task table of one dataset root."""
-    import pyarrow.parquet as pq
-
-    info_path = os.path.join(root, "meta", "info.json")
-    if not os.path.isfile(info_path):
-        raise BadInput("missing_file", f"{info_path}: not found (is {root} a LeRobot dataset?)", info_path)
+    info_path = storage.join(root, "meta", "info.json")
     try:
-        info = json.loads(Path(info_path).read_text(encoding="utf-8"))
+        info = json.loads(storage.read_text(info_path))
+    except FileNotFoundError:
+        raise BadInput("missing_file", f"{info_path}: not found (is {root} a LeRobot dataset?)", info_path) from None
     except ValueError as exc:
         raise BadInput("bad_json", f"{info_path}: {exc}", info_path) from None
     for k in ("codebase_version", "fps", "features", "data_path"):
@@ -91,42 +112,53 @@ def _load_meta(root: str, signature: tuple) -> dict[str, Any]:
         raise BadInput("unsupported_version",
                        f"{info_path}: codebase_version {version} (v2.0, v2.1, v3.x are read)", info_path)
     v3 = version.startswith("v3")
-    episodes: dict[int, dict] = {}
-    tasks: dict[int, str] = {}
     try:
-        if v3:
-            files = sorted(Path(root, "meta", "episodes").glob("chunk-*/file-*.parquet"))
-            if not files:
-                raise BadInput("missing_file", f"{root}/meta/episodes: no episode parquet files", root)
-            for f in files:
-                pf = pq.ParquetFile(f)
-                cols = [c for c in pf.schema_arrow.names if not c.startswith("stats/")]
-                for row in pf.read(columns=cols).to_pylist():
-                    episodes[int(row["episode_index"])] = row
-            tpath = Path(root, "meta", "tasks.parquet")
-            if tpath.is_file():
-                t = pq.read_table(tpath)
-                name_col = "task" if "task" in t.column_names else next(
-                    (c for c in t.column_names if c != "task_index"), None)
-                if name_col is not None:
-                    tasks = dict(zip(t["task_index"].to_pylist(), t[name_col].to_pylist()))
-        else:
-            for line in Path(root, "meta", "episodes.jsonl").read_text(encoding="utf-8").splitlines():
-                if line.strip():
-                    row = json.loads(line)
-                    episodes[int(row["episode_index"])] = row
-            tpath = Path(root, "meta", "tasks.jsonl")
-            if tpath.is_file():
-                for line in tpath.read_text(encoding="utf-8").splitlines():
-                    if line.strip():
-                        row = json.loads(line)
-                        tasks[int(row["task_index"])] = str(row["task"])
+        episodes, tasks = _episodes_v3(root) if v3 else _episodes_v2(root)
     except BadInput:
         raise
     except (OSError, ValueError, KeyError) as exc:
+        if storage.is_infrastructure(exc):
+            raise
         raise BadInput("bad_metadata",
                        f"{root}/meta: cannot read episode/task metadata ({type(exc).__name__}: {exc})", root) from None
     return dict(info=info, v3=v3, episodes=episodes, tasks=tasks, splits=_splits(info))
+
+
+def _episode_files_v3(root: str) -> list[str]:
+    """meta/episodes/chunk-*/file-*.parquet, sorted (one LIST on object stores)."""
+    base = storage.join(root, "meta", "episodes")
+    return [u for u in storage.list_files(base, ".parquet", recursive=True)
+            if fnmatch.fnmatchcase(u[len(base) + 1:], "chunk-*/file-*.parquet") and u[len(base) + 1:].count("/") == 1]
+
+
+def _episodes_v3(root: str) -> tuple[dict[int, dict], dict[int, str]]:
+    files = _episode_files_v3(root)
+    if not files:
+        raise BadInput("missing_file", f"{root}/meta/episodes: no episode parquet files", root)
+    episodes: dict[int, dict] = {}
+    for f in files:
+        pf = _parquet(f)
+        cols = [c for c in pf.schema_arrow.names if not c.startswith("stats/")]
+        for row in pf.read(columns=cols).to_pylist():
+            episodes[int(row["episode_index"])] = row
+    tasks: dict[int, str] = {}
+    tpath = storage.join(root, "meta", "tasks.parquet")
+    if file_size(tpath) is not None:
+        t = _parquet(tpath).read()
+        name_col = "task" if "task" in t.column_names else next((c for c in t.column_names if c != "task_index"), None)
+        if name_col is not None:
+            tasks = dict(zip(t["task_index"].to_pylist(), t[name_col].to_pylist()))
+    return episodes, tasks
+
+
+def _episodes_v2(root: str) -> tuple[dict[int, dict], dict[int, str]]:
+    episodes = {int(row["episode_index"]): row
+                for row in _jsonl(storage.read_text(storage.join(root, "meta", "episodes.jsonl")))}
+    tasks: dict[int, str] = {}
+    tpath = storage.join(root, "meta", "tasks.jsonl")
+    if file_size(tpath) is not None:
+        tasks = {int(row["task_index"]): str(row["task"]) for row in _jsonl(storage.read_text(tpath))}
+    return episodes, tasks
 
 
 def _splits(info: dict) -> list[tuple[int, int, str]]:
@@ -142,8 +174,11 @@ def load_meta(root: str) -> dict[str, Any]:
     """info.json, episode rows and tasks of a dataset root (read-only).
 
     Cached per process (a Ray worker reads the metadata once, not once per episode) and keyed by the
-    size and mtime of every metadata file, so an edited or appended dataset is read again.
+    size and mtime of every metadata file (on object stores: the sizes from one LIST of ``meta/``), so
+    an edited or appended dataset is read again.
     """
+    if storage.is_remote(root):
+        return _load_meta(root, tuple(storage.list_sizes(storage.join(root, "meta"), recursive=True)))
     meta = Path(root, "meta")
     files = [meta / "info.json", meta / "episodes.jsonl", meta / "tasks.jsonl", meta / "tasks.parquet",
              *sorted(meta.glob("episodes/chunk-*/file-*.parquet"))]
@@ -159,21 +194,23 @@ def _stat(path: Path) -> os.stat_result | None:
 
 
 @lru_cache(maxsize=64)
-def _probe_cached(uri: str, mtime_ns: int, size: int):
-    from pipeline import video
-
+def _probe_cached(uri: str, mtime_ns: int, size: int) -> video.VideoInfo:
     try:
         return video.probe(uri)
     except BadInput:
         raise
     except Exception as exc:
+        if storage.is_infrastructure(exc):
+            raise   # could not be fetched: says nothing about the file
         raise BadInput("undecodable_video", f"{uri}: cannot probe ({type(exc).__name__}: {exc})", uri) from None
 
 
-def probe_once(uri: str):
+def probe_once(uri: str) -> video.VideoInfo:
     """Probe a video once per process and file version (v3 files hold many episodes); failures are not cached."""
-    st = os.stat(uri)
-    return _probe_cached(uri, st.st_mtime_ns, st.st_size)
+    v = file_version(uri)
+    if v is None:
+        raise BadInput("missing_file", f"{uri}: video file not found", uri)
+    return _probe_cached(uri, v[1], v[0])
 
 
 class LerobotReader:
@@ -181,10 +218,10 @@ class LerobotReader:
 
     def __init__(self, spec: DatasetSpec):
         self.spec = spec
-        self.opts: LerobotOptions = _options(spec, LerobotOptions)
+        self.opts: LerobotOptions = reader_options(spec, LerobotOptions)
 
     def list_units(self, source: str) -> list[str]:
-        root = os.path.abspath(source)
+        root = source_root(source)
         return [f"{root}#{e}" for e in sorted(load_meta(root)["episodes"])]
 
     def _cameras(self, features: dict, where: str, key: str) -> dict[str, str]:
@@ -204,82 +241,27 @@ class LerobotReader:
 
     # --- reading --------------------------------------------------------------------------------------
     def read_unit(self, unit: str) -> Iterator[RawEpisode | BadInput]:
-        import pyarrow.parquet as pq
-
         root, sep, idx = unit.rpartition("#")
         if not sep or not idx.isdigit():
             raise BadInput("bad_unit", f"'{unit}' is not '<root>#<episode_index>'", unit)
         e = int(idx)
         key = f"episode_{e:06d}"
         meta = load_meta(root)
-        info, v3 = meta["info"], meta["v3"]
+        info = meta["info"]
         row = meta["episodes"].get(e)
         if row is None:
             raise BadInput("missing_key", f"{root}/meta: no episode {e}", root, key)
         features = info["features"]
-        info_path = os.path.join(root, "meta", "info.json")
+        info_path = storage.join(root, "meta", "info.json")
         for k in (self.opts.state_key, self.opts.action_key):
             if k is not None and k not in features:
                 raise BadInput("missing_key", f"{info_path}: feature '{k}' not found", info_path, key)
         cams = self._cameras(features, info_path, key)
-
         chunk = e // int(info.get("chunks_size", 1000))
-        try:
-            data_rel = (info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
-                        if v3 else info["data_path"].format(episode_chunk=chunk, episode_index=e))
-        except (KeyError, IndexError, ValueError) as exc:
-            raise BadInput("missing_key",
-                           f"{root}: cannot build the data path of episode {e} ({exc})", root, key) from None
-        data_path = _inside(root, data_rel, key)
-        if not os.path.isfile(data_path):
-            raise BadInput("missing_file", f"{data_path}: data file not found", data_path, key)
         image_keys = [k for k in cams.values() if features[k].get("dtype") == "image"]
-        want = [c for c in (self.opts.state_key, self.opts.action_key) if c]
-        want += ["timestamp", "frame_index", "episode_index", *image_keys]
-        try:
-            pf = pq.ParquetFile(data_path)
-            missing = [c for c in want if c not in pf.schema_arrow.names]
-            if missing:
-                raise BadInput("missing_key", f"{data_path}: column(s) {missing} not found", data_path, key)
-            extra_cols = ["task_index"] if "task_index" in pf.schema_arrow.names else []
-            table = pq.read_table(data_path, columns=want + extra_cols,
-                                  filters=[("episode_index", "=", e)] if v3 else None)
-        except BadInput:
-            raise
-        except Exception as exc:   # corrupt parquet
-            raise BadInput("corrupt_parquet",
-                           f"{data_path}: cannot read ({type(exc).__name__}: {exc})", data_path, key) from None
-        if not v3:
-            eps_in_file = set(table["episode_index"].to_pylist())
-            if eps_in_file != {e}:
-                raise BadInput("bad_metadata",
-                               f"{data_path}: holds episodes {sorted(eps_in_file)}, expected {e}", data_path, key)
-        order = np.argsort(table["frame_index"].to_numpy(), kind="stable")
-        table = table.take(order)
+        data_path, table = self._data(root, meta, row, e, chunk, image_keys, key)
         n = table.num_rows
-        length = int(row.get("length", n))
-        frame_index = table["frame_index"].to_numpy()
-        if n != length or not np.array_equal(frame_index, np.arange(n)):
-            raise BadInput("length_mismatch", f"{data_path}: episode {e} has {n} rows (frame_index "
-                           f"{frame_index[:1].tolist()}..{frame_index[-1:].tolist()}), metadata says length {length}",
-                           data_path, key)
-
-        states = actions = None
-        if self.opts.state_key:
-            states = column_matrix(table[self.opts.state_key], self.opts.state_key, data_path)
-        if self.opts.action_key:
-            actions = column_matrix(table[self.opts.action_key], self.opts.action_key, data_path)
-        for name, arr in ((self.opts.state_key, states), (self.opts.action_key, actions)):
-            if arr is not None and not np.isfinite(arr).all():
-                i = int(np.argwhere(~np.isfinite(arr))[0][0])
-                raise BadInput("non_finite",
-                               f"{data_path}: NaN/Inf in '{name}' of episode {e} (frame {i})", data_path, key)
-        ts = table["timestamp"].to_numpy().astype(np.float64)
-        if n > 1 and not (np.diff(ts) > 0).all():
-            i = int(np.argmax(np.diff(ts) <= 0)) + 1
-            raise BadInput("non_monotonic_time",
-                           f"{data_path}: episode {e} timestamp does not increase at frame {i}", data_path, key)
-        ts = ts - ts[0] if n else ts
+        states, actions, ts = self._lowdim(table, data_path, e, key)
 
         fps = float(info["fps"])
         videos, frames, video_fps = {}, {}, None
@@ -304,6 +286,73 @@ class LerobotReader:
             is_terminal=True, frames=frames, videos=videos, control_hz=fps,
             fps=video_fps if video_fps and abs(video_fps - fps) > 1e-3 else None, extra=extra)
 
+    def _data(self, root: str, meta: dict, row: dict, e: int, chunk: int, image_keys: list[str], key: str
+              ) -> tuple[str, pa.Table]:
+        """(data file, the episode's rows in frame order): one GET of the file per node (v3 files are shared)."""
+        info, v3 = meta["info"], meta["v3"]
+        try:
+            data_rel = (info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+                        if v3 else info["data_path"].format(episode_chunk=chunk, episode_index=e))
+        except (KeyError, IndexError, ValueError) as exc:
+            raise BadInput("missing_key",
+                           f"{root}: cannot build the data path of episode {e} ({exc})", root, key) from None
+        data_path = inside_root(root, data_rel, key)
+        if file_size(data_path) is None:
+            raise BadInput("missing_file", f"{data_path}: data file not found", data_path, key)
+        want = [c for c in (self.opts.state_key, self.opts.action_key) if c]
+        want += ["timestamp", "frame_index", "episode_index", *image_keys]
+        with storage.local_copy(data_path) as local:
+            try:
+                pf = pq.ParquetFile(local)
+                missing = [c for c in want if c not in pf.schema_arrow.names]
+                if missing:
+                    raise BadInput("missing_key", f"{data_path}: column(s) {missing} not found", data_path, key)
+                extra_cols = ["task_index"] if "task_index" in pf.schema_arrow.names else []
+                table = pq.read_table(local, columns=want + extra_cols,
+                                      filters=[("episode_index", "=", e)] if v3 else None)
+            except BadInput:
+                raise
+            except Exception as exc:   # corrupt parquet
+                if storage.is_infrastructure(exc):
+                    raise
+                raise BadInput("corrupt_parquet",
+                               f"{data_path}: cannot read ({type(exc).__name__}: {exc})", data_path, key) from None
+        if not v3:
+            eps_in_file = set(table["episode_index"].to_pylist())
+            if eps_in_file != {e}:
+                raise BadInput("bad_metadata",
+                               f"{data_path}: holds episodes {sorted(eps_in_file)}, expected {e}", data_path, key)
+        table = table.take(np.argsort(table["frame_index"].to_numpy(), kind="stable"))
+        n = table.num_rows
+        length = int(row.get("length", n))
+        frame_index = table["frame_index"].to_numpy()
+        if n != length or not np.array_equal(frame_index, np.arange(n)):
+            raise BadInput("length_mismatch", f"{data_path}: episode {e} has {n} rows (frame_index "
+                           f"{frame_index[:1].tolist()}..{frame_index[-1:].tolist()}), metadata says length {length}",
+                           data_path, key)
+        return data_path, table
+
+    def _lowdim(self, table: pa.Table, data_path: str, e: int, key: str
+                ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
+        """(states, actions, timestamps from 0) of the episode's rows, checked finite and increasing."""
+        n = table.num_rows
+        states = actions = None
+        if self.opts.state_key:
+            states = column_matrix(table[self.opts.state_key], self.opts.state_key, data_path)
+        if self.opts.action_key:
+            actions = column_matrix(table[self.opts.action_key], self.opts.action_key, data_path)
+        for name, arr in ((self.opts.state_key, states), (self.opts.action_key, actions)):
+            if arr is not None and not np.isfinite(arr).all():
+                i = int(np.argwhere(~np.isfinite(arr))[0][0])
+                raise BadInput("non_finite",
+                               f"{data_path}: NaN/Inf in '{name}' of episode {e} (frame {i})", data_path, key)
+        ts = table["timestamp"].to_numpy().astype(np.float64)
+        if n > 1 and not (np.diff(ts) > 0).all():
+            i = int(np.argmax(np.diff(ts) <= 0)) + 1
+            raise BadInput("non_monotonic_time",
+                           f"{data_path}: episode {e} timestamp does not increase at frame {i}", data_path, key)
+        return states, actions, (ts - ts[0] if n else ts)
+
     @staticmethod
     def _names(features: dict, k: str | None) -> list[str] | None:
         names = (features.get(k) or {}).get("names") if k else None
@@ -326,8 +375,8 @@ class LerobotReader:
         except (KeyError, IndexError, ValueError, TypeError) as exc:
             raise BadInput("missing_key",
                            f"{root}/meta: episode {e} lacks video metadata for '{fkey}' ({exc})", root, key) from None
-        uri = _inside(root, rel, key)
-        if not os.path.isfile(uri):
+        uri = inside_root(root, rel, key)
+        if file_size(uri) is None:
             raise BadInput("missing_file", f"{uri}: video of camera '{cam}' not found", uri, key)
         vfps = None
         if self.opts.check_videos:
@@ -339,8 +388,6 @@ class LerobotReader:
             if end is None:
                 clip = int(vinfo.num_frames)
             else:
-                from pipeline import video
-
                 if start < 0 or end > vinfo.duration_s + 0.5 / vfps:
                     raise BadInput("length_mismatch",
                                    f"{uri}: episode {e} clip [{start:.3f}, {end:.3f}) s lies outside the "
@@ -350,12 +397,10 @@ class LerobotReader:
             if abs(clip - n) > self.opts.max_frame_diff:
                 raise BadInput("length_mismatch",
                                f"{uri}: camera '{cam}' clip has {clip} frames, episode {e} has {n} rows", uri, key)
-        return VideoRef(uri=uri, start_s=start, end_s=end), vfps
+        return video_ref(root, uri, start, end), vfps
 
     @staticmethod
     def _decode_images(col, where: str, key: str) -> np.ndarray:
-        import cv2
-
         out = []
         for i, v in enumerate(col.to_pylist()):
             data = v.get("bytes") if isinstance(v, dict) else v

@@ -1,6 +1,6 @@
 """Parsers for the annotation files of egocentric video datasets -> :class:`ClipRow` lists (no video access).
 
-Formats (layouts: ``/work/shared/design/data_formats.md`` §5, mirrored in ``pipeline.fixtures.video``):
+Formats (layouts as written by the fixtures in ``pipeline/fixtures/video.py``):
 Ego4D ``narration.json``, EPIC-KITCHENS-100 ``EPIC_100_*.csv``, Something-Something V2 ``*-train.json``,
 and a generic ``manifest.csv`` / ``manifest.jsonl`` (columns path, start, end, caption; optional id).
 
@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from decimal import Decimal, InvalidOperation
 from typing import Any, Callable
 
+from pipeline import storage
 from pipeline.errors import BadInput
 
 
@@ -42,14 +43,19 @@ class ClipRow:
 # --- bytes, text and offsets -----------------------------------------------------------------------
 
 def read_text(path: str) -> tuple[str, bytes]:
-    """(text, raw bytes) of a manifest; invalid UTF-8 bytes survive as lone surrogates (surrogateescape)."""
-    if not os.path.isfile(path):
+    """(text, raw bytes) of a manifest (a local path or a URI: one GET); invalid UTF-8 bytes survive as lone
+    surrogates (surrogateescape). A manifest that cannot be fetched raises StorageError."""
+    try:
+        data = storage.read_bytes(path) if storage.is_remote(path) or os.path.isfile(path) else None
+    except FileNotFoundError:
+        data = None
+    if data is None:
         raise BadInput("missing_file", f"{path}: manifest not found", path)
-    data = open(path, "rb").read()
     if not data:
         raise BadInput("zero_byte", f"{path}: manifest is empty (0 bytes)", path)
     if data[:2] in (b"\xff\xfe", b"\xfe\xff"):
-        raise BadInput("bad_encoding", f"{path}: UTF-16 byte-order mark at byte offset 0; manifests must be UTF-8", path)
+        raise BadInput("bad_encoding", f"{path}: UTF-16 byte-order mark at byte offset 0; manifests must be UTF-8",
+                       path)
     text = data.decode("utf-8", errors="surrogateescape")
     return (text[1:] if text.startswith("\ufeff") else text), data
 
@@ -163,7 +169,8 @@ def parse_ego4d(path: str, passes: list[str], locate: Callable[[str], str], stri
                 cid = f"{p}/{ann if isinstance(ann, str) and ann else i}"
                 where = f"{uid} {cid}"
                 raw = n.get("narration_text", "")
-                err = encoding_error(path, data, where, {"video_uid": uid, "narration_text": raw, "annotation_uid": ann})
+                err = encoding_error(path, data, where,
+                                     {"video_uid": uid, "narration_text": raw, "annotation_uid": ann})
                 extra = dict(video_uid=uid, narration_pass=p, annotation_uid=ann, narration_text=raw,
                              timestamp_sec=n.get("timestamp_sec"), timestamp_frame=n.get("timestamp_frame"))
                 start = end = point = None

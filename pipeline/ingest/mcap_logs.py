@@ -31,12 +31,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Iterator, Literal
 
+import cv2
 import numpy as np
+import pyarrow.fs as pafs
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from pipeline import storage
 from pipeline.errors import BadInput, ConfigError
-from pipeline.ingest.base import RawEpisode
-from pipeline.ingest.base import inside_root as _inside, reader_options as _options  # noqa: E402
+from pipeline.ingest.base import RawEpisode, file_size, inside_root, reader_options
 from pipeline.registry import DatasetSpec
 
 COMPRESSED = "sensor_msgs/msg/CompressedImage"
@@ -87,8 +91,6 @@ def _stamp_ns(msg: Any) -> int:
 
 def decode_image(schema: str, payload: tuple) -> np.ndarray:
     """One CompressedImage / Image payload -> uint8 [H, W, 3] RGB. Raises ValueError if it cannot."""
-    import cv2
-
     fmt, h, w, step, data = payload
     if schema == COMPRESSED:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
@@ -129,93 +131,52 @@ class McapReader:
 
     def __init__(self, spec: DatasetSpec):
         self.spec = spec
-        self.opts: McapOptions = _options(spec, McapOptions)
+        self.opts: McapOptions = reader_options(spec, McapOptions)
         if self.opts.cameras and set(self.opts.cameras) != set(spec.cameras) and spec.cameras:
             raise ConfigError(f"registry dataset '{spec.dataset_id}'", "reader.cameras",
                               f"names {sorted(self.opts.cameras)} differ from the dataset's cameras {spec.cameras}")
 
     def list_units(self, source: str) -> list[str]:
-        src = Path(os.path.abspath(source))
-        if src.is_file():
-            return [f"{src.parent}#{src.name}"]
-        if not src.is_dir():
-            raise BadInput("missing_file", f"{src}: no such file or folder", str(src))
-        return [f"{src}#{p.relative_to(src).as_posix()}" for p in sorted(src.rglob("*.mcap")) if p.is_file()]
+        src = source.rstrip("/") if storage.is_remote(source) else os.path.abspath(source)
+        kind = storage.info(src).type
+        if kind == pafs.FileType.File:
+            return [f"{storage.parent(src)}#{storage.basename(src)}"]
+        if kind != pafs.FileType.Directory:
+            raise BadInput("missing_file", f"{src}: no such file or folder", src)
+        if not storage.is_remote(src):   # as always locally: pathlib's walk (symlinked folders not followed)
+            return [f"{src}#{p.relative_to(src).as_posix()}" for p in sorted(Path(src).rglob("*.mcap")) if p.is_file()]
+        rels = [u[len(src) + 1:] for u in storage.list_files(src, ".mcap", recursive=True)]
+        return [f"{src}#{r}" for r in sorted(rels, key=lambda r: r.split("/"))]   # pathlib's order
 
     # --- reading --------------------------------------------------------------------------------------
     def read_unit(self, unit: str) -> Iterator[RawEpisode | BadInput]:
         root, sep, rel = unit.rpartition("#")
         if not sep:
             root, rel = os.path.dirname(unit), os.path.basename(unit)
-        path = _inside(root, rel, rel)
-        if not os.path.isfile(path):
+        path = inside_root(root, rel, rel)
+        size = file_size(path)
+        if size is None:
             raise BadInput("missing_file", f"{path}: MCAP file not found", path, rel)
-        if os.path.getsize(path) == 0:
+        if size == 0:
             raise BadInput("zero_byte", f"{path}: MCAP file is empty", path, rel)
-        streams, language = self._scan(path, rel)
+        with storage.local_copy(path) as local:    # a remote log: one GET into the node's cache
+            streams, language = self._scan(local, path, rel)
         o = self.opts
-
-        cam_topics = dict(o.cameras)
-        if not cam_topics:
-            image_topics = sorted(t for t, s in streams.items() if s.schema in _IMAGE_SCHEMAS)
-            if len(self.spec.cameras) == 1 and len(image_topics) == 1:
-                cam_topics = {self.spec.cameras[0]: image_topics[0]}
-            elif self.spec.cameras:
-                raise BadInput("missing_key", f"{path}: cannot match cameras {self.spec.cameras} to image topics "
-                               f"{image_topics}; set reader.cameras", path, rel)
-        joint_topic = o.joint_state_topic
-        if joint_topic is None:
-            cands = sorted(t for t, s in streams.items() if s.schema == JOINT_STATE and t != o.action_topic)
-            if len(cands) != 1:
-                raise BadInput("missing_key", f"{path}: expected one {JOINT_STATE} topic, found {cands}; "
-                               "set reader.joint_state_topic", path, rel)
-            joint_topic = cands[0]
+        cam_topics, joint_topic = self._topics(streams, path, rel)
         wanted = {joint_topic: (JOINT_STATE,), **{t: _IMAGE_SCHEMAS for t in cam_topics.values()}}
         if o.action_topic:
             wanted[o.action_topic] = (JOINT_STATE,)
         for topic, schemas in wanted.items():
-            if topic not in streams:
-                raise BadInput("missing_key", f"{path}: topic '{topic}' not found (topics with a supported schema: "
-                               f"{sorted(streams)})", path, rel)
-            if streams[topic].schema not in schemas:
-                raise BadInput("wrong_schema", f"{path}: topic '{topic}' has schema {streams[topic].schema}, "
-                               f"expected {' or '.join(schemas)}", path, rel)
-            s = streams[topic]
-            if len(s.stamps) < 2:
-                raise BadInput("too_short", f"{path}: topic '{topic}' has {len(s.stamps)} message(s)", path, rel)
-            d = np.diff(np.asarray(s.stamps, np.int64))
-            if (d < 0).any():
-                i = int(np.argmax(d < 0)) + 1
-                raise BadInput("non_monotonic_time", f"{path}: topic '{topic}' {o.time_source} time goes back at "
-                               f"message {i}", path, rel)
-            if s.stamps[-1] == s.stamps[0]:
-                raise BadInput("non_monotonic_time", f"{path}: topic '{topic}' {o.time_source} time never advances "
-                               "(unset header stamps? try time_source: log_time)", path, rel)
+            self._check_stream(streams, topic, schemas, path, rel)
 
         names = list(o.joint_names or streams[joint_topic].payloads[0][0] or [])
         state_src = self._joint_matrix(streams[joint_topic], names, path, rel)
         action_src = self._joint_matrix(streams[o.action_topic], names, path, rel) if o.action_topic else None
 
         stamps = {t: np.asarray(streams[t].stamps, np.int64) for t in wanted}
-        if o.control_hz == "infer":
-            first = next(iter(cam_topics.values()), joint_topic)
-            try:
-                hz = hz_out = infer_rate(stamps[first])
-            except ValueError as exc:
-                raise BadInput("too_short", f"{path}: cannot infer the rate from '{first}': {exc}", path, rel) from None
-        elif o.control_hz is not None:
-            hz = hz_out = float(o.control_hz)
-        else:
-            hz, hz_out = float(self.spec.control_hz), None
-        start = max(int(s[0]) for s in stamps.values())
-        end = min(int(s[-1]) for s in stamps.values())
-        if end < start:
-            raise BadInput("no_overlap", f"{path}: the streams {sorted(wanted)} do not overlap in time", path, rel)
-        n = int(math.floor((end - start) * hz / 1e9 + 1e-9)) + 1
-        grid = start + np.round(np.arange(n) * (1e9 / hz)).astype(np.int64)
-        grid = grid[grid <= end]
+        grid, start, hz_out = self._grid(stamps, next(iter(cam_topics.values()), joint_topic), path, rel)
         tol = int(round(o.tolerance_s * 1e9))
-        idx = {t: align_previous(s, grid, tol) for t, s in stamps.items()}
+        idx = {t: align_previous(st, grid, tol) for t, st in stamps.items()}
 
         states = state_src[idx[joint_topic]].astype(np.float32)
         if action_src is not None:
@@ -234,11 +195,73 @@ class McapReader:
             language=language or o.language, timestamps=(grid - start).astype(np.float64) / 1e9,
             states=states, actions=actions, is_terminal=False, frames=frames, control_hz=hz_out, extra=extra)
 
-    def _scan(self, path: str, rel: str) -> tuple[dict[str, _Stream], str]:
-        """One pass over the file: stamps and payloads of the supported schemas, plus the language metadata."""
-        from mcap.reader import make_reader
-        from mcap_ros2.decoder import DecoderFactory
+    def _topics(self, streams: dict[str, _Stream], path: str, rel: str) -> tuple[dict[str, str], str]:
+        """(camera -> image topic, joint-state topic): as configured, else the file's only candidates."""
+        o = self.opts
+        cam_topics = dict(o.cameras)
+        if not cam_topics:
+            image_topics = sorted(t for t, s in streams.items() if s.schema in _IMAGE_SCHEMAS)
+            if len(self.spec.cameras) == 1 and len(image_topics) == 1:
+                cam_topics = {self.spec.cameras[0]: image_topics[0]}
+            elif self.spec.cameras:
+                raise BadInput("missing_key", f"{path}: cannot match cameras {self.spec.cameras} to image topics "
+                               f"{image_topics}; set reader.cameras", path, rel)
+        joint_topic = o.joint_state_topic
+        if joint_topic is None:
+            cands = sorted(t for t, s in streams.items() if s.schema == JOINT_STATE and t != o.action_topic)
+            if len(cands) != 1:
+                raise BadInput("missing_key", f"{path}: expected one {JOINT_STATE} topic, found {cands}; "
+                               "set reader.joint_state_topic", path, rel)
+            joint_topic = cands[0]
+        return cam_topics, joint_topic
 
+    def _check_stream(self, streams: dict[str, _Stream], topic: str, schemas: tuple[str, ...], path: str,
+                      rel: str) -> None:
+        """The topic exists with a wanted schema, has two or more messages, and its time moves forward."""
+        o = self.opts
+        if topic not in streams:
+            raise BadInput("missing_key", f"{path}: topic '{topic}' not found (topics with a supported schema: "
+                           f"{sorted(streams)})", path, rel)
+        if streams[topic].schema not in schemas:
+            raise BadInput("wrong_schema", f"{path}: topic '{topic}' has schema {streams[topic].schema}, "
+                           f"expected {' or '.join(schemas)}", path, rel)
+        s = streams[topic]
+        if len(s.stamps) < 2:
+            raise BadInput("too_short", f"{path}: topic '{topic}' has {len(s.stamps)} message(s)", path, rel)
+        d = np.diff(np.asarray(s.stamps, np.int64))
+        if (d < 0).any():
+            i = int(np.argmax(d < 0)) + 1
+            raise BadInput("non_monotonic_time", f"{path}: topic '{topic}' {o.time_source} time goes back at "
+                           f"message {i}", path, rel)
+        if s.stamps[-1] == s.stamps[0]:
+            raise BadInput("non_monotonic_time", f"{path}: topic '{topic}' {o.time_source} time never advances "
+                           "(unset header stamps? try time_source: log_time)", path, rel)
+
+    def _grid(self, stamps: dict[str, np.ndarray], first: str, path: str, rel: str
+              ) -> tuple[np.ndarray, int, float | None]:
+        """(grid times ns, grid start ns, the rate to record or None): the control-rate grid over the overlap
+        of all streams (module docstring); ``first`` is the stream an ``infer`` rate is measured on."""
+        o = self.opts
+        if o.control_hz == "infer":
+            try:
+                hz = hz_out = infer_rate(stamps[first])
+            except ValueError as exc:
+                raise BadInput("too_short", f"{path}: cannot infer the rate from '{first}': {exc}", path, rel) from None
+        elif o.control_hz is not None:
+            hz = hz_out = float(o.control_hz)
+        else:
+            hz, hz_out = float(self.spec.control_hz), None
+        start = max(int(s[0]) for s in stamps.values())
+        end = min(int(s[-1]) for s in stamps.values())
+        if end < start:
+            raise BadInput("no_overlap", f"{path}: the streams {sorted(stamps)} do not overlap in time", path, rel)
+        n = int(math.floor((end - start) * hz / 1e9 + 1e-9)) + 1
+        grid = start + np.round(np.arange(n) * (1e9 / hz)).astype(np.int64)
+        return grid[grid <= end], start, hz_out
+
+    def _scan(self, local: str, path: str, rel: str) -> tuple[dict[str, _Stream], str]:
+        """One pass over the local file ``local`` (a copy of ``path``): stamps and payloads of the supported
+        schemas, plus the language metadata."""
         o = self.opts
         streams: dict[str, _Stream] = {}
         decoders: dict[int, Any] = {}          # channel id -> decoder, or None to skip the channel
@@ -246,7 +269,7 @@ class McapReader:
         md_name, _, md_key = o.language_metadata.partition(".")
         language = ""
         try:
-            with open(path, "rb") as fh:
+            with open(local, "rb") as fh:
                 reader = make_reader(fh)
                 for schema, channel, message in reader.iter_messages(log_time_order=True):
                     if channel.id not in decoders:
@@ -278,6 +301,8 @@ class McapReader:
         except BadInput:
             raise
         except Exception as exc:   # mcap/CDR errors of every kind, truncated files, bad magic, ...
+            if storage.is_infrastructure(exc):
+                raise   # the disk failed (EIO, ...), not the log
             raise BadInput("corrupt_mcap",
                            f"{path}: cannot read MCAP ({type(exc).__name__}: {exc})", path, rel) from None
         return streams, language

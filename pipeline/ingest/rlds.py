@@ -1,165 +1,46 @@
 """Reader for RLDS datasets stored as TFDS TFRecord shards (Open X-Embodiment, RAIL's bridge_dataset, ...).
 
 Reads without TensorFlow: the TFRecord framing (length, masked CRC32C of the length, data, masked CRC32C
-of the data) is parsed and checked here, each record (= one episode) is parsed with tfds'
-``ExampleParserNp`` and the features we need are decoded with the dataset's own feature connectors
+of the data) is parsed and checked by :mod:`pipeline.ingest.tfrecord`, each record (= one episode) is
+parsed with tfds' ``ExampleParserNp`` and the features we need are decoded with the dataset's own feature connectors
 (``decode_example_np``; images via OpenCV). Memory is bounded by one episode.
 
-Units are shard files: ``list_units(<tfds version dir>)`` returns their absolute paths, sorted, all splits.
+Units are shard files: ``list_units(<tfds version dir>)`` returns their absolute paths (or URIs, for a
+source in an object store), sorted, all splits. A remote shard is fetched once into the node's bounded
+cache (:func:`pipeline.storage.local_copy`) and read from there; the version dir's metadata costs one
+LIST and a GET per metadata file.
 Per-dataset layout (state/action/gripper/language) comes from the registry's ``reader:`` options, see
 :mod:`pipeline.ingest.rlds_standardize`.
 """
 from __future__ import annotations
 
 import contextlib
+import fnmatch
 import json
 import os
 import re
-import struct
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Iterator
 
 import numpy as np
+import pyarrow.fs as pafs
 
+from pipeline import storage
 from pipeline.errors import BadInput, ConfigError
-from pipeline.ingest.base import RawEpisode
+from pipeline.ingest.base import RawEpisode, file_size
 from pipeline.ingest.rlds_standardize import (
-    RldsOptions, build_vector, episode_language, parse_options, required_step_paths, resolve,
+    RldsOptions,
+    build_vector,
+    episode_language,
+    parse_options,
+    required_step_paths,
+    resolve,
 )
+from pipeline.ingest.tfrecord import CorruptRecord, iter_tfrecord
 from pipeline.registry import DatasetSpec
-
-# --- CRC32C (Castagnoli) and TFRecord framing --------------------------------------------------------
-
-_POLY = 0x82F63B78  # reflected Castagnoli polynomial
-
-
-def _make_table() -> np.ndarray:
-    table = np.zeros(256, dtype=np.uint32)
-    for i in range(256):
-        c = i
-        for _ in range(8):
-            c = (c >> 1) ^ _POLY if c & 1 else c >> 1
-        table[i] = c
-    return table
-
-
-_TABLE = _make_table()
-_TABLE_LIST = [int(v) for v in _TABLE]
-_CHUNK = 256
-_SHIFT_CACHE: dict[int, np.ndarray] = {}
-
-
-def _crc_reg_py(data: bytes, reg: int = 0) -> int:
-    t = _TABLE_LIST
-    for b in data:
-        reg = t[(reg ^ b) & 0xFF] ^ (reg >> 8)
-    return reg
-
-
-def _shift_tables(nbytes: int) -> np.ndarray:
-    """[4, 256] tables of the linear map 'feed nbytes zero bytes' applied to each byte lane of a register.
-
-    nbytes is _CHUNK * 2**k: the map for 2n is the map for n applied twice (built on the 32 basis vectors).
-    """
-    tabs = _SHIFT_CACHE.get(nbytes)
-    if tabs is None:
-        basis = (np.uint32(1) << np.arange(32, dtype=np.uint32)).astype(np.uint32)
-        if nbytes <= _CHUNK:
-            for _ in range(nbytes):
-                basis = _TABLE[basis & 0xFF] ^ (basis >> 8)
-        else:
-            half = _shift_tables(nbytes // 2)
-            basis = _apply_shift(_apply_shift(basis, half), half)
-        bits = ((np.arange(256)[:, None] >> np.arange(8)[None, :]) & 1).astype(bool)
-        tabs = np.zeros((4, 256), dtype=np.uint32)
-        for lane in range(4):
-            img = basis[lane * 8:(lane + 1) * 8]
-            tabs[lane] = np.bitwise_xor.reduce(np.where(bits, img[None, :], np.uint32(0)), axis=1)
-        _SHIFT_CACHE[nbytes] = tabs
-    return tabs
-
-
-def _apply_shift(reg: np.ndarray, tabs: np.ndarray) -> np.ndarray:
-    return tabs[0][reg & 0xFF] ^ tabs[1][(reg >> 8) & 0xFF] ^ tabs[2][(reg >> 16) & 0xFF] ^ tabs[3][reg >> 24]
-
-
-def _crc32c_numpy(data: bytes) -> int:
-    """CRC32C vectorised over 256-byte chunks, combined by GF(2) shifts (no per-byte Python loop)."""
-    n = len(data)
-    if n < 4096:
-        return _crc_reg_py(data, 0xFFFFFFFF) ^ 0xFFFFFFFF
-    # init 0xFFFFFFFF == zero init with the first 4 bytes complemented (reflected CRC); leading zero
-    # bytes do not change a zero register, so the buffer is left-padded to whole chunks.
-    buf = np.frombuffer(data, dtype=np.uint8).copy()
-    buf[:4] ^= 0xFF
-    pad = (-n) % _CHUNK
-    buf = np.concatenate([np.zeros(pad, np.uint8), buf]).reshape(-1, _CHUNK).T.copy()
-    reg = np.zeros(buf.shape[1], dtype=np.uint32)
-    for j in range(_CHUNK):
-        reg = _TABLE[(reg ^ buf[j]) & 0xFF] ^ (reg >> 8)
-    span = _CHUNK
-    while reg.size > 1:
-        if reg.size % 2:
-            reg = np.concatenate([np.zeros(1, np.uint32), reg])
-        reg = _apply_shift(reg[0::2], _shift_tables(span)) ^ reg[1::2]
-        span *= 2
-    return int(reg[0]) ^ 0xFFFFFFFF
-
-
-def _pick_crc32c():
-    try:  # optional fast C implementations, used when installed
-        import google_crc32c  # type: ignore
-        return lambda b: int(google_crc32c.value(bytes(b)))
-    except ImportError:
-        pass
-    try:
-        import crc32c as _c  # type: ignore
-        return lambda b: int(_c.crc32c(bytes(b)))
-    except ImportError:
-        return _crc32c_numpy
-
-
-crc32c = _pick_crc32c()
-
-
-def masked_crc32c(data: bytes) -> int:
-    """TFRecord's masked CRC: rotate right by 15 and add 0xa282ead8 (mod 2**32)."""
-    c = crc32c(data)
-    return (((c >> 15) | (c << 17)) + 0xA282EAD8) & 0xFFFFFFFF
-
-
-class CorruptRecord(Exception):
-    def __init__(self, index: int, offset: int, problem: str):
-        self.index, self.offset, self.problem = index, offset, problem
-        super().__init__(f"record {index} at byte offset {offset}: {problem}")
-
-
-def iter_tfrecord(path: str | Path, check_crc: bool = True) -> Iterator[tuple[int, int, bytes]]:
-    """Yield (index, byte offset, data) per record; raise CorruptRecord on a bad length/CRC or truncation."""
-    size = os.path.getsize(path)
-    with open(path, "rb") as f:
-        index = offset = 0
-        while True:
-            header = f.read(12)
-            if not header:
-                return
-            if len(header) < 12:
-                raise CorruptRecord(index, offset, f"truncated header ({len(header)} of 12 bytes)")
-            length, length_crc = struct.unpack("<QI", header)
-            if check_crc and masked_crc32c(header[:8]) != length_crc:
-                raise CorruptRecord(index, offset, "length CRC32C mismatch")
-            if offset + 16 + length > size:
-                raise CorruptRecord(index, offset, f"truncated record (needs {length + 16} bytes, {size - offset} left)")
-            data = f.read(length)
-            (data_crc,) = struct.unpack("<I", f.read(4))
-            if check_crc and masked_crc32c(data) != data_crc:
-                raise CorruptRecord(index, offset, "data CRC32C mismatch")
-            yield index, offset, data
-            index += 1
-            offset += 16 + length
-
 
 # --- the reader -------------------------------------------------------------------------------------
 
@@ -185,6 +66,22 @@ def _json_safe(v: Any) -> Any:
     return v
 
 
+def _shard_names(meta: dict[str, Any], name: str) -> dict[str, tuple[str, int | None]]:
+    """Shard file name -> (split, expected number of episodes), from dataset_info.json's splits."""
+    suffix = meta.get("fileFormat", "tfrecord")
+    shards: dict[str, tuple[str, int | None]] = {}
+    for split in meta.get("splits", []):
+        lengths = [int(x) for x in split.get("shardLengths", [])]
+        template = split.get("filepathTemplate", "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}")
+        for i, n in enumerate(lengths):
+            fname = (template.replace("{DATASET}", name).replace("{SPLIT}", split["name"])
+                     .replace("{FILEFORMAT}", suffix)
+                     .replace("{SHARD_X_OF_Y}", f"{i:05d}-of-{len(lengths):05d}")
+                     .replace("{SHARD_INDEX}", f"{i:05d}"))
+            shards[fname] = (split["name"], n)
+    return shards
+
+
 @contextlib.contextmanager
 def _tolerate_blocked_tensorflow():
     """tfds/etils take ``'tensorflow' in sys.modules`` to mean 'TF is loaded', so a caller that blocks TF
@@ -200,8 +97,37 @@ def _tolerate_blocked_tensorflow():
             sys.modules["tensorflow"] = None
 
 
-def _is_version_dir(p: Path) -> bool:
-    return (p / "dataset_info.json").is_file() and (p / "features.json").is_file()
+with _tolerate_blocked_tensorflow():
+    import tensorflow_datasets as tfds  # never imports TensorFlow here (tests/pipeline/ingest/test_rlds.py)
+    from tensorflow_datasets.core import example_parser
+
+_METADATA = ("dataset_info.json", "features.json")
+
+
+def _is_version_dir(d: str) -> bool:
+    names = {storage.basename(u) for u in storage.list_files(d)}
+    return all(m in names for m in _METADATA)
+
+
+def _subdirs(d: str) -> list[str]:
+    """Folders directly under ``d`` (what pathlib's ``glob("*")`` matched: hidden ones too)."""
+    return [storage.join(d, n) for n in storage.list_dirs(d)]
+
+
+@contextlib.contextmanager
+def _local_metadata(vdir: str, files: dict[str, int]) -> Iterator[str]:
+    """A local folder holding the version dir's metadata (tfds reads features.json and label files from a
+    path): the folder itself when local; for a remote one, its small .json/.txt files (one GET each)."""
+    if not storage.is_remote(vdir):
+        yield vdir
+        return
+    with tempfile.TemporaryDirectory(prefix="villax-tfds-") as d:
+        for uri in files:
+            name = storage.basename(uri)
+            if name.endswith((".json", ".txt")):
+                with open(os.path.join(d, name), "wb") as f:
+                    f.write(storage.read_bytes(uri))
+        yield d
 
 
 class RldsReader:
@@ -223,111 +149,109 @@ class RldsReader:
 
     # listing ------------------------------------------------------------------------------------
     def list_units(self, source: str) -> list[str]:
-        root = Path(source).expanduser().resolve()
-        if not root.exists():
-            raise BadInput("missing_file", f"{root}: RLDS source does not exist", path=str(root))
+        root = source.rstrip("/") if storage.is_remote(source) else str(Path(source).expanduser().resolve())
+        kind = storage.info(root).type
+        if kind == pafs.FileType.NotFound:
+            raise BadInput("missing_file", f"{root}: RLDS source does not exist", path=root)
+        if kind != pafs.FileType.Directory:
+            raise ConfigError(root, "source", "is a file, not a TFDS version directory (<name>/<version>/ with "
+                              "dataset_info.json + features.json)")
         if _is_version_dir(root):
             vdir = root
         else:
-            found = sorted({p.parent for pat in ("*/dataset_info.json", "*/*/dataset_info.json")
-                            for p in root.glob(pat) if _is_version_dir(p.parent)})
+            level1 = _subdirs(root)
+            found = sorted(d for d in level1 + [s for d in level1 for s in _subdirs(d)] if _is_version_dir(d))
             if len(found) != 1:
-                what = "no" if not found else f"{len(found)} ({', '.join(str(f) for f in found[:5])})"
-                raise ConfigError(str(root), "source", f"holds {what} TFDS version directories "
+                what = "no" if not found else f"{len(found)} ({', '.join(found[:5])})"
+                raise ConfigError(root, "source", f"holds {what} TFDS version directories "
                                   "(<name>/<version>/ with dataset_info.json + features.json); point at exactly one")
             vdir = found[0]
         info = self._version_dir(vdir)
-        names = set(info.shards) | {p.name for p in vdir.glob(f"{info.name}-*.tfrecord*")}
-        return sorted(str(vdir / n) for n in names)
+        names = set(info.shards) | {n for n in map(storage.basename, storage.list_files(vdir))
+                                    if fnmatch.fnmatchcase(n, f"{info.name}-*.tfrecord*")}
+        return sorted(storage.join(vdir, n) for n in names)
 
-    def _version_dir(self, vdir: Path) -> _VersionDir:
-        key = str(vdir)
-        if key in self._dirs:
-            return self._dirs[key]
-        for f in ("dataset_info.json", "features.json"):
-            if not (vdir / f).is_file():
-                raise BadInput("missing_file", f"{vdir / f}: TFDS metadata file missing", path=str(vdir / f))
+    def _version_dir(self, vdir: str) -> _VersionDir:
+        if vdir in self._dirs:
+            return self._dirs[vdir]
+        files = dict(storage.list_sizes(vdir))
+        for f in _METADATA:
+            if storage.join(vdir, f) not in files:
+                uri = storage.join(vdir, f)
+                raise BadInput("missing_file", f"{uri}: TFDS metadata file missing", path=uri)
         with _tolerate_blocked_tensorflow():
-            import tensorflow_datasets as tfds  # lazy: ~0.5 s, and never imports TensorFlow here
-            from tensorflow_datasets.core import example_parser
-
             try:
-                meta = json.loads((vdir / "dataset_info.json").read_text(encoding="utf-8"))
-                features = tfds.features.FeatureConnector.from_config(str(vdir))
+                meta = json.loads(storage.read_text(storage.join(vdir, "dataset_info.json")))
+                with _local_metadata(vdir, files) as local:
+                    features = tfds.features.FeatureConnector.from_config(local)
                 parser = example_parser.ExampleParserNp(features.get_serialized_info())
             except Exception as exc:  # noqa: BLE001 - any parse problem of the metadata
-                raise BadInput("bad_encoding", f"{vdir}: cannot read TFDS metadata: {exc}", path=str(vdir)) from None
-        name = meta.get("name") or vdir.parent.name
-        suffix = meta.get("fileFormat", "tfrecord")
-        shards: dict[str, tuple[str, int | None]] = {}
-        for split in meta.get("splits", []):
-            lengths = [int(x) for x in split.get("shardLengths", [])]
-            template = split.get("filepathTemplate", "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}")
-            for i, n in enumerate(lengths):
-                fname = (template.replace("{DATASET}", name).replace("{SPLIT}", split["name"])
-                         .replace("{FILEFORMAT}", suffix)
-                         .replace("{SHARD_X_OF_Y}", f"{i:05d}-of-{len(lengths):05d}")
-                         .replace("{SHARD_INDEX}", f"{i:05d}"))
-                shards[fname] = (split["name"], n)
-        info = _VersionDir(name=name, features=features, parser=parser, shards=shards)
-        self._dirs[key] = info
+                if storage.is_infrastructure(exc):
+                    raise
+                raise BadInput("bad_encoding", f"{vdir}: cannot read TFDS metadata: {exc}", path=vdir) from None
+        name = meta.get("name") or storage.basename(storage.parent(vdir))
+        info = _VersionDir(name=name, features=features, parser=parser, shards=_shard_names(meta, name))
+        self._dirs[vdir] = info
         return info
 
     # reading ------------------------------------------------------------------------------------
     def read_unit(self, unit: str) -> Iterator[RawEpisode | BadInput]:
-        path = Path(unit)
-        if not path.is_file():
-            raise BadInput("missing_file", f"{path}: RLDS shard not found", path=str(path))
-        if path.stat().st_size == 0:
-            raise BadInput("zero_byte", f"{path}: RLDS shard is empty (0 bytes)", path=str(path))
-        info = self._version_dir(path.parent)
-        split, expected = info.shards.get(path.name, (None, None))
+        """The episodes of one shard: ``unit`` is fetched once (a remote shard into the node's cache)."""
+        size = file_size(unit)
+        if size is None:
+            raise BadInput("missing_file", f"{unit}: RLDS shard not found", path=unit)
+        if size == 0:
+            raise BadInput("zero_byte", f"{unit}: RLDS shard is empty (0 bytes)", path=unit)
+        name = storage.basename(unit)
+        info = self._version_dir(storage.parent(unit))
+        split, expected = info.shards.get(name, (None, None))
         if split is None:
-            m = re.match(rf"^{re.escape(info.name)}-(.+?)\.[a-z_]+-\d+(-of-\d+)?$", path.name)
+            m = re.match(rf"^{re.escape(info.name)}-(.+?)\.[a-z_]+-\d+(-of-\d+)?$", name)
             split = m.group(1) if m else "train"
-        self._check_features(info, path)
+        self._check_features(info, unit)
         count = 0
-        try:
-            for index, _, data in iter_tfrecord(path):
-                count += 1
-                yield self._episode(info, path, split, index, data)
-        except CorruptRecord as exc:
-            first = BadInput("corrupt_tfrecord", f"{path}: {exc}; this episode and the rest of the shard are skipped",
-                             path=str(path), episode=f"{split}/{path.name}#{exc.index}")
-            yield first
-            yield from self._lost(path, split, exc.index + 1, expected, f"follows the corrupt record at byte offset {exc.offset}")
-            return
+        with storage.local_copy(unit) as local:
+            try:
+                for index, _, data in iter_tfrecord(local):
+                    count += 1
+                    yield self._episode(info, unit, split, index, data)
+            except CorruptRecord as exc:
+                yield BadInput("corrupt_tfrecord", f"{unit}: {exc}; this episode and the rest of the shard are skipped",
+                               path=unit, episode=f"{split}/{name}#{exc.index}")
+                yield from self._lost(unit, split, exc.index + 1, expected,
+                                      f"follows the corrupt record at byte offset {exc.offset}")
+                return
         if expected is not None and count < expected:
-            yield from self._lost(path, split, count, expected, f"truncated shard: {count} of {expected} episodes "
-                                  f"(dataset_info.json) end at byte offset {path.stat().st_size}")
+            yield from self._lost(unit, split, count, expected, f"truncated shard: {count} of {expected} episodes "
+                                  f"(dataset_info.json) end at byte offset {size}")
 
     @staticmethod
-    def _lost(path: Path, split: str, start: int, expected: int | None, why: str) -> Iterator[BadInput]:
+    def _lost(path: str, split: str, start: int, expected: int | None, why: str) -> Iterator[BadInput]:
         """One quarantine row per episode that dataset_info.json promises but that cannot be read."""
         for i in range(start, expected or 0):
-            yield BadInput("corrupt_tfrecord", f"{path}: record {i} not read: {why}", path=str(path),
-                           episode=f"{split}/{path.name}#{i}")
+            yield BadInput("corrupt_tfrecord", f"{path}: record {i} not read: {why}", path=path,
+                           episode=f"{split}/{storage.basename(path)}#{i}")
 
-    def _check_features(self, info: _VersionDir, path: Path) -> None:
+    def _check_features(self, info: _VersionDir, path: str) -> None:
         steps = info.features["steps"].feature
         obs = steps["observation"] if "observation" in steps.keys() else {}
         for cam in self.spec.cameras:
             key = self.options.image_keys.get(cam, cam)
             if key not in obs.keys():
                 raise BadInput("missing_key", f"{path}: camera '{cam}' -> observation/{key} not in features.json "
-                               f"(observation keys: {sorted(obs.keys())})", path=str(path))
+                               f"(observation keys: {sorted(obs.keys())})", path=path)
 
-    def _episode(self, info: _VersionDir, path: Path, split: str, index: int, data: bytes) -> RawEpisode | BadInput:
-        key = f"{split}/{path.name}#{index}"
+    def _episode(self, info: _VersionDir, path: str, split: str, index: int, data: bytes) -> RawEpisode | BadInput:
+        key = f"{split}/{storage.basename(path)}#{index}"
         where = f"{path}#{index}"
         try:
             parsed = info.parser.parse_example(data)
         except Exception as exc:  # noqa: BLE001 - a record whose CRC is fine but whose proto is not
-            return BadInput("bad_encoding", f"{where}: cannot parse tf.Example: {exc}", path=str(path), episode=key)
+            return BadInput("bad_encoding", f"{where}: cannot parse tf.Example: {exc}", path=path, episode=key)
         try:
             return self._standardize(info, parsed, path, split, index, key, where)
         except BadInput as bad:
-            bad.path, bad.episode = str(path), key
+            bad.path, bad.episode = path, key
             return bad
 
     def _decode(self, feature: Any, values: Any, num_steps: int, where: str, name: str) -> np.ndarray:

@@ -2,17 +2,31 @@
 
 Checks that apply to every source live here, so no reader can forget them: finite states/actions,
 equal lengths of timestamps/states/actions/frames, strictly increasing timestamps.
+
+Where an episode's videos end up (``videos[].uri`` of its row):
+
+* image streams (``RawEpisode.frames``) are encoded once, to ``episodes/<ds>/videos/<camera>/<id>.mp4``
+  under the root (local or remote: :func:`pipeline.video.encode_mp4` uploads when complete);
+* existing videos (``RawEpisode.videos``: human clips, AgiBot, LeRobot) are referenced in place, never
+  re-encoded. The one exception: a LOCAL source ingested into a REMOTE root. Other nodes of a cluster
+  cannot read this machine's folder, so each referenced file is byte-copied, once per unit, to
+  ``episodes/<ds>/media/<path in the source>`` (:meth:`pipeline.layout.StoreLayout.media`) and the row
+  references the copy; the copies are listed in the unit's marker (``media``). A copy already there
+  with the source's size and uploaded after the source's last change is reused (a rerun, or a LeRobot
+  v3 file that many episodes share). A remote source is always referenced in place.
 """
 from __future__ import annotations
 
 import json
+import os
 from typing import Any
 
 import numpy as np
 
-from pipeline import __version__
+from pipeline import __version__, storage, video
 from pipeline.errors import BadInput
-from pipeline.ingest.base import RawEpisode
+from pipeline.fingerprint import stable_id
+from pipeline.ingest.base import RawEpisode, VideoRef
 from pipeline.registry import DatasetSpec
 from pipeline.store import EpisodeStore, episode_id_for
 
@@ -21,14 +35,16 @@ def check_episode(ep: RawEpisode) -> None:
     n = ep.num_steps
     if n == 0:
         raise BadInput("empty_episode", f"{ep.source_uri}: episode has no steps", ep.source_uri, ep.source_key)
-    for name, arr in (("timestamps", ep.timestamps), ("states", ep.states), ("actions", ep.actions), *ep.frames.items()):
+    arrays = (("timestamps", ep.timestamps), ("states", ep.states), ("actions", ep.actions), *ep.frames.items())
+    for name, arr in arrays:
         if arr is not None and len(arr) != n:
             raise BadInput("length_mismatch", f"{ep.source_uri}: {name} has {len(arr)} rows, expected {n}",
                            ep.source_uri, ep.source_key)
     for name, arr in (("states", ep.states), ("actions", ep.actions)):
         if arr is not None and not np.isfinite(arr).all():
             bad = int((~np.isfinite(arr)).sum())
-            raise BadInput("non_finite", f"{ep.source_uri}: {bad} NaN/Inf value(s) in {name}", ep.source_uri, ep.source_key)
+            raise BadInput("non_finite", f"{ep.source_uri}: {bad} NaN/Inf value(s) in {name}", ep.source_uri,
+                           ep.source_key)
     if ep.timestamps is not None and n > 1 and not (np.diff(ep.timestamps) > 0).all():
         i = int(np.argmax(np.diff(ep.timestamps) <= 0))
         raise BadInput("non_monotonic_time", f"{ep.source_uri}: timestamp {i + 1} ({ep.timestamps[i + 1]:.6f}s) "
@@ -44,10 +60,10 @@ class EpisodeWriter:
         self.steps: list[dict[str, Any]] = []
         self.frames_written = 0
         self.videos: list[str] = []   # the MP4s this unit encoded (listed in its marker)
+        self.media: list[str] = []    # byte copies of local source videos under a remote root (ditto)
+        self._copy_media = storage.is_remote(store.root)
 
     def add(self, ep: RawEpisode) -> str:
-        from pipeline import video
-
         check_episode(ep)
         eid = episode_id_for(self.spec.dataset_id, ep.source_key)
         n = ep.num_steps
@@ -66,7 +82,8 @@ class EpisodeWriter:
             self.frames_written += n
         for cam, ref in ep.videos.items():
             end = ref.end_s if ref.end_s is not None else float(ref.start_s + n / fps)
-            refs.append(dict(camera=cam, uri=ref.uri, start_s=float(ref.start_s), end_s=float(end), num_frames=n, encoded=False))
+            refs.append(dict(camera=cam, uri=self._placed(ref), start_s=float(ref.start_s), end_s=float(end),
+                             num_frames=n, encoded=False))
             self.frames_written += n
         self.episodes.append(dict(
             dataset_id=self.spec.dataset_id, episode_id=eid, dataset_index=self.spec.index, kind=self.spec.kind,
@@ -86,3 +103,27 @@ class EpisodeWriter:
                     state=st[i].tolist() if st is not None else None, action=ac[i].tolist() if ac is not None else None,
                     is_first=i == 0, is_last=i == n - 1, is_terminal=bool(ep.is_terminal and i == n - 1)))
         return eid
+
+    def _placed(self, ref: VideoRef) -> str:
+        """Where the episode row points for a referenced video (see the module docstring)."""
+        if not self._copy_media or storage.is_remote(ref.uri):
+            return ref.uri
+        # A ref built without its path in the root (tests, benchmarks): one folder per source folder.
+        src = os.path.abspath(ref.uri)
+        rel = ref.rel or f"_by_folder/{stable_id(os.path.dirname(src))}/{os.path.basename(src)}"
+        dst = self.store.layout.media(self.spec.dataset_id, rel)
+        if dst not in self.media:
+            if not _current_copy(ref.uri, dst):
+                storage.upload(ref.uri, dst)
+            self.media.append(dst)
+        return dst
+
+
+def _current_copy(src: str, dst: str) -> bool:
+    """True when ``dst`` already holds ``src``: same size, and written after ``src`` last changed (one HEAD)."""
+    try:
+        st = os.stat(src)
+    except FileNotFoundError:
+        raise BadInput("missing_file", f"{src}: video file not found", src) from None
+    info = storage.info(dst)
+    return info.size == st.st_size and (info.mtime_ns or 0) >= st.st_mtime_ns

@@ -15,13 +15,15 @@ cut into chunks of at most ``max_chunk_frames`` frames along that plan (consecut
 overlap by the windows' shared context), so memory per row is bounded and the concatenated outputs are
 the whole-sequence result. Sequences sampled for the fast-vs-exact agreement check travel as one chunk.
 
-Bad input. An episode that cannot be read (missing from the store, no video, missing/empty/corrupt file,
-fewer frames than its steps) yields one ``status="bad"`` row per sequence carrying its transition count,
-so the driver can quarantine it and still reconcile eligible = labeled + quarantined.
+Bad input vs. a storage failure. An episode whose content cannot be used (missing from the store, no
+video, a missing/empty/corrupt file, fewer frames than its steps) yields one ``status="bad"`` row per
+sequence carrying its transition count, so the driver can quarantine it and still reconcile eligible =
+labeled + quarantined. A video that cannot be *fetched* (the object store or the disk failing, after
+the storage layer's retries) is not bad data: the task raises :class:`DecodeStorageError`, naming the
+unit and the object, and the job fails; a rerun after the outage redoes the unit.
 """
 from __future__ import annotations
 
-import hashlib
 import pickle
 import traceback
 from dataclasses import dataclass
@@ -29,10 +31,14 @@ from typing import Any, Iterator
 
 import numpy as np
 import pyarrow as pa
+import torch
 
-from pipeline.errors import BadInput
-from pipeline.labeling.plan import DecodeJob, LabelSequence
+from pipeline import storage, video
+from pipeline.errors import BadInput, VillaxError
+from pipeline.frames import video_ref
+from pipeline.labeling.plan import DecodeJob, LabelSequence, is_check_sample
 from villax_models.idm_windows import IdmWindow, idm_window_plan
+from villax_models.lam.preprocess import resize
 
 ROW_SCHEMA = pa.schema([
     ("dataset_id", pa.string()), ("unit_id", pa.string()), ("episode_id", pa.string()),
@@ -92,17 +98,20 @@ def chunk_plan(plan: list[IdmWindow], max_frames: int) -> list[tuple[int, int, l
     return chunks
 
 
-def check_score(seq: LabelSequence, dataset_id: str) -> float:
-    """A deterministic uniform [0, 1) score per sequence: the agreement sample is the lowest scores."""
-    h = hashlib.sha1(f"{dataset_id}|{seq.episode_id}|{seq.segment_index}|{seq.phase}".encode()).digest()
-    return int.from_bytes(h[:8], "little") / 2 ** 64
+class DecodeStorageError(VillaxError):
+    """A decode task could not fetch its input (storage failure after retries): the job fails, loudly."""
 
+    def __init__(self, unit_key: str, uri: str, error: str):
+        self.unit_key, self.uri, self.error = unit_key, uri, error
+        super().__init__(f"unit {unit_key}: {self.detail}")
 
-def is_check_sample(seq: LabelSequence, dataset_id: str, fraction: float) -> bool:
-    """Deterministic ~fraction of sequences for the fast-vs-exact agreement measurement."""
-    if fraction <= 0:
-        return False
-    return fraction >= 1 or check_score(seq, dataset_id) < fraction
+    @property
+    def detail(self) -> str:
+        """The error, naming the object (a StorageError's text already starts with it)."""
+        return self.error if self.error.startswith(self.uri) else f"{self.uri}: {self.error}"
+
+    def __reduce__(self):  # Ray ships exceptions between processes by pickling them
+        return (DecodeStorageError, (self.unit_key, self.uri, self.error))
 
 
 @dataclass
@@ -151,93 +160,119 @@ def _bad_rows(job: DecodeJob, seqs: list[tuple[str, LabelSequence]], bad: BadInp
 
 def resize_frame(frame: np.ndarray, res: int) -> np.ndarray:
     """uint8 [H, W, 3] -> uint8 [3, res, res] with the model's resize (torchvision-exact)."""
-    import torch
-
-    from villax_models.lam.preprocess import resize
-
     x = torch.from_numpy(np.ascontiguousarray(frame)).permute(2, 0, 1)
     return resize(x, res).numpy()
 
 
-def iter_job_rows(job: DecodeJob, mode: str, d_t: int, max_chunk_frames: int = 256,
-                  check_fraction: float = 0.0) -> Iterator[dict[str, Any]]:
-    """Rows (schema ``ROW_SCHEMA``) for every pending sequence of the job, episode by episode."""
-    from pipeline import video
-    from pipeline.frames import video_ref
-
-    if max_chunk_frames < d_t:
-        raise ValueError(f"max_chunk_frames ({max_chunk_frames}) must be >= d_t ({d_t})")
+def _by_episode(job: DecodeJob) -> dict[str, list[tuple[str, LabelSequence]]]:
     by_ep: dict[str, list[tuple[str, LabelSequence]]] = {}
     for u in job.units:
         for s in u.sequences:
             by_ep.setdefault(s.episode_id, []).append((u.unit_id, s))
-    for eid in sorted(by_ep):
-        seqs = by_ep[eid]
+    return by_ep
+
+
+def _unit_keys(job: DecodeJob, seqs: list[tuple[str, LabelSequence]]) -> str:
+    ids = {uid for uid, _ in seqs}
+    return ", ".join(u.key for u in job.units if u.unit_id in ids)
+
+
+def iter_job_rows(job: DecodeJob, mode: str, d_t: int, max_chunk_frames: int = 256,
+                  check_fraction: float = 0.0) -> Iterator[dict[str, Any]]:
+    """Rows (schema ``ROW_SCHEMA``) for every pending sequence of the job, episode by episode.
+
+    Raises :class:`DecodeStorageError` when a video cannot be fetched (never a bad row)."""
+    if max_chunk_frames < d_t:
+        raise ValueError(f"max_chunk_frames ({max_chunk_frames}) must be >= d_t ({d_t})")
+    for eid, seqs in sorted(_by_episode(job).items()):
         ep = job.episodes.get(eid)
-        uri = ""
         if ep is None:
             yield from _bad_rows(job, seqs, BadInput("missing_episode", f"episode {eid} of {job.dataset_id} is "
                                                      "in the kept segments but not in the episode store", "", eid), "")
             continue
-        out: list[dict[str, Any]] = []
+        uri = ""
         try:
             ref = video_ref(ep, job.camera)
             uri = ref["uri"]
-            # step -> (pending sequence, local frame index); one pass over the clip feeds every sequence
-            pend: list[_Pending] = []
-            need: dict[int, list[tuple[_Pending, int]]] = {}
-            for uid, s in seqs:
-                check = mode == "fast" and (is_check_sample(s, job.dataset_id, check_fraction)
-                                            or (check_fraction > 0 and s.key() in job.always_check))
-                plan = window_plan(mode, s.n_frames, d_t)
-                chunks = [(0, s.n_frames, plan)] if check else chunk_plan(plan, max_chunk_frames)
-                p = _Pending(uid, s, chunks, check, {})
-                pend.append(p)
-                for k, step in enumerate(s.frames):
-                    need.setdefault(step, []).append((p, k))
-            last = max(need)
-            times = video.frame_times(uri)
-            a, b = video.clip_range(times, ref["start_s"], ref["end_s"])
-            if last >= min(int(ref["num_frames"]), b - a):
-                raise BadInput("frame_count_mismatch", f"{uri}: the clip has {b - a} frames ({ref['num_frames']} "
-                               f"steps) but segment step {last} is needed", uri, eid)
-            for f0, stop, every in _passes([s for _, s in seqs], need):
-                start_s = float(times[a + f0])
-                end_s = float(times[a + stop]) if a + stop < b else ref["end_s"]
-                want = [st for st in range(f0, stop, every) if st in need]
-                seen = 0
-                with video.iter_frames(uri, start_s=start_s, end_s=end_s, every=every) as stream:
-                    for i, frame in stream:
-                        step = f0 + i
-                        if step not in need:
-                            continue
-                        seen += 1
-                        small = resize_frame(frame, job.resolution)
-                        for p, k in need[step]:
-                            p.frames[k] = small
-                            while p.chunks and k == p.chunks[0][1] - 1:
-                                lo, hi, wins = p.chunks.pop(0)
-                                arr = np.stack([p.frames[j] for j in range(lo, hi)])
-                                out.append(chunk_row(job.dataset_id, p.unit_id, p.seq, lo, hi, wins, arr, p.check,
-                                                     uri))
-                                keep = p.chunks[0][0] if p.chunks else hi
-                                for j in [j for j in p.frames if j < keep]:
-                                    del p.frames[j]
-                        if step >= want[-1]:
-                            break
-                if seen != len(want):
-                    raise BadInput("frame_count_mismatch", f"{uri}: decoded {seen} of the {len(want)} frames needed "
-                                   f"in steps [{f0}, {stop})", uri, eid)
+            out = _episode_rows(job, ref, seqs, mode, d_t, max_chunk_frames, check_fraction)
         except BadInput as bad:
             bad.episode = bad.episode or eid
             yield from _bad_rows(job, seqs, bad, uri)
             continue
-        except Exception as exc:  # a decoder bug must not stop a multi-day run, but it must be visible
+        except Exception as exc:
+            if storage.is_infrastructure(exc):   # the store failed, not the video: fail the job
+                text = str(exc) if isinstance(exc, storage.StorageError) else f"{type(exc).__name__}: {exc}"
+                raise DecodeStorageError(_unit_keys(job, seqs), uri or eid, text) from exc
+            # a decoder bug must not stop a multi-day run, but it must be visible
             tb = traceback.format_exc(limit=3).splitlines()
             msg = f"{uri or eid}: {type(exc).__name__}: {exc} | {tb[-2].strip() if len(tb) > 1 else ''}"
             yield from _bad_rows(job, seqs, BadInput("unexpected_error", msg, uri, eid), uri)
             continue
         yield from out
+
+
+def _pending(job: DecodeJob, seqs: list[tuple[str, LabelSequence]], mode: str, d_t: int, max_chunk_frames: int,
+             check_fraction: float) -> dict[int, list[tuple[_Pending, int]]]:
+    """step -> [(pending sequence, local frame index)]: one pass over the clip feeds every sequence."""
+    need: dict[int, list[tuple[_Pending, int]]] = {}
+    for uid, s in seqs:
+        check = mode == "fast" and (is_check_sample(s, job.dataset_id, check_fraction)
+                                    or (check_fraction > 0 and s.key() in job.always_check))
+        plan = window_plan(mode, s.n_frames, d_t)
+        chunks = [(0, s.n_frames, plan)] if check else chunk_plan(plan, max_chunk_frames)
+        p = _Pending(uid, s, chunks, check, {})
+        for k, step in enumerate(s.frames):
+            need.setdefault(step, []).append((p, k))
+    return need
+
+
+def _episode_rows(job: DecodeJob, ref: dict[str, Any], seqs: list[tuple[str, LabelSequence]], mode: str, d_t: int,
+                  max_chunk_frames: int, check_fraction: float) -> list[dict[str, Any]]:
+    """Every chunk row of one episode's sequences (BadInput when its clip cannot serve them)."""
+    uri = ref["uri"]
+    need = _pending(job, seqs, mode, d_t, max_chunk_frames, check_fraction)
+    last = max(need)
+    times = video.frame_times(uri)
+    a, b = video.clip_range(times, ref["start_s"], ref["end_s"])
+    if last >= min(int(ref["num_frames"]), b - a):
+        raise BadInput("frame_count_mismatch", f"{uri}: the clip has {b - a} frames ({ref['num_frames']} "
+                       f"steps) but segment step {last} is needed", uri)
+    out: list[dict[str, Any]] = []
+    for f0, stop, every in _passes([s for _, s in seqs], need):
+        start_s = float(times[a + f0])
+        end_s = float(times[a + stop]) if a + stop < b else ref["end_s"]
+        out += _decode_pass(job, uri, start_s, end_s, f0, stop, every, need)
+    return out
+
+
+def _decode_pass(job: DecodeJob, uri: str, start_s: float, end_s: float | None, f0: int, stop: int, every: int,
+                 need: dict[int, list[tuple[_Pending, int]]]) -> list[dict[str, Any]]:
+    """Stream steps [f0, stop) keeping every ``every``-th frame; emit each chunk as soon as its last frame is in."""
+    want = [st for st in range(f0, stop, every) if st in need]
+    out: list[dict[str, Any]] = []
+    seen = 0
+    with video.iter_frames(uri, start_s=start_s, end_s=end_s, every=every) as stream:
+        for i, frame in stream:
+            step = f0 + i
+            if step not in need:
+                continue
+            seen += 1
+            small = resize_frame(frame, job.resolution)
+            for p, k in need[step]:
+                p.frames[k] = small
+                while p.chunks and k == p.chunks[0][1] - 1:
+                    lo, hi, wins = p.chunks.pop(0)
+                    arr = np.stack([p.frames[j] for j in range(lo, hi)])
+                    out.append(chunk_row(job.dataset_id, p.unit_id, p.seq, lo, hi, wins, arr, p.check, uri))
+                    keep = p.chunks[0][0] if p.chunks else hi
+                    for j in [j for j in p.frames if j < keep]:
+                        del p.frames[j]
+            if step >= want[-1]:
+                break
+    if seen != len(want):
+        raise BadInput("frame_count_mismatch", f"{uri}: decoded {seen} of the {len(want)} frames needed "
+                       f"in steps [{f0}, {stop})", uri)
+    return out
 
 
 def _passes(seqs: list[LabelSequence], need: dict[int, Any]) -> list[tuple[int, int, int]]:

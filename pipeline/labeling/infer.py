@@ -19,6 +19,11 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import torch
+
+from pipeline.labeling.checkpoint import CheckpointSource, load_for_actor
+from villax_models.idm_windows import idm_window_plan
+from villax_models.lam.preprocess import normalize
 
 OUT_SCHEMA = pa.schema([
     ("dataset_id", pa.string()), ("unit_id", pa.string()), ("episode_id", pa.string()),
@@ -36,7 +41,8 @@ OUT_SCHEMA = pa.schema([
 ])
 
 
-def _list_array(values: np.ndarray, lengths: list[int], typ: pa.DataType, null_mask: list[bool] | None = None) -> pa.Array:
+def _list_array(values: np.ndarray, lengths: list[int], typ: pa.DataType,
+                null_mask: list[bool] | None = None) -> pa.Array:
     offsets = np.zeros(len(lengths) + 1, np.int32)
     np.cumsum(lengths, out=offsets[1:])
     mask = pa.array(null_mask) if null_mask is not None and any(null_mask) else None
@@ -46,19 +52,17 @@ def _list_array(values: np.ndarray, lengths: list[int], typ: pa.DataType, null_m
 class IdmLabeler:
     """The model side of labelling, usable without Ray (tests, benchmarks): ``label(table) -> table``."""
 
-    def __init__(self, checkpoint: str, *, window_batch: int = 64, store_vectors: bool = False,
+    def __init__(self, checkpoint: CheckpointSource | str, *, window_batch: int = 64, store_vectors: bool = False,
                  store_tokens: bool = False, num_threads: int | None = None, device: str | None = None):
-        import torch
-
-        from villax_models.lam import LatentActionModel
-
+        """``checkpoint``: a local folder or URI, or the driver's :class:`CheckpointSource` (loaded here, on
+        this worker's node: see :mod:`pipeline.labeling.checkpoint`)."""
         if num_threads:
             torch.set_num_threads(int(num_threads))
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         if self.device.type == "cuda":
             torch.backends.cudnn.allow_tf32 = False
             torch.backends.cuda.matmul.allow_tf32 = False
-        self.model = LatentActionModel.from_pretrained(checkpoint).to(self.device).eval()
+        self.model = load_for_actor(checkpoint).to(self.device).eval()
         self.cfg = self.model.config
         self.window_batch = int(window_batch)
         self.store_vectors, self.store_tokens = store_vectors, store_tokens
@@ -69,8 +73,6 @@ class IdmLabeler:
     # ------------------------------------------------------------------
     def _encode_all(self, items: list[tuple[Any, int, int]]) -> list[Any]:
         """items: (normalised frames [n, C, res, res], start, length) -> pre-VQ [length-1, 1, n*d] each."""
-        import torch
-
         outs: list[Any] = [None] * len(items)
         by_len: dict[int, list[int]] = {}
         for i, (_, _, length) in enumerate(items):
@@ -85,10 +87,6 @@ class IdmLabeler:
         return outs
 
     def label(self, batch: pa.Table) -> pa.Table:
-        import torch
-
-        from villax_models.lam.preprocess import normalize
-
         rows = batch.to_pylist()
         cfg, res_n, dim = self.cfg, self.cfg.num_learned_tokens, self.cfg.latent_dim
         items: list[tuple[Any, int, int]] = []
@@ -109,8 +107,6 @@ class IdmLabeler:
                 pieces.append((len(items) - 1, keep, length - 1 - keep))
             jobs.append((r_i, "main", pieces))
             if r["check"]:  # a whole sequence: also run the release's plan on it
-                from villax_models.idm_windows import idm_window_plan
-
                 pieces = []
                 for win in idm_window_plan(r["n_frames"], cfg.d_t):
                     items.append((x, win.start, win.length))
@@ -147,7 +143,8 @@ class IdmLabeler:
                 codes, vecs, toks = per_row[(r_i, "main")]
                 m = codes.shape[0]
                 if m != r["transitions"]:
-                    raise AssertionError(f"chunk of {r['episode_id']} yielded {m} transitions, expected {r['transitions']}")
+                    raise AssertionError(f"chunk of {r['episode_id']} yielded {m} transitions, "
+                                         f"expected {r['transitions']}")
                 w = r["windows"]
                 first = w[3]  # the chunk's first transition (sequence index): its first window's
                 j = np.arange(first, first + m, dtype=np.int64)
@@ -155,9 +152,10 @@ class IdmLabeler:
                 t_len.append(m)
                 code_vals.append(codes.reshape(-1).cpu().numpy().astype(np.int16))
                 code_len.append(m * n)
-                vec_vals.append(vecs.reshape(-1).float().cpu().numpy() if self.store_vectors else np.zeros(0, np.float32))
+                none = np.zeros(0, np.float32)
+                vec_vals.append(vecs.reshape(-1).float().cpu().numpy() if self.store_vectors else none)
                 vec_len.append(m * dim if self.store_vectors else 0)
-                tok_vals.append(toks.reshape(-1).float().cpu().numpy() if self.store_tokens else np.zeros(0, np.float32))
+                tok_vals.append(toks.reshape(-1).float().cpu().numpy() if self.store_tokens else none)
                 tok_len.append(m * dim if self.store_tokens else 0)
                 nulls.append(False)
                 if (r_i, "check") in per_row:
@@ -196,9 +194,7 @@ class IdmActor(IdmLabeler):
     default on GPU.
     """
 
-    def __init__(self, checkpoint: str, **kw: Any):
-        import torch
-
+    def __init__(self, checkpoint: CheckpointSource | str, **kw: Any):
         threads = kw.pop("num_threads", None) or int(os.environ.get("VILLAX_LABEL_THREADS", "0") or 0) or None
         if threads is None and not torch.cuda.is_available():
             threads = 1  # measured: 2 intra-op threads on a shared 2-core machine are 10x slower than 1

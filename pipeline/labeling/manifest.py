@@ -1,7 +1,6 @@
 """The label-set manifest (``<root>/labels/<set>/manifest.json``): which model made the labels, and how many.
 
-A label set belongs to exactly one checkpoint: ``checkpoint.hash`` = sha256 over the bytes of
-``model.safetensors`` followed by the canonical JSON (sorted keys) of ``model_config.json``'s ``config``.
+A label set belongs to exactly one checkpoint: ``checkpoint.hash`` (:mod:`pipeline.labeling.checkpoint`).
 Writing into a set with another hash, or in another mode, is refused (:func:`check_compatible`); label
 sets of different checkpoints live side by side under ``labels/``. The manifest also carries the
 LamConfig, the code version, the codebook (``codebook.vectors[k]`` is code k's d-vector, float32 values,
@@ -11,17 +10,21 @@ label is written), the counts after each run.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import subprocess
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from pipeline import __version__, storage
+import numpy as np
+
+from pipeline import __version__, schema, storage
 from pipeline.errors import VillaxError
-from pipeline.labeling import layout
 from pipeline.labeling.plan import LABEL_FORMAT
+from pipeline.layout import StoreLayout
+
+if TYPE_CHECKING:   # the checkpoint module loads torch; readers of a manifest need none of it
+    from pipeline.labeling.checkpoint import LoadedCheckpoint
 
 MANIFEST_VERSION = 1
 
@@ -30,21 +33,7 @@ class LabelSetMismatch(VillaxError):
     """The label set exists and was made by another checkpoint (or in another mode)."""
 
 
-def checkpoint_hash(ckpt_dir: str | Path) -> str:
-    """sha256(model.safetensors bytes + canonical JSON of model_config.json's "config")."""
-    from villax_models.lam.checkpoint import CONFIG_FILE, WEIGHTS_FILE, resolve_dir
-
-    d = resolve_dir(ckpt_dir)
-    h = hashlib.sha256()
-    with open(d / WEIGHTS_FILE, "rb") as fh:
-        for block in iter(lambda: fh.read(8 << 20), b""):
-            h.update(block)
-    cfg = json.loads((d / CONFIG_FILE).read_text()).get("config", {})
-    h.update(json.dumps(cfg, sort_keys=True, separators=(",", ":")).encode())
-    return h.hexdigest()
-
-
-def code_version() -> dict[str, Any]:
+def code_info() -> dict[str, Any]:
     out: dict[str, Any] = {"villax_pipeline": __version__, "label_format": LABEL_FORMAT}
     try:
         here = Path(__file__).resolve().parent
@@ -56,11 +45,12 @@ def code_version() -> dict[str, Any]:
 
 
 def read(root: str, label_set: str) -> dict[str, Any] | None:
-    uri = layout.manifest_uri(root, label_set)
-    if not storage.exists(uri):
-        return None
+    """The set's manifest, None when the set does not exist yet."""
+    uri = StoreLayout(root).label_manifest(label_set)
     try:
         return json.loads(storage.read_text(uri))
+    except FileNotFoundError:
+        return None
     except json.JSONDecodeError as exc:
         raise VillaxError(f"{uri}: not valid JSON ({exc}); the label set's manifest is damaged") from None
 
@@ -70,7 +60,7 @@ def read_manifest(uri: str, label_set: str | None = None) -> dict[str, Any]:
     if label_set is not None:
         m = read(uri, label_set)
         if m is None:
-            raise VillaxError(f"{layout.manifest_uri(uri, label_set)}: no such label-set manifest")
+            raise VillaxError(f"{StoreLayout(uri).label_manifest(label_set)}: no such label-set manifest")
         return m
     try:
         return json.loads(storage.read_text(uri))
@@ -81,42 +71,33 @@ def read_manifest(uri: str, label_set: str | None = None) -> dict[str, Any]:
 
 
 def write(root: str, label_set: str, manifest: dict[str, Any]) -> None:
-    storage.write_text(layout.manifest_uri(root, label_set), json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    text = json.dumps(manifest, indent=1, sort_keys=True) + "\n"
+    storage.write_text(StoreLayout(root).label_manifest(label_set), text)
 
 
-def identity(label_set: str, ckpt_dir: str, ckpt_hash: str, model: Any, mode: str, store_vectors: bool,
+def identity(label_set: str, ckpt: LoadedCheckpoint, mode: str, store_vectors: bool,
              store_tokens: bool) -> dict[str, Any]:
     """The part of the manifest fixed at creation: checkpoint, config, codebook, mode."""
-    from villax_models.lam.checkpoint import CONFIG_FILE, resolve_dir
-
-    d = resolve_dir(ckpt_dir)
-    meta = json.loads((d / CONFIG_FILE).read_text())
-    cfg = model.config
-    book = model.vq.embedding.weight.detach().float().cpu().numpy()
+    cfg = ckpt.model.config
+    book = ckpt.model.vq.embedding.weight.detach().float().cpu().numpy()
     return dict(
         manifest_version=MANIFEST_VERSION, label_set=label_set, mode=mode,
-        checkpoint=dict(path=str(d), hash=ckpt_hash, architecture=meta.get("architecture"),
-                        version=meta.get("version"), description=meta.get("description", "")),
+        checkpoint=dict(path=ckpt.path, hash=ckpt.hash, architecture=ckpt.meta.get("architecture"),
+                        version=ckpt.meta.get("version"), description=ckpt.meta.get("description", "")),
         lam_config=cfg.model_dump(mode="json"),
         n_tokens=cfg.num_learned_tokens, code_dim=cfg.action_latent_dim, d_t=cfg.d_t,
         codebook=dict(n_codes=int(book.shape[0]), dim=int(book.shape[1]),
                       vectors=[[float(v) for v in row] for row in book]),
-        schema=dict(id="latent_label", version=_schema_version()),
+        schema=dict(id="latent_label", version=schema.load("latent_label").version),
         columns=dict(code_vectors=store_vectors, tokens=store_tokens),
-        code_version=code_version(),
+        code_version=code_info(),
         created_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
         datasets={}, agreement=None,
     )
 
 
-def _schema_version() -> str:
-    from pipeline import schema
-
-    return schema.load("latent_label").version
-
-
 def check_compatible(existing: dict[str, Any], ckpt_hash: str, mode: str, root: str, label_set: str) -> None:
-    uri = layout.manifest_uri(root, label_set)
+    uri = StoreLayout(root).label_manifest(label_set)
     have = (existing.get("checkpoint") or {}).get("hash")
     if have != ckpt_hash:
         raise LabelSetMismatch(
@@ -124,21 +105,17 @@ def check_compatible(existing: dict[str, Any], ckpt_hash: str, mode: str, root: 
             f"({(existing.get('checkpoint') or {}).get('path', '?')}); this checkpoint hashes to {ckpt_hash[:12]}... "
             f"Refusing to mix labels of two models: choose another --label-set")
     if existing.get("mode") != mode:
-        raise LabelSetMismatch(f"{uri}: label set '{label_set}' holds mode '{existing.get('mode')}' labels; refusing to "
-                               f"add mode '{mode}' labels to it: choose another --label-set")
+        raise LabelSetMismatch(f"{uri}: label set '{label_set}' holds mode '{existing.get('mode')}' labels; "
+                               f"refusing to add mode '{mode}' labels to it: choose another --label-set")
 
 
-def codebook(manifest: dict[str, Any]):
+def codebook(manifest: dict[str, Any]) -> np.ndarray:
     """numpy float32 [n_codes, d] from a manifest."""
-    import numpy as np
-
     return np.asarray(manifest["codebook"]["vectors"], dtype=np.float32)
 
 
 def expand_codes(manifest: dict[str, Any], codes):
     """codes [..., n] int -> post-VQ vectors [..., n*d] float32 (token-major, like ``idm``), no model needed."""
-    import numpy as np
-
     book = codebook(manifest)
     c = np.asarray(codes)
     return book[c].reshape(*c.shape[:-1], c.shape[-1] * book.shape[1])

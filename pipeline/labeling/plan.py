@@ -14,19 +14,30 @@ Units. Episodes are grouped per ingest unit, sorted by episode_id and chunked in
 ``episodes_per_unit`` (the quality stage's rule, so a new ingest unit does not reshuffle old groups).
 A *unit* is (group, phase): it owns one Parquet part and one marker. One decode job handles one group
 and all of its pending phases, so a video is decoded once however many phases are labelled.
+
+Agreement sample (fast mode). A deterministic score per sequence (:func:`check_score`) picks the
+sequences that are also run in exact mode: those below ``agreement_fraction``, plus the dataset's
+lowest-scoring one (:func:`first_check_key`), so even a small run reports an agreement.
 """
 from __future__ import annotations
 
 import hashlib
-import json
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Literal, Sequence
+
+from pipeline.engine import WorkUnit
+from pipeline.fingerprint import fingerprint, stable_id
 
 # Bump when the rows a unit produces change for the same inputs (forces every unit to be redone).
 LABEL_FORMAT = 1
 
 NOT_ELIGIBLE_SHORT = "shorter_than_one_transition"
+
+# The episode columns a decode task needs (kept small: they travel with every task).
+DECODE_EPISODE_COLUMNS = ("dataset_id", "episode_id", "source_uri", "num_steps", "videos")
+# ... and what planning needs besides (units group episodes by their ingest unit).
+PLAN_EPISODE_COLUMNS = (*DECODE_EPISODE_COLUMNS, "ingest_unit")
 
 Phases = list[int] | Literal["all"] | None
 
@@ -77,6 +88,14 @@ class LabelUnit:
     def episodes(self) -> list[str]:
         return sorted({s.episode_id for s in self.sequences})
 
+    @property
+    def key(self) -> str:
+        """What the unit is, for messages and its marker: ``<dataset>/<ingest unit>#<k>/p<phase>``."""
+        return f"{self.dataset_id}/{self.group}/p{self.phase}"
+
+    def work_unit(self) -> WorkUnit:
+        return WorkUnit(self.unit_id, self.key, self.fingerprint)
+
 
 @dataclass
 class DecodeJob:
@@ -96,7 +115,9 @@ class DecodeJob:
 
 
 @dataclass
-class DatasetPlan:
+class LabelPlan:
+    """The labelling plan of one dataset: its units (every (group, phase) with a transition) and counts."""
+
     dataset_id: str
     stride: int
     phases: list[int]
@@ -125,18 +146,30 @@ def resolve_phases(phases: Phases, stride: int) -> tuple[list[int], list[int]]:
 
 
 def unit_id_for(dataset_id: str, group: str, phase: int) -> str:
-    return hashlib.sha1(f"{dataset_id}|{group}|p{phase}".encode()).hexdigest()[:16]
+    return stable_id(f"{dataset_id}|{group}|p{phase}")
 
 
 def _fingerprint(unit: LabelUnit, extra: dict[str, Any]) -> str:
-    body = [LABEL_FORMAT, unit.dataset_id, unit.group, unit.phase, unit.stride,
-            [(s.episode_id, s.segment_index, s.start, s.end) for s in unit.sequences], extra]
-    return hashlib.sha256(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return fingerprint(LABEL_FORMAT, unit.dataset_id, unit.group, unit.phase, unit.stride,
+                       [(s.episode_id, s.segment_index, s.start, s.end) for s in unit.sequences], extra)
+
+
+def check_score(seq: LabelSequence, dataset_id: str) -> float:
+    """A deterministic uniform [0, 1) score per sequence: the agreement sample is the lowest scores."""
+    h = hashlib.sha1(f"{dataset_id}|{seq.episode_id}|{seq.segment_index}|{seq.phase}".encode()).digest()
+    return int.from_bytes(h[:8], "little") / 2 ** 64
+
+
+def is_check_sample(seq: LabelSequence, dataset_id: str, fraction: float) -> bool:
+    """Deterministic ~fraction of sequences for the fast-vs-exact agreement measurement."""
+    if fraction <= 0:
+        return False
+    return fraction >= 1 or check_score(seq, dataset_id) < fraction
 
 
 def plan_dataset(dataset_id: str, segments: Iterable[dict[str, Any]], episodes: Iterable[dict[str, Any]],
                  stride: int, phases: Phases = None, episodes_per_unit: int = 32,
-                 fingerprint_extra: dict[str, Any] | None = None) -> DatasetPlan:
+                 fingerprint_extra: dict[str, Any] | None = None) -> LabelPlan:
     """Plan one dataset. ``segments``: rows of schema segment; ``episodes``: rows of schema episode
     (at least episode_id and ingest_unit). Deterministic: same inputs, same units in the same order."""
     if stride < 1:
@@ -176,10 +209,10 @@ def plan_dataset(dataset_id: str, segments: Iterable[dict[str, Any]], episodes: 
             u = LabelUnit(dataset_id, unit_id_for(dataset_id, group, phase), group, phase, stride, seqs)
             u.fingerprint = _fingerprint(u, fingerprint_extra or {})
             units.append(u)
-    return DatasetPlan(dataset_id, stride, use, skipped, units, groups, n_segments, not_eligible, missing)
+    return LabelPlan(dataset_id, stride, use, skipped, units, groups, n_segments, not_eligible, missing)
 
 
-def decode_jobs(plan: DatasetPlan, units: Sequence[LabelUnit], episodes: dict[str, dict[str, Any]],
+def decode_jobs(plan: LabelPlan, units: Sequence[LabelUnit], episodes: dict[str, dict[str, Any]],
                 camera: str | None, resolution: int, always_check: frozenset = frozenset()) -> list[DecodeJob]:
     """Group the pending ``units`` of a plan into one decode job per episode group (plan order)."""
     by_group: dict[str, list[LabelUnit]] = {}
@@ -195,11 +228,9 @@ def decode_jobs(plan: DatasetPlan, units: Sequence[LabelUnit], episodes: dict[st
     return jobs
 
 
-def first_check_key(plan: DatasetPlan) -> frozenset:
+def first_check_key(plan: LabelPlan) -> frozenset:
     """The dataset's sequence with the lowest agreement-sample score: fast mode always checks it, so even a
     small run reports an agreement (deterministic: the same sequence on every run)."""
-    from pipeline.labeling.decode import check_score
-
     seqs = [s for u in plan.units for s in u.sequences]
     if not seqs:
         return frozenset()
@@ -210,4 +241,4 @@ def _slim(ep: dict[str, Any] | None) -> dict[str, Any] | None:
     """The episode columns decoding needs (keeps task arguments small)."""
     if ep is None:
         return None
-    return {k: ep[k] for k in ("dataset_id", "episode_id", "source_uri", "num_steps", "videos") if k in ep}
+    return {k: ep[k] for k in DECODE_EPISODE_COLUMNS if k in ep}

@@ -1,17 +1,16 @@
-"""Exactly-once output: one Parquet part per unit, written atomically, then the unit's marker.
+"""Exactly-once output: a unit's label part (and quarantine part) through the engine's marker-last commit.
 
-Order of a commit: label part (``schema.write``: temp name + rename), quarantine part (or removal of a
-stale one), marker. A unit whose marker is missing or whose fingerprint differs is redone on the next
-run and overwrites its own part (the name is fixed by the unit id), so a kill at any point leaves no
-duplicate and, after a rerun, no gap. ``LabelWriter`` re-reads the manifest before the first commit
-and refuses a set made by another checkpoint.
+A commit (:func:`pipeline.engine.commit_unit`) takes the unit's old marker away, writes its label part
+(``schema.write``: atomic), its quarantine part when some episode was bad (or removes a stale one), then
+publishes the marker listing both (:mod:`pipeline.labeling.labelset`). A unit whose marker is missing or
+whose fingerprint differs is redone on the next run and overwrites its own part (the name is fixed by the
+unit id), so a kill at any point leaves no visible duplicate and, after a rerun, no gap. ``LabelWriter``
+re-reads the manifest before the first commit and refuses a set made by another checkpoint.
 """
 from __future__ import annotations
 
-import json
 import os
 import time
-from datetime import datetime, timezone
 from typing import Any
 
 import numpy as np
@@ -19,21 +18,15 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline import schema, storage
-from pipeline.labeling import layout
+from pipeline.engine import Counts, UnitOutcome, commit_unit
+from pipeline.labeling import labelset, manifest
 from pipeline.labeling.plan import LabelUnit
+from pipeline.layout import StoreLayout
 
 # Test hook: seconds to sleep between a unit's part and its marker (the kill test lands a SIGKILL there).
 COMMIT_DELAY_ENV = "VILLAX_LABEL_COMMIT_DELAY_S"
-
-
-def read_marker(root: str, label_set: str, unit_id: str) -> dict[str, Any] | None:
-    uri = layout.marker_uri(root, label_set, unit_id)
-    if not storage.exists(uri):
-        return None
-    try:
-        return json.loads(storage.read_text(uri))
-    except json.JSONDecodeError:
-        return None  # cannot happen with atomic writes; treat as not complete
+AGREEMENT_KEYS = ("transitions", "transitions_agree", "tokens", "tokens_agree", "ctx_transitions",
+                  "ctx_transitions_agree")
 
 
 def _list(values: np.ndarray, width: int, typ: pa.DataType) -> pa.Array:
@@ -112,58 +105,58 @@ def label_table(buf: UnitBuffer, label_set: str, ckpt_hash: str, n_tokens: int, 
 
 
 class LabelWriter:
+    """Commits units of one label set as their buffers complete (in the driver)."""
+
     def __init__(self, root: str, label_set: str, ckpt_hash: str, mode: str, n_tokens: int, dim: int):
         self.root, self.label_set, self.ckpt_hash, self.mode = root, label_set, ckpt_hash, mode
         self.n_tokens, self.dim = n_tokens, dim
+        self.layout = StoreLayout(root)
+        self.ledger = labelset.ledger(root, label_set)
         self._checked = False
         self._delay = float(os.environ.get(COMMIT_DELAY_ENV, "0") or 0)
 
     def _check_owner(self) -> None:
-        from pipeline.labeling import manifest
-
         m = manifest.read(self.root, self.label_set)
         if m is None:
-            raise RuntimeError(f"{layout.manifest_uri(self.root, self.label_set)}: missing; the manifest is written "
+            raise RuntimeError(f"{self.layout.label_manifest(self.label_set)}: missing; the manifest is written "
                                "before any label")
         manifest.check_compatible(m, self.ckpt_hash, self.mode, self.root, self.label_set)
         self._checked = True
 
     def commit(self, buf: UnitBuffer) -> dict[str, Any]:
+        """begin -> write the parts -> publish the marker; returns the marker."""
         if not self._checked:
             self._check_owner()
+        return commit_unit(self.ledger, lambda _: self._write(buf), buf.unit.work_unit())
+
+    def _write(self, buf: UnitBuffer) -> UnitOutcome:
         unit = buf.unit
         table = label_table(buf, self.label_set, self.ckpt_hash, self.n_tokens, self.dim)
         if len(table) != buf.labeled:
-            raise AssertionError(f"unit {unit.unit_id}: {len(table)} rows for {buf.labeled} labelled transitions")
-        keys = np.asarray(table["t"].to_numpy())
+            raise AssertionError(f"unit {unit.key}: {len(table)} rows for {buf.labeled} labelled transitions")
         if len(table):  # no duplicate (episode, segment, t) inside a unit
             ep = table["episode_id"].to_numpy(zero_copy_only=False)
-            if len(set(zip(ep.tolist(), keys.tolist()))) != len(table):
-                raise AssertionError(f"unit {unit.unit_id}: duplicate (episode_id, t) rows")
-        part = layout.part_uri(self.root, self.label_set, unit.dataset_id, unit.unit_id)
+            if len(set(zip(ep.tolist(), np.asarray(table["t"].to_numpy()).tolist()))) != len(table):
+                raise AssertionError(f"unit {unit.key}: duplicate (episode_id, t) rows")
+        part = self.layout.label_part(self.label_set, unit.dataset_id, unit.unit_id)
         schema.write(table, part, "latent_label")
-        q_uri = layout.quarantine_uri(self.root, self.label_set, unit.unit_id)
+        files = {labelset.LABELS: [part]}
+        q_uri = self.layout.label_quarantine(self.label_set, unit.unit_id)
         qrows = [buf.bad[e] for e in sorted(buf.bad)]
         if qrows:
             schema.write(schema.table_from_rows(qrows, "quarantine", q_uri), q_uri, "quarantine")
+            files[labelset.QUARANTINE] = [q_uri]
         else:
-            storage.delete(q_uri)
+            storage.delete(q_uri)   # of an earlier attempt of this unit: not listed, but nobody should find it
         if self._delay:
             time.sleep(self._delay)
-        c = buf.chk.tolist()
-        marker = dict(unit_id=unit.unit_id, dataset_id=unit.dataset_id, group=unit.group, phase=unit.phase,
-                      stride=unit.stride, fingerprint=unit.fingerprint, checkpoint_hash=self.ckpt_hash,
-                      mode=self.mode, sequences=len(unit.sequences), episodes=len(unit.episodes),
-                      eligible=unit.eligible, labeled=buf.labeled, quarantined=buf.quarantined,
-                      quarantined_episodes=len(qrows), reasons=_reasons(qrows),
-                      agreement=dict(zip(("transitions", "transitions_agree", "tokens", "tokens_agree",
-                                          "ctx_transitions", "ctx_transitions_agree"), c)),
-                      part=part, written_at=datetime.now(timezone.utc).isoformat(timespec="seconds"))
-        if buf.labeled + buf.quarantined != unit.eligible:
-            raise AssertionError(f"unit {unit.unit_id}: labeled {buf.labeled} + quarantined {buf.quarantined} "
-                                 f"!= eligible {unit.eligible}")
-        storage.write_text(layout.marker_uri(self.root, self.label_set, unit.unit_id), json.dumps(marker, sort_keys=True))
-        return marker
+        details = dict(dataset_id=unit.dataset_id, group=unit.group, phase=unit.phase, stride=unit.stride,
+                       checkpoint_hash=self.ckpt_hash, mode=self.mode, sequences=len(unit.sequences),
+                       episodes=len(unit.episodes), quarantined_episodes=len(qrows), reasons=_reasons(qrows),
+                       agreement=dict(zip(AGREEMENT_KEYS, buf.chk.tolist())))
+        return UnitOutcome(files=files, counts=Counts(read=unit.eligible, written=buf.labeled,
+                                                      quarantined=buf.quarantined),
+                           details=details, items=buf.labeled)
 
 
 def _reasons(rows: list[dict[str, Any]]) -> dict[str, int]:
@@ -171,23 +164,3 @@ def _reasons(rows: list[dict[str, Any]]) -> dict[str, int]:
     for r in rows:
         out[r["reason"]] = out.get(r["reason"], 0) + 1
     return out
-
-
-def remove_stale(root: str, label_set: str, dataset_id: str, valid: set[str], phases: set[int]) -> int:
-    """Delete parts/markers of this dataset that no current unit owns, for the phases being run.
-
-    Parts of other phases (labelled in an earlier run with other ``phases``) are left alone; parts
-    without a marker that no unit owns are orphans of a killed run and are removed."""
-    removed = 0
-    for part in storage.list_files(layout.dataset_dir(root, label_set, dataset_id), ".parquet"):
-        uid = layout.unit_id_of(part)
-        if uid in valid:
-            continue
-        m = read_marker(root, label_set, uid)
-        if m is not None and m.get("phase") not in phases:
-            continue
-        storage.delete(part)
-        storage.delete(layout.quarantine_uri(root, label_set, uid))
-        storage.delete(layout.marker_uri(root, label_set, uid))
-        removed += 1
-    return removed

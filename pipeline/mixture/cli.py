@@ -7,15 +7,26 @@ Examples:
     villax mixture set-weight my_mix.yaml ego4d 25 --renormalize
     villax mixture add my_mix.yaml hoi4d 2.5 --fraction 0.5 --renormalize
     villax mixture remove my_mix.yaml rh20t --renormalize
-    villax mixture build my_mix.yaml --root /data/store
+    villax mixture build --spec my_mix.yaml --root /data/store
+
+``build`` runs the ``mixture`` stage; its options are the stage's settings.
 """
+# ``build`` is added to this app by pipeline.stages.mixture (which is what ``villax`` mounts), so that this
+# package never imports the stage registry.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Optional
 
 import typer
+
+from pipeline.errors import VillaxError
+from pipeline.mixture import edit as spec_edit
+from pipeline.mixture.build import mixture_layout
+from pipeline.mixture.draws import plan_mixture
+from pipeline.mixture.prepare import prepare_in_memory
+from pipeline.mixture.spec import load_spec
+from pipeline.registry import load_registry
 
 mixture_app = typer.Typer(help=__doc__, no_args_is_help=True, add_completion=False, rich_markup_mode=None)
 
@@ -23,26 +34,24 @@ RegistryOpt = typer.Option(None, "--registry", help="extra dataset registry YAML
 
 
 def _registry(files: Optional[list[str]]):
-    from pipeline.registry import load_registry
-
     return load_registry(list(files or []))
 
 
 def _run(fn):
     """Report a VillaxError as one line and exit 1 (also when the sub-app runs outside ``villax``)."""
-    from pipeline.errors import VillaxError
-
     try:
         return fn()
     except VillaxError as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1)
+        raise typer.Exit(1) from None
 
 
 def _table(headers: list[str], rows: list[list[str]]) -> str:
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headers)]
     right = {i for i, h in enumerate(headers) if h not in ("dataset", "kind", "status")}
-    fmt = lambda r: "  ".join(c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
+
+    def fmt(r: list[str]) -> str:
+        return "  ".join(c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
     return "\n".join([fmt(headers), "  ".join("-" * w for w in widths)] + [fmt(r) for r in rows])
 
 
@@ -50,8 +59,6 @@ def _table(headers: list[str], rows: list[list[str]]) -> str:
 def validate(specs: list[str] = typer.Argument(..., help="mixture spec file(s) or builtin:<name>"),
              registry: Optional[list[str]] = RegistryOpt):
     """Check specs against the schema and the registry; one line per spec."""
-    from pipeline.mixture.spec import load_spec
-
     def go():
         reg = _registry(registry)
         for p in specs:
@@ -72,24 +79,20 @@ def show(spec: str = typer.Argument(..., help="mixture spec file or builtin:<nam
     Without --root only the spec side is shown. With --root the clip indices are computed in memory
     (cached ones under <root>/mixtures/<name>/clip_index are reused); nothing is written.
     """
-    from pipeline.mixture.spec import load_spec
-
     def go():
         reg = _registry(registry)
         s = load_spec(spec, reg)
         rows, notes, totals = [], [], None
         if root:
-            from pipeline.mixture.build import gather_inputs, mixture_dir, to_plan_inputs
-            from pipeline.mixture.sample import plan_mixture
-
-            prepared = gather_inputs(s, reg, root, mixture_dir(root, s.name), write=False, with_stats=False)
-            plan = plan_mixture(s, reg, to_plan_inputs(prepared))
+            prepared = prepare_in_memory(s, reg, root, mixture_layout(s, root).dir)
+            plan = plan_mixture(s, reg, {k: p.inputs() for k, p in prepared.items()})
             totals = plan.totals
             notes = [n for d in plan.datasets for n in d.notes] + plan.notes
             for d in plan.datasets:
-                rows.append(dict(dataset=d.dataset_id, index=d.index, kind=d.kind, hz=d.control_hz, stride=d.params.stride,
-                                 weight=d.entry.weight, share=d.share, fraction=d.entry.fraction, episodes=d.episodes,
-                                 clips_available=d.clips_available, draw_train=d.draws["train"], draw_val=d.draws["val"],
+                rows.append(dict(dataset=d.dataset_id, index=d.index, kind=d.kind, hz=d.control_hz,
+                                 stride=d.params.stride, weight=d.entry.weight, share=d.share,
+                                 fraction=d.entry.fraction, episodes=d.episodes, clips_available=d.clips_available,
+                                 draw_train=d.draws["train"], draw_val=d.draws["val"],
                                  realised_share=plan.realised_share(d), status=d.status))
         else:
             shares = s.shares()
@@ -97,7 +100,8 @@ def show(spec: str = typer.Argument(..., help="mixture spec file or builtin:<nam
                 r = reg.get(e.dataset_id)
                 rows.append(dict(dataset=e.dataset_id, index=r.index, kind=r.kind, hz=r.control_hz,
                                  stride=e.stride or r.frame_stride, weight=e.weight,
-                                 share=shares[e.dataset_id] if s.weighting == "explicit" else None, fraction=e.fraction))
+                                 share=shares[e.dataset_id] if s.weighting == "explicit" else None,
+                                 fraction=e.fraction))
         if as_json:
             typer.echo(json.dumps(dict(name=s.name, rows=rows, totals=totals, notes=notes), indent=1))
             return
@@ -128,8 +132,6 @@ def show(spec: str = typer.Argument(..., help="mixture spec file or builtin:<nam
 def diff(a: str = typer.Argument(..., help="spec A"), b: str = typer.Argument(..., help="spec B"),
          registry: Optional[list[str]] = RegistryOpt):
     """What changes from A to B: settings, datasets added/removed, weights, shares and overrides."""
-    from pipeline.mixture.spec import load_spec
-
     def go():
         reg = _registry(registry)
         sa, sb = load_spec(a, reg), load_spec(b, reg)
@@ -165,9 +167,7 @@ def set_weight(spec: str = typer.Argument(..., help="spec file to edit in place"
                dry_run: bool = typer.Option(False, help="print the edited file instead of writing it"),
                registry: Optional[list[str]] = RegistryOpt):
     """Change one dataset's weight (comments and formatting are kept). Example: set-weight m.yaml kuka 2.5"""
-    from pipeline.mixture import edit
-
-    _edit(spec, edit.set_weight, registry, dry_run, dataset_id=dataset, weight=weight, renormalize=renormalize)
+    _edit(spec, spec_edit.set_weight, registry, dry_run, dataset_id=dataset, weight=weight, renormalize=renormalize)
 
 
 @mixture_app.command()
@@ -182,9 +182,7 @@ def add(spec: str = typer.Argument(..., help="spec file to edit in place"),
         dry_run: bool = typer.Option(False, help="print the edited file instead of writing it"),
         registry: Optional[list[str]] = RegistryOpt):
     """Add a dataset at the end of the list. Example: add m.yaml hoi4d 2 --fraction 0.5"""
-    from pipeline.mixture import edit
-
-    _edit(spec, edit.add_dataset, registry, dry_run, dataset_id=dataset, weight=weight, renormalize=renormalize,
+    _edit(spec, spec_edit.add_dataset, registry, dry_run, dataset_id=dataset, weight=weight, renormalize=renormalize,
           fraction=fraction, stride=stride, max_clips=max_clips, cameras=list(camera) if camera else None)
 
 
@@ -195,41 +193,11 @@ def remove(spec: str = typer.Argument(..., help="spec file to edit in place"),
            dry_run: bool = typer.Option(False, help="print the edited file instead of writing it"),
            registry: Optional[list[str]] = RegistryOpt):
     """Remove a dataset from the mixture. Example: remove m.yaml rh20t --renormalize"""
-    from pipeline.mixture import edit
-
-    _edit(spec, edit.remove_dataset, registry, dry_run, dataset_id=dataset, renormalize=renormalize)
+    _edit(spec, spec_edit.remove_dataset, registry, dry_run, dataset_id=dataset, renormalize=renormalize)
 
 
 def _edit(spec, fn, registry, dry_run, **kwargs) -> None:
-    from pipeline.mixture import edit
-
     def go():
-        new = edit.edit_file(spec, fn, _registry(registry), dry_run=dry_run, **kwargs)
+        new = spec_edit.edit_file(spec, fn, _registry(registry), dry_run=dry_run, **kwargs)
         typer.echo(new if dry_run else f"ok: {spec} updated")
-    _run(go)
-
-
-@mixture_app.command()
-def build(spec: str = typer.Argument(..., help="mixture spec file or builtin:<name>"),
-          root: str = typer.Option(..., help="episode store root"),
-          out: Optional[str] = typer.Option(None, help="output folder (default <root>/mixtures/<name>)"),
-          strict: bool = typer.Option(False, help="fail (before writing) if a weighted dataset gives no clips"),
-          force: bool = typer.Option(False, help="rewrite every shard even if its fingerprint matches"),
-          address: Optional[str] = typer.Option(None, help="join an existing Ray cluster"),
-          registry: Optional[list[str]] = RegistryOpt):
-    """Build the shards, statistics and manifest (the `mixture` stage). Example: build m.yaml --root store"""
-    from pipeline.stages import RunContext
-    from pipeline.stages.mixture import MixtureConfig, MixtureStage
-
-    def go():
-        ctx = RunContext(workdir=str(Path(".").resolve()), ray_address=address,
-                         registry_files=tuple(str(Path(r).resolve()) for r in registry or []))
-        res = MixtureStage().run(MixtureConfig(spec=spec, root=root, out=out, strict=strict, force=force), ctx)
-        d = res.details
-        typer.echo(f"mixture {d['mixture']}: {d['samples']['train']} train / {d['samples']['val']} val samples; "
-                   f"shards written {len(d['shards']['written'])}, reused {len(d['shards']['reused'])}; "
-                   f"clip indices built {d['clip_index']['built']}, reused {d['clip_index']['reused']}")
-        for n in d["notes"]:
-            typer.echo(f"note: {n}")
-        typer.echo(f"manifest: {d['manifest']}")
     _run(go)

@@ -6,8 +6,9 @@ states of steps t0 ... t0+(d_t-1)K ((d_t-1)K+1 rows) and the actions of steps t0
 Clip starts are ``hop`` steps apart inside a segment (default: the clip span (d_t-1)K, so no
 transition is repeated).
 
-The index depends only on (kept segments, episode lengths, K, d_t, hop), so it is cached as
-``<mixture>/clip_index/<dataset_id>-<fp>.parquet`` and reused by every edit that keeps those.
+The index depends only on (kept segments, episode lengths, K, d_t, hop), so it is cached in the
+mixture folder (``MixtureLayout.clip_index``: ``clip_index/<dataset_id>-<fp>.parquet``) and reused by
+every edit that keeps those.
 """
 from __future__ import annotations
 
@@ -22,8 +23,12 @@ import pyarrow.parquet as pq
 
 from pipeline import schema, storage
 from pipeline.errors import VillaxError
+from pipeline.fingerprint import fingerprint
+from pipeline.layout import MixtureLayout
+from pipeline.quality import kept_segments
 
 CLIP_INDEX_VERSION = "1"
+_VERSION_KEY, _REPORT_KEY = b"villax.clip_index_version", b"villax.report"
 CLIP_SCHEMA = pa.schema([
     pa.field("dataset_id", pa.string(), nullable=False),
     pa.field("episode_id", pa.string(), nullable=False),
@@ -50,10 +55,9 @@ class ClipParams:
 
 @dataclass
 class SegmentSource:
-    """Kept segments of one dataset, or why there are none (``table`` None: no quality output)."""
+    """Kept segments of one dataset, or why there are none (``table`` None: no completed quality run)."""
 
     table: pa.Table | None
-    where: str
     note: str = ""
 
 
@@ -68,36 +72,23 @@ class ClipIndex:
     report: dict[str, Any] = field(default_factory=dict)
 
 
-def segments_dir(root: str, dataset_id: str) -> str:
-    return storage.join(root, "quality", dataset_id, "segments")
-
-
 def load_segments(root: str, dataset_id: str, episodes: pa.Table, source: str = "quality") -> SegmentSource:
-    """Kept segments from the quality stage (``pipeline.quality.kept_segments`` when it is installed,
-    else its output layout), or one whole segment per stored episode with ``source='whole_episodes'``."""
+    """Kept segments from the quality stage (:func:`pipeline.quality.kept_segments`), or one whole
+    segment per stored episode with ``source='whole_episodes'``. A storage failure propagates: it says
+    nothing about the dataset."""
     if source == "whole_episodes":
         n = len(episodes)
         t = pa.table({"dataset_id": pa.array([dataset_id] * n, pa.string()), "episode_id": episodes["episode_id"],
                       "segment_index": pa.array(np.zeros(n, np.int32)), "start_step": pa.array(np.zeros(n, np.int64)),
-                      "end_step": episodes["num_steps"].cast(pa.int64()), "reason": pa.array(["whole"] * n, pa.string())})
-        return SegmentSource(schema.validate(t, "segment", "whole_episodes"), "whole_episodes")
-    where = segments_dir(root, dataset_id)
-    hint = "run the quality stage (or set `segments: whole_episodes` in the spec)"
+                      "end_step": episodes["num_steps"].cast(pa.int64()),
+                      "reason": pa.array(["whole"] * n, pa.string())})
+        return SegmentSource(schema.validate(t, "segment", "whole_episodes"))
     try:
-        from pipeline.quality import kept_segments
-    except ImportError:
-        kept_segments = None
-    if kept_segments is not None:
-        try:
-            t = kept_segments(root, dataset_id)
-        except VillaxError as exc:   # no completed quality run: never read a half-written result
-            return SegmentSource(None, where, f"{exc}; {hint}")
-    elif not storage.exists(storage.join(root, "quality", dataset_id)):
-        return SegmentSource(None, where, f"no quality output at {where}: {hint}")
-    else:
-        parts = [schema.read(u, "segment") for u in storage.list_files(where, ".parquet")]
-        t = pa.concat_tables(parts) if parts else schema.load("segment").arrow.empty_table()
-    return SegmentSource(t, where)
+        return SegmentSource(kept_segments(root, dataset_id))
+    except storage.StorageError:
+        raise
+    except VillaxError as exc:   # no completed quality run: never read a half-written result
+        return SegmentSource(None, f"{exc}; run the quality stage (or set `segments: whole_episodes` in the spec)")
 
 
 def _hash_update(h: "hashlib._Hash", arr: pa.ChunkedArray | pa.Array) -> None:
@@ -123,15 +114,11 @@ def fingerprint_inputs(segments: pa.Table, episodes: pa.Table) -> str:
 
 
 def index_fingerprint(segments_fp: str, params: ClipParams) -> str:
-    key = json.dumps([segments_fp, params.clip_frames, params.stride, params.step, CLIP_INDEX_VERSION])
-    return hashlib.sha256(key.encode()).hexdigest()[:16]
+    return fingerprint(segments_fp, params.clip_frames, params.stride, params.step, CLIP_INDEX_VERSION)
 
 
-def clip_index_uri(out: str, dataset_id: str, fp: str) -> str:
-    return storage.join(out, "clip_index", f"{dataset_id}-{fp}.parquet")
-
-
-def build_clips(dataset_id: str, segments: pa.Table, episodes: pa.Table, params: ClipParams) -> tuple[pa.Table, dict[str, Any]]:
+def build_clips(dataset_id: str, segments: pa.Table, episodes: pa.Table,
+                params: ClipParams) -> tuple[pa.Table, dict[str, Any]]:
     """The clip table (sorted by episode, segment, t0) and a report of what yielded no clips and why."""
     lengths = dict(zip(episodes["episode_id"].to_pylist(), episodes["num_steps"].to_pylist()))
     s = segments.sort_by([("episode_id", "ascending"), ("segment_index", "ascending")])
@@ -151,7 +138,8 @@ def build_clips(dataset_id: str, segments: pa.Table, episodes: pa.Table, params:
     t0 = np.maximum(start, 0)[rep] + offs * params.step
     table = pa.table({"dataset_id": pa.array([dataset_id] * len(rep), pa.string()),
                       "episode_id": pa.array([eids[i] for i in rep], pa.string()),
-                      "segment_index": pa.array(seg[rep], pa.int32()), "t0": pa.array(t0, pa.int64())}, schema=CLIP_SCHEMA)
+                      "segment_index": pa.array(seg[rep], pa.int32()), "t0": pa.array(t0, pa.int64())},
+                     schema=CLIP_SCHEMA)
     eps_with_segments = {e for e, k in zip(eids, known) if k}
     eps_with_clips = {eids[i] for i in np.unique(rep)} if len(rep) else set()
     short = sorted(eps_with_segments - eps_with_clips)
@@ -164,24 +152,37 @@ def build_clips(dataset_id: str, segments: pa.Table, episodes: pa.Table, params:
     return table, report
 
 
-def ensure_clip_index(out: str, dataset_id: str, segments: pa.Table, episodes: pa.Table, params: ClipParams,
+def ensure_clip_index(mixture_dir: str, dataset_id: str, segments: pa.Table, episodes: pa.Table, params: ClipParams,
                       write: bool = True) -> ClipIndex:
-    """Reuse ``clip_index/<dataset_id>-<fp>.parquet`` when its inputs match, else build (and write) it."""
+    """Reuse the mixture's clip index file for these inputs when it exists, else build (and write) it."""
     seg_fp = fingerprint_inputs(segments, episodes)
     fp = index_fingerprint(seg_fp, params)
-    uri = clip_index_uri(out, dataset_id, fp)
-    if storage.exists(uri):
-        fs, path = storage.filesystem(uri)
-        pf = pq.ParquetFile(path, filesystem=fs)
-        meta = pf.schema_arrow.metadata or {}
-        if meta.get(b"villax.clip_index_version", b"").decode() == CLIP_INDEX_VERSION:
-            report = json.loads(meta.get(b"villax.report", b"{}"))
-            return ClipIndex(dataset_id, pf.read().cast(CLIP_SCHEMA), uri, fp, seg_fp, True, report)
+    uri = MixtureLayout(mixture_dir).clip_index(dataset_id, fp)
+    cached = _cached(uri)
+    if cached is not None:
+        return ClipIndex(dataset_id, cached[0], uri, fp, seg_fp, True, cached[1])
     table, report = build_clips(dataset_id, segments, episodes, params)
     if write:
-        t = table.replace_schema_metadata({b"villax.clip_index_version": CLIP_INDEX_VERSION.encode(),
-                                           b"villax.report": json.dumps(report, sort_keys=True).encode()})
-        with storage.atomic_output(uri) as (fs, tmp):
-            pq.write_table(t, tmp, filesystem=fs)
+        t = table.replace_schema_metadata({_VERSION_KEY: CLIP_INDEX_VERSION.encode(),
+                                           _REPORT_KEY: json.dumps(report, sort_keys=True).encode()})
+        storage.write_with(uri, lambda fs, path: pq.write_table(t, path, filesystem=fs))
     return ClipIndex(dataset_id, table, uri, fp, seg_fp, False, report)
 
+
+def read_clip_index(uri: str) -> pa.Table:
+    """The clips of a clip index file (one a preparation marker lists: it exists)."""
+    fs, path = storage.filesystem(uri)
+    t = storage.call("read", uri, lambda: pq.read_table(path, filesystem=fs))
+    return t.replace_schema_metadata(None).cast(CLIP_SCHEMA)
+
+
+def _cached(uri: str) -> tuple[pa.Table, dict[str, Any]] | None:
+    """(clips, report) of a cached clip index file of this code's version, None if there is none."""
+    if not storage.exists(uri):
+        return None
+    fs, path = storage.filesystem(uri)
+    t = storage.call("read", uri, lambda: pq.read_table(path, filesystem=fs))
+    meta = t.schema.metadata or {}
+    if meta.get(_VERSION_KEY, b"").decode() != CLIP_INDEX_VERSION:
+        return None
+    return t.replace_schema_metadata(None).cast(CLIP_SCHEMA), json.loads(meta.get(_REPORT_KEY, b"{}"))

@@ -11,6 +11,11 @@ One sample (key ``<dataset_index>_<episode_id>_<t0>_r<rep>``, no dots; members `
 WebDataset reader (``pipeline.mixture.reader``), :class:`ShardIndex` (random access, used by LAM
 training) and anything else that opens a shard decode. Bytes are deterministic: npy without pickle,
 canonical JSON, OpenCV JPEG/PNG with fixed parameters.
+
+Beside each shard the writer puts its member index (``<shard>.index.json``, :func:`member_index`: the
+shard's size and sha256, and per sample its key and each member's byte offset and size), so random
+access on an object store needs no scan of the tar: :class:`ShardIndex` reads the index and then one
+byte range per sample.
 """
 from __future__ import annotations
 
@@ -18,6 +23,7 @@ import io
 import json
 import re
 import tarfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,6 +31,7 @@ import cv2
 import numpy as np
 
 from pipeline import storage
+from pipeline.layout import shard_index_of
 
 FRAME = re.compile(r"^(\d{3})\.(jpg|jpeg|png)$")
 REQUIRED_META = ("stride", "dataset_id", "dataset_index", "control_hz", "has_proprio")
@@ -66,6 +73,30 @@ def encode_members(key: str, frames: np.ndarray, state: np.ndarray, action: np.n
     return out
 
 
+class ShardTarWriter:
+    """Samples into a tar stream the way ``webdataset.TarWriter`` writes them (members ``<key>.<ext>`` in
+    sorted order, USTAR), with fixed headers: mtime 0, uid/gid 0, uname/gname ``user``, mode 0444. Written
+    with ``tarfile`` itself, so writers do not import webdataset (and with it torch, 1.4 s here)."""
+
+    def __init__(self, fileobj, user: str = "villax"):
+        self.user = user
+        self.tar = tarfile.open(fileobj=fileobj, mode="w|", format=tarfile.USTAR_FORMAT)
+
+    def write(self, members: dict[str, bytes | str]) -> None:
+        key = members["__key__"]
+        for ext in sorted(members):
+            if ext.startswith("_"):
+                continue
+            data = members[ext]
+            data = data.encode("utf-8") if isinstance(data, str) else data
+            info = tarfile.TarInfo(f"{key}.{ext}")
+            info.size, info.mtime, info.mode, info.uname, info.gname = len(data), 0, 0o444, self.user, self.user
+            self.tar.addfile(info, io.BytesIO(data))
+
+    def close(self) -> None:
+        self.tar.close()
+
+
 # ------------------------------------------------------------------------------------------ decoding
 def decode_image(data: bytes, where: str = "shard sample") -> np.ndarray:
     """JPEG/PNG bytes -> uint8 RGB [H, W, 3].
@@ -77,6 +108,7 @@ def decode_image(data: bytes, where: str = "shard sample") -> np.ndarray:
     if img is not None:
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     if data[:8] == _PNG_MAGIC:
+        # Pillow only for this fallback, imported here: it comes with matplotlib and is not a declared dependency
         try:
             from PIL import Image
 
@@ -97,7 +129,7 @@ def decode_members(members: dict[str, bytes], where: str) -> dict[str, Any]:
         elif ext in ("state.npy", "action.npy"):
             try:
                 out[ext[:-4]] = np.load(io.BytesIO(data), allow_pickle=False).astype(np.float32, copy=False)
-            except ValueError as exc:
+            except (ValueError, EOFError) as exc:   # not an npy array (EOFError: empty or cut short)
                 raise ShardDataError(f"{where}: {ext}: {exc}") from exc
         elif ext == "json":
             try:
@@ -118,6 +150,10 @@ def decode_members(members: dict[str, bytes], where: str) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------------ random access
+INDEX_FORMAT = 1
+_INDEX_THREADS = 16   # member indices are small: reading them is latency-bound on object stores
+
+
 @dataclass(frozen=True)
 class _Sample:
     path: str
@@ -129,16 +165,22 @@ class _Sample:
 class ShardIndex:
     """Random access to the samples of a list of shards (local paths or object-store URIs).
 
-    The tar headers are read once (locally: a scan of the file; on an object store: one GET per
-    shard, then the index is kept), and a sample is then one read of its contiguous byte range (one
-    ranged GET). Samples are numbered shard by shard in the given order, in tar order inside a shard.
-    Picklable: the index travels to Ray Train workers, which read the bytes themselves."""
+    Where a shard's member index lies beside it (``<shard>.index.json``, written with every mixture
+    shard: :func:`member_index`), indexing a shard costs two small requests (the index, and the
+    shard's size to check the index belongs to these bytes); a tar without one (written by other
+    tools) is scanned once (on an object store: one download into the bounded local cache). A sample
+    is then one read of its contiguous byte range (one ranged GET). Samples are numbered shard by
+    shard in the given order, in tar order inside a shard. Picklable: the index travels to Ray Train
+    workers, which read the bytes themselves."""
 
     def __init__(self, paths: list[str]):
         self.paths = list(paths)
         self.samples: list[_Sample] = []
-        for path in self.paths:
-            self.samples.extend(_scan(path))
+        if not self.paths:
+            return
+        with ThreadPoolExecutor(min(_INDEX_THREADS, len(self.paths))) as pool:
+            for samples in pool.map(_index_of, self.paths):
+                self.samples.extend(samples)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -162,10 +204,40 @@ class ShardIndex:
         return dict(decode_members(self._members(i), f"{s.path}: sample {s.key!r}"), key=s.key)
 
 
-def _scan(path: str) -> list[_Sample]:
+def member_index(local_tar: str, where: str, nbytes: int, sha256: str) -> str:
+    """The member index of a finished tar (a local file), as the JSON text written beside the shard."""
+    samples = _scan_local(local_tar, where)
+    doc = dict(format=INDEX_FORMAT, bytes=int(nbytes), sha256=sha256,
+               samples=[[s.key, s.offset, [list(m) for m in s.members]] for s in samples])
+    return json.dumps(doc, separators=(",", ":"))
+
+
+def _index_of(path: str) -> list[_Sample]:
+    try:
+        text = storage.read_text(shard_index_of(path))
+    except FileNotFoundError:
+        with storage.local_copy(path) as local:
+            return _scan_local(local, path)
+    try:
+        doc = json.loads(text)
+        if doc.get("format") != INDEX_FORMAT:
+            raise ValueError(f"index format {doc.get('format')!r}, this code reads {INDEX_FORMAT}")
+        size = storage.size(path)
+        if size is None:
+            raise FileNotFoundError(f"{path}: no such shard (its index exists)")
+        if size != doc["bytes"]:
+            raise ValueError(f"the index describes {doc['bytes']} bytes, the shard has {size}")
+        return [_Sample(path, key, int(offset), tuple((str(e), int(o), int(n)) for e, o, n in members))
+                for key, offset, members in doc["samples"]]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ShardDataError(f"{shard_index_of(path)}: not a usable member index ({exc})") from exc
+
+
+def _scan_local(local: str, path: str) -> list[_Sample]:
+    """The samples of a local tar (``path`` names it in messages and in the index)."""
     groups: dict[str, list[tuple[str, int, int]]] = {}
     try:
-        with storage.local_copy(path) as local, tarfile.open(local, "r:") as tar:
+        with tarfile.open(local, "r:") as tar:
             for m in tar:
                 if not m.isfile():
                     continue
@@ -174,9 +246,9 @@ def _scan(path: str) -> list[_Sample]:
                 if not dot:
                     raise ShardDataError(f"{path}: member {m.name!r} has no extension")
                 groups.setdefault(key, []).append((ext, m.offset_data, m.size))
-    except (storage.StorageError, FileNotFoundError):
-        raise
     except (OSError, tarfile.TarError) as exc:
+        if storage.is_infrastructure(exc):
+            raise
         raise ShardDataError(f"{path}: not a readable tar shard ({exc})") from exc
     out = []
     for key, members in groups.items():

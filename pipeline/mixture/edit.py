@@ -116,7 +116,8 @@ def set_weight(text: str, dataset_id: str, weight: float, renormalize: bool = Fa
     if renormalize:
         total = _weights_sum(root)
         if total is None:
-            raise ConfigError(path, "weights_sum", "--renormalize needs a declared weights_sum (weights are relative otherwise)")
+            raise ConfigError(path, "weights_sum",
+                              "--renormalize needs a declared weights_sum (weights are relative otherwise)")
         spans += _rescale_spans(items, dataset_id, total - weight, path)
     return _replace_spans(text, spans)
 

@@ -1,15 +1,27 @@
-"""Decode mixture shards with plain ``webdataset`` + a torch DataLoader.
+"""Decode mixture shards with plain ``webdataset`` + a torch DataLoader, from a local disk or an object store.
 
-    import webdataset as wds, torch
-    from pipeline.mixture.reader import SampleDecoder, shard_urls
-    urls = shard_urls("root/mixtures/quickstart", "train")
-    dec = SampleDecoder.from_manifest("root/mixtures/quickstart")        # padding sizes from the manifest
-    ds = wds.WebDataset(urls, shardshuffle=False, empty_check=False).map(dec)
+    import torch
+    from pipeline.mixture.reader import mixture_dataset
+    ds = mixture_dataset("s3://bucket/store/mixtures/quickstart", "train", normalise=True)
     for batch in torch.utils.data.DataLoader(ds, batch_size=8, num_workers=2): ...
-    # the same in one call: mixture_dataset("root/mixtures/quickstart", "train", normalise=True)
 
-One decoded sample (K = its stride, Kmax = the mixture's largest, S = (d_t-1)Kmax+1, Ds/Da = the
-mixture's largest state/action dims; padding is zeros):
+    # or by hand, for local shards: the decoder is a plain ``map`` function
+    import webdataset as wds
+    from pipeline.mixture.reader import SampleDecoder, shard_urls
+    dec = SampleDecoder.from_manifest(mixture_dir)
+    ds = wds.WebDataset(shard_urls(mixture_dir, "train"), shardshuffle=False).map(dec)
+
+:func:`mixture_dataset` is webdataset's own pipeline (shard list, split by node and by DataLoader worker,
+tar expansion, grouping into samples) with one stage of ours in place of webdataset's URL opener:
+:func:`open_shards` opens every shard through :mod:`pipeline.storage`, so a local path is read in
+place and an object-store shard (``s3://``, ``gs://``) is fetched once, with the storage layer's
+retries (a StorageError when the store stays unreachable), into the node's bounded local cache
+(:func:`pipeline.storage.local_copy`), and read from there; credentials and endpoint come from the
+standard variables, as everywhere. webdataset's own ``gopen`` (curl, gsutil) is never used.
+
+Samples are decoded by the one shard codec (:func:`pipeline.mixture.codec.decode_members`). One
+decoded sample (K = its stride, Kmax = the mixture's largest, S = (d_t-1)Kmax+1, Ds/Da = the mixture's
+largest state/action dims; padding is zeros):
 
     video           uint8   [d_t, H, W, 3]   RGB
     states          float32 [S, Ds]          native-rate states, steps t0 ... t0+(d_t-1)K (rows past (d_t-1)K+1: 0)
@@ -27,25 +39,20 @@ as (x - mean) / max(std, 1e-6) before padding.
 """
 from __future__ import annotations
 
-import io
 import json
-import re
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import numpy as np
+import torch
+import webdataset as wds
+from webdataset.tariterators import group_by_keys, tar_file_expander
 
-from pipeline.mixture.manifest import read_manifest, shard_urls  # noqa: F401  (re-exported)
+from pipeline import storage
+from pipeline.layout import MixtureLayout
+from pipeline.mixture.codec import ShardDataError, decode_members
+from pipeline.mixture.manifest import mixture_folder, read_manifest, shard_urls
 
-_FRAME = re.compile(r"^(\d{3})\.(jpg|png)$")
-
-
-def decode_image(data: bytes) -> np.ndarray:
-    import cv2
-
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ValueError("undecodable image in shard sample")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+__all__ = ["SampleDecoder", "mixture_dataset", "open_shards", "shard_urls"]
 
 
 class SampleDecoder:
@@ -58,36 +65,29 @@ class SampleDecoder:
 
     @classmethod
     def from_manifest(cls, mixture_dir: str, normalise: bool = False) -> "SampleDecoder":
-        from pipeline import storage
-
-        m = read_manifest(mixture_dir)
-        stats = None
-        if normalise:
-            base = mixture_dir[:-len("manifest.json")] if mixture_dir.endswith(".json") else mixture_dir
-            stats = json.loads(storage.read_text(storage.join(base, m["stats_path"])))["datasets"]
+        layout = MixtureLayout(mixture_folder(mixture_dir))
+        m = read_manifest(layout.dir)
+        stats = json.loads(storage.read_text(layout.resolve(m["stats_path"])))["datasets"] if normalise else None
         return cls(m["clip_frames"], m["max_stride"] or 1, m["max_state_dim"] or 0, m["max_action_dim"] or 0, stats)
 
     def _norm(self, dataset_id: str, key: str, x: np.ndarray) -> np.ndarray:
         s = (self.stats.get(dataset_id) or {}).get(key)
         if not s or x.size == 0:
             return x
-        return ((x - np.asarray(s["mean"], np.float32)) / np.maximum(np.asarray(s["std"], np.float32), 1e-6)).astype(np.float32)
+        mean, std = np.asarray(s["mean"], np.float32), np.asarray(s["std"], np.float32)
+        return ((x - mean) / np.maximum(std, 1e-6)).astype(np.float32)
 
     def __call__(self, sample: dict[str, Any]) -> dict[str, Any]:
-        import torch
-
-        meta = json.loads(sample["json"])
-        frames = [decode_image(sample[k]) for k in sorted(k for k in sample if _FRAME.match(k))]
+        got = decode_members(sample, f"{sample.get('__url__', 'shard')}: sample {sample.get('__key__')!r}")
+        meta, frames, state, action = got["meta"], got["frames"], got["state"], got["action"]
         d, K = len(frames), int(meta["stride"])
         if d != self.d:
-            raise ValueError(f"{meta['sample_key']}: {d} frames, the decoder expects {self.d}")
+            raise ShardDataError(f"{meta['sample_key']}: {d} frames, the decoder expects {self.d}")
         if K > self.kmax:
-            raise ValueError(f"{meta['sample_key']}: stride {K} exceeds max_stride {self.kmax}")
-        state = np.load(io.BytesIO(sample["state.npy"]), allow_pickle=False).astype(np.float32)
-        action = np.load(io.BytesIO(sample["action.npy"]), allow_pickle=False).astype(np.float32)
+            raise ShardDataError(f"{meta['sample_key']}: stride {K} exceeds max_stride {self.kmax}")
         ds_, da_ = state.shape[1], action.shape[1]
         if ds_ > self.ds or da_ > self.da:
-            raise ValueError(f"{meta['sample_key']}: state/action dims {ds_}/{da_} exceed {self.ds}/{self.da}")
+            raise ShardDataError(f"{meta['sample_key']}: state/action dims {ds_}/{da_} exceed {self.ds}/{self.da}")
         state = self._norm(meta["dataset_id"], "state", state)
         action = self._norm(meta["dataset_id"], "action", action)
         S = (self.d - 1) * self.kmax + 1
@@ -110,7 +110,7 @@ class SampleDecoder:
             frame_states[:, :ds_] = state[np.arange(self.d) * K]
         has = bool(meta["has_proprio"])
         return dict(
-            video=torch.from_numpy(np.stack(frames)), states=torch.from_numpy(states),
+            video=torch.from_numpy(frames), states=torch.from_numpy(states),
             actions=torch.from_numpy(actions), frame_states=torch.from_numpy(frame_states),
             future_states=torch.from_numpy(fs), future_actions=torch.from_numpy(fa),
             future_mask=torch.from_numpy(np.ascontiguousarray(valid & has)),
@@ -122,10 +122,26 @@ class SampleDecoder:
             language=meta["language"])
 
 
-def mixture_dataset(mixture_dir: str, split: str = "train", normalise: bool = False, **kw):
-    """``wds.WebDataset`` over a split's shards, mapped through :class:`SampleDecoder`."""
-    import webdataset as wds
+def open_shards(items: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+    """webdataset stage: ``dict(url=...)`` -> ``dict(url=..., stream=...)``, each shard opened through
+    :mod:`pipeline.storage` (see the module docstring) and held until the tar expander has read it."""
+    for item in items:
+        url = item["url"]
+        with storage.local_copy(url) as path, open(path, "rb") as stream:
+            yield dict(item, stream=stream)
 
-    kw.setdefault("shardshuffle", False)
-    kw.setdefault("empty_check", False)
-    return wds.WebDataset(shard_urls(mixture_dir, split), **kw).map(SampleDecoder.from_manifest(mixture_dir, normalise))
+
+def shard_samples(items: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+    """webdataset stage: shard URLs -> raw samples (``tarfile_to_samples`` with our opener)."""
+    return group_by_keys(tar_file_expander(open_shards(items)))
+
+
+def mixture_dataset(mixture_dir: str, split: str = "train", normalise: bool = False, *, shardshuffle: int = 0,
+                    seed: int = 0) -> wds.DataPipeline:
+    """A split's samples, decoded (an IterableDataset for a torch DataLoader): shards in manifest order
+    (``shardshuffle`` > 0: shuffled with a buffer of that many, seeded), split by node (torch.distributed)
+    and by DataLoader worker."""
+    stages: list[Any] = [wds.SimpleShardList(shard_urls(mixture_dir, split)), wds.split_by_node, wds.split_by_worker]
+    if shardshuffle:
+        stages.append(wds.shuffle(shardshuffle, seed=seed))
+    return wds.DataPipeline(*stages, shard_samples, wds.map(SampleDecoder.from_manifest(mixture_dir, normalise)))

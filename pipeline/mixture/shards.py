@@ -1,35 +1,52 @@
-"""WebDataset shard writing: one tar per shard, byte-identical for the same inputs.
+"""WebDataset shard writing: one tar per shard, byte-identical for the same inputs, as a work unit.
 
-Per sample (key ``<dataset_index>_<episode_id>_<t0>_r<rep>``, no dots):
+A sample's members are :mod:`pipeline.mixture.codec`'s (frames, state.npy, action.npy, json; key
+``<dataset_index>_<episode_id>_<t0>_r<rep>``). Determinism: tar headers carry mtime 0, uid/gid 0,
+uname/gname "villax", mode 0444 (USTAR); the codec's bytes are canonical. The tar is written to a local
+file (``storage.atomic_local_path``: renamed into place locally, uploaded when complete to an object
+store), its sha256 computed while writing; its member index (``codec.member_index``) is written beside
+it. :class:`ShardWork` is one shard as a work unit (:mod:`pipeline.engine`): its marker, written after
+both files, lists them with the shard's sha256 and counts.
 
-    000.jpg ... 007.jpg   the d_t frames (or .png) at the spec's resolution, RGB
-    state.npy             float32 [(d_t-1)K+1, Ds]: states of steps t0 ... t0+(d_t-1)K (Ds = 0: none)
-    action.npy            float32 [(d_t-1)K, Da]:   actions of steps t0 ... t0+(d_t-1)K-1 (Da = 0: none)
-    json                  metadata (schema: shard_sample), keys sorted
-
-Determinism: tar headers carry mtime 0, uid/gid 0, uname/gname "villax", mode 0444 (USTAR); npy and
-json bytes are canonical; JPEG/PNG come from OpenCV with fixed parameters. The tar is written to a
-temporary name and renamed into place when complete (``storage.atomic_local_path``); its sha256 is
-computed while writing. Memory: one sample's frames at a time plus the shard's step rows.
+Requests per shard on an object store do not grow with its samples: each steps part a shard needs is
+read once (only its episodes' rows), each video once (:func:`pipeline.storage.local_copy`, held while
+the shard needs it, within half the cache's budget), and the shard, its index and its marker are one
+upload each. Memory: one
+sample's frames at a time plus the shard's step rows. A sample whose steps or video are bad (content)
+is left out and reported; a storage failure fails the shard (and the build) loudly.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
-import io
-import json
+import os
 import sys
-from collections import Counter, defaultdict
+from collections import Counter, OrderedDict, defaultdict
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow.compute as pc
 
-from pipeline import schema, storage
-from pipeline.errors import BadInput
+import pipeline.frames
+import pipeline.video.decode
+from pipeline import __version__, schema, storage
+from pipeline.engine import Counts, UnitOutcome, WorkUnit
+from pipeline.errors import BadInput, SchemaError
+from pipeline.fingerprint import bytes_digest, fingerprint
+from pipeline.frames import read_episode_frames
+from pipeline.layout import MixtureLayout
+from pipeline.mixture import codec
+from pipeline.mixture.draws import SplitShards
+from pipeline.storage.cache import cache_budget
+from pipeline.store import EpisodeStore
 
 SHARD_FORMAT_VERSION = "1"
 TAR_USER = "villax"
+
+Steps = dict[tuple[str, str], "tuple[np.ndarray | None, np.ndarray | None] | BadInput"]
 
 
 class _HashingWriter:
@@ -47,51 +64,27 @@ class _HashingWriter:
         self.raw.flush()
 
 
-def npy_bytes(arr: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
-    return buf.getvalue()
-
-
-def encode_image(frame: np.ndarray, encoding: str, quality: int) -> bytes:
-    import cv2
-
-    bgr = cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)
-    if encoding == "jpeg":
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    else:
-        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
-    if not ok:
-        raise BadInput("encode_failed", f"cannot encode a {frame.shape} frame as {encoding}")
-    return buf.tobytes()
-
-
 def frame_indices(t0: int, clip_frames: int, stride: int) -> list[int]:
     return [int(t0 + j * stride) for j in range(clip_frames)]
 
 
-def load_steps(root: str, samples: list[dict[str, Any]]) -> dict[tuple[str, str], tuple[np.ndarray | None, np.ndarray | None]]:
+# ------------------------------------------------------------------------------------------ inputs
+def load_steps(root: str, samples: list[dict[str, Any]]) -> Steps:
     """States/actions [num_steps, D] of every episode the shard needs, reading each step part once
-    (only the needed episodes' rows)."""
-    import pyarrow.compute as pc
-    import pyarrow.parquet as pq
-
-    from pipeline.store import EpisodeStore
-
+    (only the needed episodes' rows). A part that is missing or unreadable fails its samples (content);
+    a storage failure propagates."""
     store = EpisodeStore(root)
     need: dict[tuple[str, str], set[str]] = defaultdict(set)
     for s in samples:
         if s["has_state"] or s["has_action"]:
             need[(s["dataset_id"], s["ingest_unit"])].add(s["episode_id"])
-    out: dict[tuple[str, str], Any] = {}
+    out: Steps = {}
     for (ds, unit), eids in sorted(need.items()):
         uri = store.part_uri(ds, "steps", unit)
         try:
-            fs, path = storage.filesystem(uri)
-            schema.check_metadata(pq.read_schema(path, filesystem=fs).metadata or {}, "step", uri)
-            t = pq.read_table(path, filesystem=fs, columns=["episode_id", "step_index", "state", "action"],
-                              filters=pc.field("episode_id").isin(sorted(eids)))
-        except Exception as exc:   # a missing or unreadable part fails its samples, not the shard
+            t = schema.read(uri, "step", columns=["episode_id", "step_index", "state", "action"],
+                            filters=pc.field("episode_id").isin(sorted(eids)))
+        except (SchemaError, FileNotFoundError) as exc:
             for e in eids:
                 out[(ds, e)] = BadInput("unreadable_steps", f"{uri}: {exc}", uri, e)
             continue
@@ -121,6 +114,53 @@ def _episode_arrays(part, uri: str, eid: str) -> Any:
     return arrs[0], arrs[1]
 
 
+class _ShardVideos:
+    """The videos a shard reads, each fetched once (a local path as it is; a remote file through the node's
+    bounded cache) and held while the shard needs it, so reading a clip costs no request. What is held
+    stays under half the cache's budget: beyond it the least recently used video is let go (a later
+    clip of it finds it in the cache, or fetches it again)."""
+
+    def __init__(self):
+        self.held: OrderedDict[str, tuple[contextlib.ExitStack, int]] = OrderedDict()
+        self.local: dict[str, str | BadInput] = {}     # every video seen: its local path, or why it has none
+        self.budget = cache_budget() // 2
+
+    def _fetch(self, uri: str, episode_id: str) -> str:
+        if uri in self.held:
+            self.held.move_to_end(uri)
+        elif not isinstance(self.local.get(uri), BadInput):
+            stack = contextlib.ExitStack()
+            try:
+                path = stack.enter_context(storage.local_copy(uri))
+            except FileNotFoundError:    # a missing video is bad data; one that cannot be fetched is not
+                self.local[uri] = BadInput("missing_file", f"{uri}: video file not found", uri, episode_id)
+            else:
+                self.local[uri] = path
+                self.held[uri] = (stack, os.path.getsize(path) if storage.is_remote(uri) else 0)
+                while len(self.held) > 1 and sum(n for _, n in self.held.values()) > self.budget:
+                    self.held.popitem(last=False)[1][0].close()
+        got = self.local[uri]
+        if isinstance(got, BadInput):
+            raise got
+        return got
+
+    def episode(self, ep: dict[str, Any]) -> dict[str, Any]:
+        """The episode with its video refs pointing at the local copies."""
+        return dict(ep, videos=[dict(v, uri=self._fetch(v["uri"], ep["episode_id"])) for v in ep["videos"]])
+
+    def named(self, message: str) -> str:
+        """A decoder's message, naming the store's URIs rather than the local copies."""
+        for uri, local in self.local.items():
+            if isinstance(local, str) and local != uri:
+                message = message.replace(local, uri)
+        return message
+
+    def close(self) -> None:
+        while self.held:
+            self.held.popitem()[1][0].close()
+
+
+# ------------------------------------------------------------------------------------------ one sample
 def sample_record(s: dict[str, Any], mixture: str, split: str) -> dict[str, Any]:
     """The JSON metadata of a sample, validated against the shard_sample schema."""
     rec = dict(sample_key=s["key"], mixture=mixture, split=split, dataset_id=s["dataset_id"],
@@ -133,90 +173,95 @@ def sample_record(s: dict[str, Any], mixture: str, split: str) -> dict[str, Any]
     return schema.validate_record(rec, "shard_sample", f"sample {s['key']}")
 
 
-def encode_sample(s: dict[str, Any], steps: dict, image: dict[str, Any], mixture: str, split: str,
-                  frames: np.ndarray | None = None) -> dict[str, bytes | str]:
-    """One sample's tar members. ``frames`` (uint8 [d_t, H, W, 3]) may be given, else they are decoded."""
-    from pipeline.frames import read_episode_frames
-
+def sample_members(s: dict[str, Any], steps: Steps, image: dict[str, Any], mixture: str,
+                   split: str) -> dict[str, bytes | str]:
+    """One sample's tar members (frames decoded from its episode's video at the spec's size)."""
     d, K, t0 = s["clip_frames"], s["stride"], int(s["t0"])
-    idx = frame_indices(t0, d, K)
-    size = tuple(image["size"])
-    if frames is None:
-        frames = read_episode_frames(s["episode"], idx, camera=s["camera"], size=size)
-    if frames.shape[1:3] != size:
-        from pipeline.video.decode import _resize
-
-        frames = np.stack([_resize(f, size) for f in frames])
+    frames = read_episode_frames(s["episode"], frame_indices(t0, d, K), camera=s["camera"], size=tuple(image["size"]))
     span = (d - 1) * K + 1
     got = steps.get((s["dataset_id"], s["episode_id"]))
     if isinstance(got, BadInput):
         raise got
     if got is None and (s["has_state"] or s["has_action"]):
-        raise BadInput("missing_steps", f"episode {s['episode_id']} has state/action but no step rows", "", s["episode_id"])
+        raise BadInput("missing_steps", f"episode {s['episode_id']} has state/action but no step rows", "",
+                       s["episode_id"])
     st, ac = got if got is not None else (None, None)
     state = st[t0:t0 + span] if st is not None else np.zeros((span, 0), np.float32)
     action = ac[t0:t0 + span - 1] if ac is not None else np.zeros((span - 1, 0), np.float32)
     if len(state) != span or len(action) != span - 1:
-        raise BadInput("short_steps", f"episode {s['episode_id']}: step table has {len(st) if st is not None else 0} rows, "
+        rows = len(st) if st is not None else 0
+        raise BadInput("short_steps", f"episode {s['episode_id']}: step table has {rows} rows, "
                        f"clip needs steps {t0}..{t0 + span - 1}", "", s["episode_id"])
-    s = dict(s, state_dim=int(state.shape[1]), action_dim=int(action.shape[1]))
-    rec = sample_record(s, mixture, split)
-    ext = "jpg" if image["encoding"] == "jpeg" else "png"
-    out: dict[str, bytes | str] = {"__key__": s["key"]}
-    for j, f in enumerate(frames):
-        out[f"{j:03d}.{ext}"] = encode_image(f, image["encoding"], image["quality"])
-    out["state.npy"] = npy_bytes(state.astype(np.float32))
-    out["action.npy"] = npy_bytes(action.astype(np.float32))
-    out["json"] = json.dumps(rec, sort_keys=True, separators=(",", ":")).encode()
-    return out
+    rec = sample_record(dict(s, state_dim=int(state.shape[1]), action_dim=int(action.shape[1])), mixture, split)
+    try:
+        return codec.encode_members(s["key"], frames, state, action, rec, image["encoding"], image["quality"])
+    except ValueError as exc:   # a frame the encoder refuses
+        raise BadInput("encode_failed", str(exc), "", s["episode_id"]) from exc
 
 
-def write_shard(uri: str, samples: list[dict[str, Any]], *, root: str, image: dict[str, Any], mixture: str,
-                split: str) -> dict[str, Any]:
-    """Write one tar; a sample that cannot be read is left out and reported (never a half-written tar)."""
-    import webdataset as wds
-
+# ------------------------------------------------------------------------------------------ one shard
+def write_shard(uri: str, index_uri: str, samples: list[dict[str, Any]], *, root: str, image: dict[str, Any],
+                mixture: str, split: str) -> dict[str, Any]:
+    """Write one tar and its member index; a sample that cannot be read is left out and reported (never a
+    half-written tar). Returns the shard's facts (samples, bytes, sha256, per-dataset counts, errors)."""
     steps = load_steps(root, samples)
     errors: list[str] = []
     per_dataset: Counter = Counter()
-    written = 0
-    with storage.atomic_local_path(uri) as tmp:
-        with open(tmp, "wb") as raw:
-            hw = _HashingWriter(raw)
-            tw = wds.TarWriter(hw, user=TAR_USER, group=TAR_USER, mode=0o444, mtime=0, encoder=False)
-            for s in samples:
-                try:
-                    member = encode_sample(s, steps, image, mixture, split)
-                except (BadInput, IndexError) as exc:
-                    errors.append(f"{s['dataset_id']}/{s['episode_id']}@{s['t0']}: {exc}")
-                    continue
-                tw.write(member)
-                per_dataset[s["dataset_id"]] += 1
-                written += 1
-            tw.close()
-    return dict(path=uri, num_samples=written, bytes=hw.bytes, sha256=hw.sha.hexdigest(),
-                per_dataset=dict(per_dataset), errors=errors)
+    videos = _ShardVideos()
+    with contextlib.closing(videos):
+        with storage.atomic_local_path(uri) as tmp:
+            with open(tmp, "wb") as raw:
+                hw = _HashingWriter(raw)
+                tw = codec.ShardTarWriter(hw, user=TAR_USER)
+                for s in samples:
+                    try:
+                        member = sample_members(dict(s, episode=videos.episode(s["episode"])), steps, image, mixture,
+                                                split)
+                    except (BadInput, IndexError) as exc:
+                        errors.append(f"{s['dataset_id']}/{s['episode_id']}@{s['t0']}: {videos.named(str(exc))}")
+                        continue
+                    tw.write(member)
+                    per_dataset[s["dataset_id"]] += 1
+                tw.close()
+            sha256 = hw.sha.hexdigest()
+            index = codec.member_index(tmp, uri, hw.bytes, sha256)
+    storage.write_text(index_uri, index)
+    return dict(num_samples=sum(per_dataset.values()), bytes=hw.bytes, sha256=sha256, per_dataset=dict(per_dataset),
+                errors=errors)
 
 
 @lru_cache(maxsize=1)
 def code_hash() -> str:
-    """Hash of the code that decides a shard's bytes (this module, frame reading, video decoding)."""
-    import pipeline.frames
-    import pipeline.video.decode
-
-    h = hashlib.sha256(SHARD_FORMAT_VERSION.encode())
-    for mod in (sys.modules[__name__], pipeline.frames, pipeline.video.decode):
-        h.update(Path(mod.__file__).read_bytes())
-    return h.hexdigest()[:16]
+    """Hash of the code that decides a shard's bytes (this module, the codec, frame reading, video decoding)."""
+    mods = (sys.modules[__name__], codec, pipeline.frames, pipeline.video.decode)
+    return fingerprint(SHARD_FORMAT_VERSION, [bytes_digest(Path(m.__file__).read_bytes()) for m in mods])
 
 
 def shard_fingerprint(samples: list[dict[str, Any]], image: dict[str, Any], mixture: str, split: str) -> str:
     """What a shard's bytes depend on besides the stored data: its samples (with their episodes'
     video refs), the image settings, the writing code. A rebuild reuses a shard whose marker matches."""
-    from pipeline import __version__
+    rows = [[{k: v for k, v in s.items() if k != "episode"}, s["episode"]["videos"]] for s in samples]
+    return fingerprint(code_hash(), __version__, mixture, split, image, rows, length=32)
 
-    h = hashlib.sha256(json.dumps([code_hash(), __version__, mixture, split, image], sort_keys=True).encode())
-    for s in samples:
-        h.update(json.dumps({k: v for k, v in s.items() if k != "episode"}, sort_keys=True, default=str).encode())
-        h.update(json.dumps(s["episode"]["videos"], sort_keys=True, default=str).encode())
-    return h.hexdigest()[:32]
+
+@dataclass(frozen=True)
+class ShardWork:
+    """Writing one shard as a work unit (a Ray task): ``unit.payload`` = (split, k). The split's
+    :class:`SplitShards` travel with the work once (Ray's object store), not with every unit."""
+
+    root: str
+    mixture_dir: str
+    image: dict[str, Any]
+    mixture: str
+    shards: dict[str, SplitShards]
+
+    def __call__(self, unit: WorkUnit) -> UnitOutcome:
+        split, k = unit.payload
+        samples = self.shards[split].samples(k)
+        layout = MixtureLayout(self.mixture_dir)
+        uri, index_uri = layout.shard(unit.id), layout.shard_index(unit.id)
+        info = write_shard(uri, index_uri, samples, root=self.root, image=self.image, mixture=self.mixture, split=split)
+        n = info["num_samples"]
+        return UnitOutcome(files={"shards": [uri], "index": [index_uri]},
+                           counts=Counts(read=len(samples), written=n, dropped=len(samples) - n),
+                           details=dict(info, split=split), items=n)

@@ -80,7 +80,8 @@ class DatasetEntry(BaseModel):
     weight: float = Field(ge=0, description="relative weight (percent when weights_sum is 100)")
     fraction: float = Field(default=1.0, gt=0, le=1, description="fraction of the dataset's episodes to use")
     stride: int | None = Field(default=None, ge=1, description="frame stride K; default: the registry's")
-    hop: int | None = Field(default=None, ge=1, description="steps between clip starts; default: the clip span (d_t-1)K")
+    hop: int | None = Field(default=None, ge=1,
+                            description="steps between clip starts; default: the clip span (d_t-1)K")
     cameras: list[str] | None = Field(default=None, description="camera preference; default: the registry's")
     max_clips: int | None = Field(default=None, ge=1, description="cap on the clips taken from this dataset")
 
@@ -101,7 +102,8 @@ class MixtureSpec(BaseModel):
     clip_frames: int = Field(default=8, ge=2, le=64, description="d_t")
     weighting: Literal["explicit", "by_size"] = "explicit"
     weights_sum: float | None = Field(default=None, gt=0)
-    weights_tolerance: float | None = Field(default=None, ge=0, description="allowed |sum - weights_sum|; default 1e-6 x weights_sum")
+    weights_tolerance: float | None = Field(default=None, ge=0,
+                                            description="allowed |sum - weights_sum|; default 1e-6 x weights_sum")
     total_clips: int | Literal["auto"] = "auto"
     shard_samples: int = Field(default=1000, ge=1, description="samples per shard (at most)")
     segments: Literal["quality", "whole_episodes"] = Field(
@@ -151,7 +153,8 @@ def _loc(doc: Any, loc: tuple) -> str:
     out, node = "", doc
     for part in loc:
         if isinstance(part, int):
-            name = node[part].get("dataset_id") if isinstance(node, list) and part < len(node) and isinstance(node[part], dict) else None
+            item = node[part] if isinstance(node, list) and part < len(node) else None
+            name = item.get("dataset_id") if isinstance(item, dict) else None
             out += f"[{part}]" + (f" ({name})" if name else "")
             node = node[part] if isinstance(node, list) and part < len(node) else None
         else:
@@ -181,7 +184,8 @@ def parse_spec(text: str, path: str = "<spec>", registry=None) -> MixtureSpec:
     seen: dict[str, int] = {}
     for i, e in enumerate(spec.datasets):
         if e.dataset_id in seen:
-            raise ConfigError(path, f"datasets[{i}] ({e.dataset_id}).dataset_id", f"listed twice (also datasets[{seen[e.dataset_id]}])")
+            raise ConfigError(path, f"datasets[{i}] ({e.dataset_id}).dataset_id",
+                              f"listed twice (also datasets[{seen[e.dataset_id]}])")
         seen[e.dataset_id] = i
     total = sum(e.weight for e in spec.datasets)
     if total <= 0:
@@ -194,12 +198,14 @@ def parse_spec(text: str, path: str = "<spec>", registry=None) -> MixtureSpec:
     if registry is not None:
         for i, e in enumerate(spec.datasets):
             if e.dataset_id not in registry:
-                close = [d for d in registry.datasets if e.dataset_id.lower() in d.lower() or d.lower() in e.dataset_id.lower()][:5]
+                want = e.dataset_id.lower()
+                close = [d for d in registry.datasets if want in d.lower() or d.lower() in want][:5]
                 hint = f" (did you mean: {', '.join(close)})" if close else ""
                 raise ConfigError(path, f"datasets[{i}].dataset_id", f"unknown dataset '{e.dataset_id}'{hint}")
             cams = registry.get(e.dataset_id).cameras
             if e.cameras is not None and not e.cameras:
-                raise ConfigError(path, f"datasets[{i}] ({e.dataset_id}).cameras", "empty list (omit it for the registry's)")
+                raise ConfigError(path, f"datasets[{i}] ({e.dataset_id}).cameras",
+                                  "empty list (omit it for the registry's)")
             if e.cameras and cams and not set(e.cameras) & set(cams):
                 raise ConfigError(path, f"datasets[{i}] ({e.dataset_id}).cameras",
                                   f"none of {e.cameras} is a camera of '{e.dataset_id}' (registry: {cams})")

@@ -15,9 +15,14 @@ O(dims x BINS), independent of the number of steps.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from pipeline import schema
+from pipeline.store import EpisodeStore
 
 BINS = 2048
 QUANTILES = {"q01": 0.01, "q99": 0.99}
@@ -107,7 +112,7 @@ def _summary(m: Moments, h: Histogram | None) -> dict[str, Any]:
     return d
 
 
-def compute_stats(batches: "callable", bins: int = BINS) -> dict[str, Any]:
+def compute_stats(batches: Callable[[], Iterable[dict[str, np.ndarray | None]]], bins: int = BINS) -> dict[str, Any]:
     """Two streaming passes over ``batches()`` (a callable returning an iterable of {'state': [n, Ds],
     'action': [n, Da]} arrays). Returns {'state': {...}, 'action': {...}} (None where absent)."""
     moments: dict[str, Moments] = {}
@@ -129,10 +134,8 @@ def compute_stats(batches: "callable", bins: int = BINS) -> dict[str, Any]:
             for key in ("state", "action")}
 
 
-def stack_lists(values: Iterable[Any]) -> np.ndarray | None:
+def stack_lists(values: pa.Array | pa.ChunkedArray) -> np.ndarray | None:
     """A list<float32> Arrow column (no nulls) -> float32 [n, d]."""
-    import pyarrow as pa
-
     col = values.combine_chunks() if isinstance(values, pa.ChunkedArray) else values
     if len(col) == 0:
         return None
@@ -140,26 +143,18 @@ def stack_lists(values: Iterable[Any]) -> np.ndarray | None:
     return flat.reshape(len(col), -1) if len(flat) else np.zeros((len(col), 0), np.float32)
 
 
-def dataset_stats(root: str, dataset_id: str, segments, episode_ids: set[str], bins: int = BINS) -> dict[str, Any]:
+def dataset_stats(root: str, dataset_id: str, segments: pa.Table, episode_ids: set[str],
+                  bins: int = BINS) -> dict[str, Any]:
     """Statistics over every stored step inside a kept segment of the given episodes (the mixture uses
-    the train-split episodes selected by ``fraction``), reading the step parts one at a time."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-    import pyarrow.parquet as pq
-
-    from pipeline import storage
-    from pipeline.store import EpisodeStore
-
+    the train-split episodes selected by ``fraction``), reading the committed step parts one at a time."""
     parts = EpisodeStore(root).files(dataset_id, "steps")
-    segs = segments.filter(pc.is_in(segments["episode_id"], pa.array(sorted(episode_ids), pa.string()))) \
-        .select(["episode_id", "start_step", "end_step"])
     wanted = pa.array(sorted(episode_ids), pa.string())
+    segs = segments.filter(pc.is_in(segments["episode_id"], wanted)).select(["episode_id", "start_step", "end_step"])
 
-    def batches():
+    def batches() -> Iterator[dict[str, np.ndarray | None]]:
         for uri in parts:
-            fs, path = storage.filesystem(uri)
-            t = pq.read_table(path, filesystem=fs, columns=["episode_id", "step_index", "state", "action"],
-                              filters=pc.field("episode_id").isin(wanted))
+            t = schema.read(uri, "step", columns=["episode_id", "step_index", "state", "action"],
+                            filters=pc.field("episode_id").isin(wanted))
             if not len(t):
                 continue
             keys = t.select(["episode_id", "step_index"]).append_column("_row", pa.array(np.arange(len(t)), pa.int64()))

@@ -1,4 +1,4 @@
-"""Quality metrics: pure functions on small frames and arrays, and a streaming per-episode scorer.
+"""Quality metrics: pure functions on small frames and arrays.
 
 Everything visual is computed on frames downscaled to a fixed *analysis size* (short side
 ``Analysis.short_side``, never upscaled; :func:`downscale`), so thresholds mean the same for every
@@ -17,14 +17,16 @@ source resolution:
 * perceptual hashes: ``imagehash.phash`` (64-bit DCT hash) of a few evenly spaced frames.
 
 Per-frame values are kept as float32 arrays (tens of bytes per frame); decisions are made later from
-them (:mod:`pipeline.quality.decide`), so changing a threshold never needs a second decode.
+them (:mod:`pipeline.quality.decide`), so changing a threshold never needs a second decode. The
+streaming per-episode scorer that applies these functions to decoded frames is
+:mod:`pipeline.quality.scorer`.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from typing import Any, Sequence
 
+import cv2
 import numpy as np
 
 # bumped when a metric's definition changes: part of the pass-1 fingerprint
@@ -49,8 +51,6 @@ def downscale(frame: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 
     A direct INTER_AREA resize by a non-integer factor is 5-7x slower (480p -> 128 px: ~1 ms vs ~0.15 ms
     here) and would cost more than all metrics together."""
-    import cv2
-
     h, w = hw
     x = frame
     while x.shape[0] >= 2 * h and x.shape[1] >= 2 * w:
@@ -63,23 +63,17 @@ def downscale(frame: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 # --- per-frame functions ------------------------------------------------------------------------
 def to_luma(frame_rgb: np.ndarray) -> np.ndarray:
     """uint8 [H, W] BT.601 luma of an RGB uint8 frame."""
-    import cv2
-
     return cv2.cvtColor(np.ascontiguousarray(frame_rgb), cv2.COLOR_RGB2GRAY)
 
 
 def laplacian_variance(gray: np.ndarray) -> float:
     """Variance of the 3x3 Laplacian: the classic focus measure (Pech-Pacheco et al. 2000)."""
-    import cv2
-
     _, sd = cv2.meanStdDev(cv2.Laplacian(gray, cv2.CV_16S))
     return float(sd[0, 0]) ** 2
 
 
 def luma_stats(gray: np.ndarray, dark_level: int, bright_level: int) -> tuple[float, float, float, float]:
     """(mean, std, fraction of pixels < dark_level, fraction > bright_level)."""
-    import cv2
-
     mean, sd = cv2.meanStdDev(gray)
     n = gray.size
     dark = np.count_nonzero(gray < dark_level) / n
@@ -89,8 +83,6 @@ def luma_stats(gray: np.ndarray, dark_level: int, bright_level: int) -> tuple[fl
 
 def frame_difference(a: np.ndarray, b: np.ndarray) -> float:
     """Mean absolute difference of two uint8 luma frames (0-255)."""
-    import cv2
-
     return float(cv2.norm(a, b, cv2.NORM_L1)) / a.size
 
 
@@ -106,8 +98,6 @@ class MotionEstimator:
         self._levels: int | None = None
 
     def prepare(self, gray: np.ndarray) -> np.ndarray:
-        import cv2
-
         if self._levels is None:
             s = min(gray.shape[:2])
             self._levels = max(0, int(round(math.log2(s / self.short_side)))) if s > self.short_side else 0
@@ -121,8 +111,6 @@ class MotionEstimator:
 
     def shift(self, prev: np.ndarray, cur: np.ndarray) -> tuple[float, float]:
         """(dx, dy) in percent of the short side per frame, between two :meth:`prepare` outputs."""
-        import cv2
-
         (dx, dy), _ = cv2.phaseCorrelate(prev, cur, self._window)
         scale = 100.0 / min(prev.shape)
         return float(dx) * scale, float(dy) * scale
@@ -138,8 +126,11 @@ class CutDetector:
 
     def __init__(self, fps: float, kind: str = "adaptive", threshold: float = 27.0,
                  adaptive_threshold: float = 3.0, min_scene_s: float = 0.5, short_side: int = 64, every: int = 1):
+        # local: PySceneDetect costs 0.3 s to import (measured), and only measuring workers need it
+        from scenedetect.common import FrameTimecode
         from scenedetect.detectors import AdaptiveDetector, ContentDetector
 
+        self._timecode = FrameTimecode
         self.every = max(1, int(every))
         self.fps = (float(fps) if fps and fps > 0 else 30.0) / self.every
         min_len = max(1, int(round(min_scene_s * self.fps)))
@@ -156,9 +147,6 @@ class CutDetector:
         self._size: tuple[int, int] | None = None
 
     def add(self, index: int, frame_rgb: np.ndarray) -> None:
-        import cv2
-        from scenedetect.common import FrameTimecode
-
         if index % self.every:
             return
         if self._size is None:
@@ -167,14 +155,13 @@ class CutDetector:
         small = frame_rgb if frame_rgb.shape[:2] == (h, w) else downscale(frame_rgb, (h, w))
         bgr = cv2.cvtColor(small, cv2.COLOR_RGB2BGR)
         j = index // self.every
-        self._cuts.extend(int(c.frame_num) for c in self.detector.process_frame(FrameTimecode(j, fps=self.fps), bgr))
+        self._cuts.extend(int(c.frame_num) for c in self.detector.process_frame(self._timecode(j, fps=self.fps), bgr))
         self._last = j
 
     def cuts(self, diff: np.ndarray | None = None) -> list[int]:
-        from scenedetect.common import FrameTimecode
-
         if self._last >= 0:
-            self._cuts.extend(int(c.frame_num) for c in self.detector.post_process(FrameTimecode(self._last, fps=self.fps)))
+            last = self._timecode(self._last, fps=self.fps)
+            self._cuts.extend(int(c.frame_num) for c in self.detector.post_process(last))
         out = set()
         for j in {c for c in self._cuts if c > 0}:
             hi = j * self.every
@@ -202,7 +189,7 @@ def detect_cuts(frames: Sequence[np.ndarray] | np.ndarray, fps: float, **kwargs:
 # --- perceptual hashes --------------------------------------------------------------------------
 def phash(gray: np.ndarray) -> int:
     """64-bit imagehash.phash of a luma frame, as a signed int64-compatible Python int."""
-    import cv2
+    # local: imagehash (with PIL and scipy) costs 0.13 s to import (measured); only measuring workers need it
     import imagehash
     from PIL import Image
 
@@ -311,7 +298,8 @@ def robust_stats(samples: np.ndarray) -> dict[str, np.ndarray]:
     d = x.shape[1]
     if not len(x):
         z = np.zeros(d)
-        return dict(median=z, lo=z, hi=z, scale=np.ones(d), abs_q90=np.ones(d), varying=np.zeros(d, bool), n=np.array(0))
+        return dict(median=z, lo=z, hi=z, scale=np.ones(d), abs_q90=np.ones(d), varying=np.zeros(d, bool),
+                    n=np.array(0))
     med = np.median(x, axis=0)
     mad = np.median(np.abs(x - med), axis=0)
     lo, hi = np.percentile(x, 1, axis=0), np.percentile(x, 99, axis=0)
@@ -360,115 +348,3 @@ def near_zero_actions(actions: np.ndarray, abs_q90: np.ndarray, rel: float, mode
     else:
         base = zero | unchanged
     return base & grip_still & np.isfinite(a).all(axis=1)
-
-
-# --- the streaming scorer -------------------------------------------------------------------------
-@dataclass
-class EpisodeScores:
-    """What one pass over an episode's frames yields (per-frame arrays, cuts, hashes)."""
-
-    num_frames: int
-    width: int
-    height: int
-    frames: dict[str, np.ndarray]            # FRAME_FIELDS -> float32 [num_frames] (NaN = not computed)
-    cuts: list[int] | None                   # None: cut detection off
-    hash_positions: list[int] = field(default_factory=list)
-    hashes: list[int] = field(default_factory=list)
-    analysis_hw: tuple[int, int] = (0, 0)
-
-
-class FrameScorer:
-    """Feed frames in order (``add``), then ``finish()``; holds only the previous frame.
-
-    ``expected`` is the number of frames the episode should have (hash positions are spread over it).
-    """
-
-    def __init__(self, expected: int, fps: float, analysis):
-        self.a = analysis
-        self.expected = max(1, int(expected))
-        self.n = 0
-        self.width = self.height = 0
-        self._hw: tuple[int, int] | None = None
-        self._vals = {k: [] for k in FRAME_FIELDS}
-        self._prev_gray = None
-        self._prev_small = None
-        self._motion = MotionEstimator(analysis.motion_short_side)
-        self._cut = (CutDetector(fps, analysis.cut_detector, analysis.cut_threshold, analysis.cut_adaptive_threshold,
-                                 analysis.cut_min_scene_s, analysis.cut_short_side, analysis.cut_every)
-                     if analysis.detect_cuts else None)
-        self._hash_at = set(hash_positions(self.expected, analysis.hash_frames))
-        self._hash_pos: list[int] = []
-        self._hashes: list[int] = []
-
-    def set_native_size(self, height: int, width: int) -> None:
-        """Declare the video's native size (when frames are downscaled before :meth:`add`)."""
-        self.height, self.width = int(height), int(width)
-        self._hw = analysis_size(self.height, self.width, self.a.short_side)
-        self._npx = self._hw[0] * self._hw[1]
-
-    @property
-    def analysis_hw(self) -> tuple[int, int] | None:
-        return self._hw
-
-    def add(self, frame_rgb: np.ndarray) -> None:
-        """Score the next frame: native size (downscaled here) or already at :attr:`analysis_hw`."""
-        import cv2
-
-        i = self.n
-        a = self.a
-        if self._hw is None:
-            self.set_native_size(frame_rgb.shape[0], frame_rgb.shape[1])
-        h, w = self._hw
-        if frame_rgb.shape[0] != h or frame_rgb.shape[1] != w:
-            frame_rgb = downscale(frame_rgb, (h, w))
-        gray = cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2GRAY)
-        v = self._vals
-        if i % a.blur_every == 0:
-            sd = cv2.meanStdDev(cv2.Laplacian(gray, cv2.CV_16S))[1][0, 0]
-            v["blur"].append(float(sd) * float(sd))
-        else:
-            v["blur"].append(math.nan)
-        mean, sd = cv2.meanStdDev(gray)
-        v["luma_mean"].append(float(mean[0, 0]))
-        v["luma_std"].append(float(sd[0, 0]))
-        v["dark_px"].append(np.count_nonzero(gray < a.dark_level) / self._npx)
-        v["bright_px"].append(np.count_nonzero(gray > a.bright_level) / self._npx)
-        prev = self._prev_gray
-        if prev is not None:
-            absd = cv2.absdiff(gray, prev)
-            v["diff"].append(cv2.mean(absd)[0])
-            v["changed_px"].append(cv2.countNonZero(cv2.threshold(absd, a.change_level, 255, cv2.THRESH_BINARY)[1]) / self._npx)
-        else:
-            v["diff"].append(math.nan)
-            v["changed_px"].append(math.nan)
-        k = a.motion_every
-        small = self._motion.prepare(gray) if (i % k == 0 or (i + 1) % k == 0) else None
-        if small is not None and self._prev_small is not None and i % k == 0:
-            dx, dy = self._motion.shift(self._prev_small, small)
-        else:
-            dx = dy = math.nan
-        v["shift_x"].append(dx)
-        v["shift_y"].append(dy)
-        if self._cut is not None:
-            self._cut.add(i, frame_rgb)
-        if i in self._hash_at:
-            self._hash_pos.append(i)
-            self._hashes.append(phash(gray))
-        self._prev_gray = gray
-        self._prev_small = small
-        self.n += 1
-
-    def finish(self) -> EpisodeScores:
-        frames = {k: np.asarray(v, np.float32) for k, v in self._vals.items()}
-        return EpisodeScores(num_frames=self.n, width=self.width, height=self.height, frames=frames,
-                             cuts=self._cut.cuts(frames["diff"]) if self._cut is not None else None,
-                             hash_positions=self._hash_pos, hashes=self._hashes,
-                             analysis_hw=self._hw or (0, 0))
-
-
-def score_frames(frames: Sequence[np.ndarray] | np.ndarray, fps: float, analysis) -> EpisodeScores:
-    """Score an in-memory frame sequence (tests, notebooks); the stage streams frames instead."""
-    sc = FrameScorer(len(frames), fps, analysis)
-    for f in frames:
-        sc.add(f)
-    return sc.finish()

@@ -14,10 +14,21 @@ import io
 import json
 from collections import Counter
 from datetime import datetime, timezone
-from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
+from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
+
+from pipeline import storage, video
+from pipeline.errors import VillaxError
+from pipeline.frames import read_episode_frames, video_ref
+from pipeline.quality import results
+from pipeline.store import EpisodeStore
 
 # (column, label, thresholds in force [(setting, kind)], log-x)
 METRICS: list[tuple[str, str, list[tuple[str, str]], bool]] = [
@@ -39,8 +50,6 @@ COLORS = {"keep": "#4c9a2a", "trim": "#e0a030", "split": "#3a78c2", "drop": "#c0
 
 
 def _png(fig) -> bytes:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
     FigureCanvasAgg(fig)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
@@ -49,8 +58,6 @@ def _png(fig) -> bytes:
 
 def _columns(table) -> dict[str, np.ndarray]:
     """Metric columns of a quality table as float arrays (NaN = null) plus the decision column."""
-    import pyarrow.compute as pc
-
     out = {"decision": np.asarray(table["decision"].to_numpy(zero_copy_only=False))}
     for col, *_ in METRICS:
         c = table[col]
@@ -64,10 +71,6 @@ def metric_figure(dataset_id: str, table, thresholds: dict[str, Any], blur_media
     ``table``: a quality table (pyarrow) or its :func:`_columns`."""
     cols = table if isinstance(table, dict) else _columns(table)
     n_rows = len(cols["decision"])
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Patch
-    from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, NullFormatter
-
     present = [m for m in METRICS if np.isfinite(cols[m[0]]).any()]
     ncol = 3
     nrow = max(1, -(-len(present) // ncol))
@@ -109,7 +112,8 @@ def metric_figure(dataset_id: str, table, thresholds: dict[str, Any], blur_media
             ax.axvline(x, color="red", linestyle="--", linewidth=1.6)
             pos = (np.log(x / x0) / np.log(x1 / x0)) if logx else (x - x0) / (x1 - x0)
             right = pos > 0.6   # label on the side with room
-            ax.annotate(text, xy=(x, 1.0), xycoords=("data", "axes fraction"), xytext=(-3 if right else 3, -12 - 11 * j),
+            ax.annotate(text, xy=(x, 1.0), xycoords=("data", "axes fraction"),
+                        xytext=(-3 if right else 3, -12 - 11 * j),
                         textcoords="offset points", color="red", fontsize=8, ha="right" if right else "left",
                         bbox=dict(boxstyle="square,pad=0.1", fc="white", ec="none", alpha=0.8))
         ax.set_title(label, fontsize=10)
@@ -127,8 +131,6 @@ def metric_figure(dataset_id: str, table, thresholds: dict[str, Any], blur_media
 
 
 def reason_figure(dataset_id: str, decisions: dict[str, int], reasons: dict[str, int]):
-    from matplotlib.figure import Figure
-
     fig = Figure(figsize=(11, max(2.6, 0.32 * (len(reasons) + 2))))
     ax1 = fig.add_subplot(1, 2, 1)
     ds = [d for d in COLORS if decisions.get(d)]
@@ -148,8 +150,6 @@ def reason_figure(dataset_id: str, decisions: dict[str, int], reasons: dict[str,
         ax2.text(0.5, 0.5, "no reasons: every episode kept whole", ha="center", va="center", transform=ax2.transAxes)
         ax2.set_axis_off()
     ax2.set_title("episodes per reason (an episode can have several)", fontsize=11)
-    from matplotlib.ticker import MaxNLocator
-
     for ax in (ax1, ax2):
         ax.tick_params(labelsize=9)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
@@ -177,32 +177,37 @@ def _example_indices(row: dict[str, Any], segs: list[dict[str, Any]]) -> tuple[l
 
 
 def _small_frames(ep: dict[str, Any], idx: list[int], height: int) -> np.ndarray:
-    from pipeline import video
-    from pipeline.frames import read_episode_frames, video_ref
-
     info = video.probe(video_ref(ep)["uri"], check_tail=False)
     h = min(height, info.height)
     w = max(1, int(round(info.width * h / info.height)))      # the stored video's aspect is kept
     return read_episode_frames(ep, idx, size=(h, w))
 
 
+def _twin_frame(twin: dict[str, Any], height: int) -> np.ndarray | None:
+    try:
+        return _small_frames(twin, [int(twin["num_steps"]) // 2], height)[0]
+    except Exception as exc:
+        if storage.is_infrastructure(exc):
+            raise
+        return None
+
+
 def example_strip(ep: dict[str, Any], row: dict[str, Any], segs: list[dict[str, Any]], height: int = 96,
                   twin: dict[str, Any] | None = None):
-    """A figure with a few frames of an episode (for a duplicate, plus the kept twin's middle frame)."""
-    from matplotlib.figure import Figure
+    """A figure with a few frames of an episode (for a duplicate, plus the kept twin's middle frame).
 
+    An episode that cannot be decoded is itself an example: the figure says why. A video that cannot be
+    fetched (a storage failure) raises instead: the report must not show it as bad data."""
     idx, labels = _example_indices(row, segs)
     try:
         frames = list(_small_frames(ep, idx, height))
-        if twin is not None:
-            try:
-                tf = _small_frames(twin, [int(twin["num_steps"]) // 2], height)[0]
-                if tf.shape == frames[0].shape:
-                    frames.append(tf)
-                    labels = [*labels, "kept twin (middle)"]
-            except Exception:
-                pass
-    except Exception as exc:  # an undecodable episode is itself an example; say why instead
+        tf = _twin_frame(twin, height) if twin is not None else None
+        if tf is not None and tf.shape == frames[0].shape:
+            frames.append(tf)
+            labels = [*labels, "kept twin (middle)"]
+    except Exception as exc:
+        if storage.is_infrastructure(exc):
+            raise
         frames, labels = None, [f"cannot decode: {str(exc)[:120]}"]
     fig = Figure(figsize=(1.9 * max(1, len(idx)) + 0.2, 1.9))
     if frames is None:
@@ -231,118 +236,132 @@ def _fmt(v: Any) -> str:
     return html.escape(str(v))
 
 
-def render_report(root: str, out: str, datasets: list[str] | None = None, examples: int = 3,
-                  png_dir: str | None = None) -> dict[str, Any]:
-    """Write the HTML report; returns a summary (datasets, image count, bytes)."""
-    from pipeline import quality as Q
-    from pipeline.errors import VillaxError
-    from pipeline.store import EpisodeStore
+class _Images:
+    """The report's images: embedded as base64, and written to ``png_dir`` too if given (local or URI)."""
 
-    datasets = datasets or Q.datasets(root)
-    if not datasets:
-        raise VillaxError(f"{root}: no completed quality run to report on (run villax quality first)")
-    store = EpisodeStore(root)
-    images: list[tuple[str, bytes]] = []
+    def __init__(self, png_dir: str | None):
+        self.png_dir, self.count = png_dir, 0
 
-    def add(name: str, fig) -> str:
+    def add(self, name: str, fig) -> str:
         data = _png(fig)
-        images.append((name, data))
-        if png_dir:
-            Path(png_dir).mkdir(parents=True, exist_ok=True)
-            (Path(png_dir) / f"{name}.png").write_bytes(data)
+        self.count += 1
+        if self.png_dir:
+            storage.write_bytes(storage.join(self.png_dir, f"{name}.png"), data)
         return _b64(data)
 
-    parts = []
-    toc = []
-    for ds in datasets:
-        rec = Q.done_record(root, ds) or {}
-        qt = Q.quality_table(root, ds)
-        cols = _columns(qt)
-        th = (rec.get("settings") or {}).get("thresholds", {})
-        decisions = Counter(cols["decision"].tolist())
-        reason_col = qt["reason"].to_pylist()
-        reasons = Counter(x for r in reason_col for x in r.split(",") if x)
-        n_rows = len(qt)
-        anchor = html.escape(ds)
-        toc.append(f'<li><a href="#{anchor}">{anchor}</a> ({n_rows} episodes, '
-                   f'{decisions.get("drop", 0)} dropped)</li>')
-        sec = [f'<h2 id="{anchor}">{anchor} <small>({html.escape(rec.get("kind", ""))})</small></h2>']
-        kept_steps, total = rec.get("kept_steps"), rec.get("total_steps")
-        sec.append("<p>" + ", ".join(f"<b>{d}</b>: {decisions.get(d, 0)}" for d in COLORS)
-                   + (f" &middot; steps kept {kept_steps}/{total} ({100 * kept_steps / total:.1f}%)" if total else "")
-                   + (f" &middot; near-duplicates {rec.get('duplicates')}" if rec.get("duplicates") is not None else "")
-                   + (f" &middot; dataset median blur {rec['blur_median']:.3g}" if rec.get("blur_median") else "")
-                   + f" &middot; config fingerprint <code>{html.escape(str(rec.get('config_fingerprint', '')))}</code></p>")
-        src = add(f"{ds}_reasons", reason_figure(ds, decisions, reasons))
-        sec.append(f'<img alt="decisions and reasons of {anchor}" src="{src}">')
-        if n_rows:
-            src = add(f"{ds}_metrics", metric_figure(ds, cols, th, rec.get("blur_median")))
-            sec.append(f'<img alt="metric histograms of {anchor}" src="{src}">')
-        # examples per reason: drops first (this reason first in their list), then trims/splits
-        by_reason: dict[str, list[tuple]] = {}
-        for i, (r, dec) in enumerate(zip(reason_col, cols["decision"].tolist())):
-            for j, x in enumerate(r.split(",") if r else []):
-                lst = by_reason.setdefault(x, [])
-                lst.append((dec != "drop", j != 0, i))
-        picked = {x: [i for *_, i in sorted(v)[:examples]] for x, v in by_reason.items()}
-        wanted = sorted({i for v in picked.values() for i in v})
-        ex_rows = {i: r for i, r in zip(wanted, qt.take(wanted).to_pylist())} if wanted else {}
-        if by_reason:
-            import pyarrow as pa
-            import pyarrow.compute as pc
 
-            ids = pa.array(sorted({r["episode_id"] for r in ex_rows.values()}
-                                  | {r["duplicate_of"] for r in ex_rows.values() if r.get("duplicate_of")}))
-            et = store.episodes(ds)
-            eps = {e["episode_id"]: e for e in et.filter(pc.is_in(et["episode_id"], ids)).to_pylist()}
-            st = Q.kept_segments(root, ds)
-            segs_by: dict[str, list] = {}
-            for sg in st.filter(pc.is_in(st["episode_id"], ids)).to_pylist():
-                segs_by.setdefault(sg["episode_id"], []).append(sg)
-            sec.append("<h3>Examples per reason</h3>")
-            for reason in sorted(by_reason, key=lambda x: (-len(by_reason[x]), x)):
-                sec.append(f"<h4>{html.escape(reason)} <small>({len(by_reason[reason])} episodes)</small></h4><div class='ex'>")
-                for i in picked[reason]:
-                    r = ex_rows[i]
-                    ep = eps.get(r["episode_id"])
-                    if ep is None:
-                        continue
-                    twin = eps.get(r["duplicate_of"]) if reason == "duplicate" and r.get("duplicate_of") else None
-                    fig = example_strip(ep, r, segs_by.get(r["episode_id"], []), twin=twin)
-                    m = json.loads(r["metrics_json"] or "{}")
-                    cap = (f"{html.escape(r['episode_id'])} &middot; {r['decision']} ({html.escape(r['reason'])}) &middot; "
-                           f"blur {_fmt(r['blur'])}, contrast {_fmt(r['contrast'])}, shake {_fmt(r['shake'])}, "
-                           f"static {_fmt(r['static_fraction'])}, dark {_fmt(r['dark_fraction'])}"
-                           + (f", twin of {html.escape(r['duplicate_of'])}" if r.get("duplicate_of") else "")
-                           + (f", error: {html.escape(m['error'][:160])}" if m.get("error") else "")
-                           + (f" &middot; kept {len(segs_by.get(r['episode_id'], []))} segment(s)" if r["decision"] != "drop" else ""))
-                    src = add(f"{ds}_{reason}_{r['episode_id']}", fig)
-                    sec.append(f"<figure><img alt='{html.escape(reason)} example' src='{src}'>"
-                               f"<figcaption>{cap}</figcaption></figure>")
-                sec.append("</div>")
-        # settings
-        sec.append("<details><summary>thresholds in force</summary><pre>"
-                   + html.escape(json.dumps(th, indent=1, sort_keys=True)) + "</pre></details>")
-        parts.append("\n".join(sec))
+def _summary_line(rec: dict[str, Any], decisions: Counter) -> str:
+    kept_steps, total = rec.get("kept_steps"), rec.get("total_steps")
+    return ("<p>" + ", ".join(f"<b>{d}</b>: {decisions.get(d, 0)}" for d in COLORS)
+            + (f" &middot; steps kept {kept_steps}/{total} ({100 * kept_steps / total:.1f}%)" if total else "")
+            + (f" &middot; near-duplicates {rec.get('duplicates')}" if rec.get("duplicates") is not None else "")
+            + (f" &middot; dataset median blur {rec['blur_median']:.3g}" if rec.get("blur_median") else "")
+            + f" &middot; config fingerprint <code>{html.escape(str(rec.get('config_fingerprint', '')))}</code></p>")
+
+
+def _pick_examples(reason_col: list[str], decision_col: list[str], examples: int) -> dict[str, tuple[int, list[int]]]:
+    """reason -> (episodes with it, the row indices shown): drops first, with this reason first in their list."""
+    by_reason: dict[str, list[tuple]] = {}
+    for i, (r, dec) in enumerate(zip(reason_col, decision_col)):
+        for j, x in enumerate(r.split(",") if r else []):
+            by_reason.setdefault(x, []).append((dec != "drop", j != 0, i))
+    return {x: (len(v), [i for *_, i in sorted(v)[:examples]]) for x, v in by_reason.items()}
+
+
+def _caption(r: dict[str, Any], n_segments: int) -> str:
+    m = json.loads(r["metrics_json"] or "{}")
+    return (f"{html.escape(r['episode_id'])} &middot; {r['decision']} ({html.escape(r['reason'])}) &middot; "
+            f"blur {_fmt(r['blur'])}, contrast {_fmt(r['contrast'])}, shake {_fmt(r['shake'])}, "
+            f"static {_fmt(r['static_fraction'])}, dark {_fmt(r['dark_fraction'])}"
+            + (f", twin of {html.escape(r['duplicate_of'])}" if r.get("duplicate_of") else "")
+            + (f", error: {html.escape(m['error'][:160])}" if m.get("error") else "")
+            + (f" &middot; kept {n_segments} segment(s)" if r["decision"] != "drop" else ""))
+
+
+def _examples_section(root: str, ds: str, qt: pa.Table, picked: dict[str, tuple[int, list[int]]],
+                      images: _Images) -> list[str]:
+    """Example frames for each reason (the episodes and their segments read once for all of them)."""
+    wanted = sorted({i for _, v in picked.values() for i in v})
+    ex_rows = dict(zip(wanted, qt.take(wanted).to_pylist())) if wanted else {}
+    ids = pa.array(sorted({r["episode_id"] for r in ex_rows.values()}
+                          | {r["duplicate_of"] for r in ex_rows.values() if r.get("duplicate_of")}), pa.string())
+    et = EpisodeStore(root).episodes(ds)
+    eps = {e["episode_id"]: e for e in et.filter(pc.is_in(et["episode_id"], ids)).to_pylist()}
+    st = results.kept_segments(root, ds)
+    segs_by: dict[str, list] = {}
+    for sg in st.filter(pc.is_in(st["episode_id"], ids)).to_pylist():
+        segs_by.setdefault(sg["episode_id"], []).append(sg)
+    sec = ["<h3>Examples per reason</h3>"]
+    for reason in sorted(picked, key=lambda x: (-picked[x][0], x)):
+        sec.append(f"<h4>{html.escape(reason)} <small>({picked[reason][0]} episodes)</small></h4><div class='ex'>")
+        for i in picked[reason][1]:
+            r = ex_rows[i]
+            ep = eps.get(r["episode_id"])
+            if ep is None:
+                continue
+            twin = eps.get(r["duplicate_of"]) if reason == "duplicate" and r.get("duplicate_of") else None
+            src = images.add(f"{ds}_{reason}_{r['episode_id']}",
+                             example_strip(ep, r, segs_by.get(r["episode_id"], []), twin=twin))
+            sec.append(f"<figure><img alt='{html.escape(reason)} example' src='{src}'>"
+                       f"<figcaption>{_caption(r, len(segs_by.get(r['episode_id'], [])))}</figcaption></figure>")
+        sec.append("</div>")
+    return sec
+
+
+def _dataset_section(root: str, ds: str, examples: int, images: _Images) -> tuple[str, str]:
+    """(table-of-contents entry, the dataset's section) of the page."""
+    rec = results.done_record(root, ds) or {}
+    qt = results.quality_table(root, ds)
+    cols = _columns(qt)
+    th = (rec.get("settings") or {}).get("thresholds", {})
+    decisions = Counter(cols["decision"].tolist())
+    reason_col = qt["reason"].to_pylist()
+    reasons = Counter(x for r in reason_col for x in r.split(",") if x)
+    anchor = html.escape(ds)
+    toc = f'<li><a href="#{anchor}">{anchor}</a> ({len(qt)} episodes, {decisions.get("drop", 0)} dropped)</li>'
+    src = images.add(f"{ds}_reasons", reason_figure(ds, decisions, reasons))
+    sec = [f'<h2 id="{anchor}">{anchor} <small>({html.escape(rec.get("kind", ""))})</small></h2>',
+           _summary_line(rec, decisions), f'<img alt="decisions and reasons of {anchor}" src="{src}">']
+    if len(qt):
+        src = images.add(f"{ds}_metrics", metric_figure(ds, cols, th, rec.get("blur_median")))
+        sec.append(f'<img alt="metric histograms of {anchor}" src="{src}">')
+    picked = _pick_examples(reason_col, cols["decision"].tolist(), examples)
+    if picked:
+        sec += _examples_section(root, ds, qt, picked, images)
+    sec.append("<details><summary>thresholds in force</summary><pre>"
+               + html.escape(json.dumps(th, indent=1, sort_keys=True)) + "</pre></details>")
+    return toc, "\n".join(sec)
+
+
+_STYLE = """
+body { font-family: system-ui, sans-serif; margin: 1.5em auto; max-width: 1650px; color: #222; }
+img { max-width: 100%; }
+h2 { border-bottom: 2px solid #ddd; margin-top: 2em; }
+.ex { display: flex; flex-wrap: wrap; gap: 1em; }
+figure { margin: 0; border: 1px solid #ddd; padding: .4em; background: #fafafa; }
+figcaption { font-size: .8em; max-width: 720px; }
+code, pre { background: #f3f3f3; }
+"""
+
+
+def render_report(root: str, out: str, datasets: list[str] | None = None, examples: int = 3,
+                  png_dir: str | None = None) -> dict[str, Any]:
+    """Write the HTML report to ``out`` (a local path or a URI); returns a summary (datasets, image count, bytes)."""
+    datasets = datasets or results.datasets(root)
+    if not datasets:
+        raise VillaxError(f"{root}: no completed quality run to report on (run villax quality first)")
+    images = _Images(png_dir)
+    sections = [_dataset_section(root, ds, examples, images) for ds in datasets]
     now = datetime.now(timezone.utc).isoformat(timespec="seconds")
     page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>villax quality report</title>
-<style>
-body {{ font-family: system-ui, sans-serif; margin: 1.5em auto; max-width: 1650px; color: #222; }}
-img {{ max-width: 100%; }}
-h2 {{ border-bottom: 2px solid #ddd; margin-top: 2em; }}
-.ex {{ display: flex; flex-wrap: wrap; gap: 1em; }}
-figure {{ margin: 0; border: 1px solid #ddd; padding: .4em; background: #fafafa; }}
-figcaption {{ font-size: .8em; max-width: 720px; }}
-code, pre {{ background: #f3f3f3; }}
-</style></head><body>
+<style>{_STYLE}</style></head><body>
 <h1>villax quality report</h1>
 <p>root <code>{html.escape(str(root))}</code> &middot; generated {now} &middot; red dashed lines are the thresholds in
 force for each dataset (from its <code>_done.json</code>); colours: keep, trim, split, drop.</p>
-<ul>{''.join(toc)}</ul>
-{''.join(parts)}
+<ul>{''.join(toc for toc, _ in sections)}</ul>
+{''.join(sec for _, sec in sections)}
 </body></html>
 """
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    Path(out).write_text(page, encoding="utf-8")
-    return dict(out=str(out), datasets=datasets, images=len(images), bytes=len(page))
+    storage.write_text(out, page)
+    return dict(out=str(out), datasets=datasets, images=images.count, bytes=len(page))

@@ -1,27 +1,40 @@
-"""Pass 1: decode each episode once at the analysis size and measure it (one Ray task per unit).
+"""Pass 1: decode each episode once at the analysis size and measure it (one work unit per group of episodes).
 
-Streams frames (:func:`pipeline.video.iter_frames`): one decoded frame in memory at a time, whatever
-the episode length. Writes ``_work/measure/part-<unit>.parquet`` with the per-frame measurements, the
-perceptual hashes and small samples of the low-dimensional data; the file's metadata holds the unit's
-pass-1 fingerprint, so a rerun skips units whose file matches.
+Streams frames (:func:`pipeline.video.iter_frames`, local paths and object-store URIs alike): one
+decoded frame in memory at a time, whatever the episode length. Each unit writes one measurement part
+(per-frame measurements, perceptual hashes, small samples of the low-dimensional data); its marker
+(:mod:`pipeline.engine.ledger`) holds the unit's fingerprint, so a rerun skips units whose settings
+and episodes are unchanged.
+
+Bad data vs. broken infrastructure: a video that was read but cannot be decoded is recorded in the
+episode's ``error`` (the decide pass drops it as ``undecodable``); a storage failure (a video or a step
+part that cannot be *downloaded*, :func:`pipeline.storage.is_infrastructure`) raises and fails the unit.
 """
 from __future__ import annotations
 
+import io
 import time
 import traceback
+from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from pipeline import storage
+from pipeline import frames as F
+from pipeline import schema, storage, video
+from pipeline.engine import Counts, UnitOutcome, WorkUnit
 from pipeline.errors import BadInput, SchemaError
-from pipeline.quality import layout
+from pipeline.fingerprint import bytes_digest
+from pipeline.layout import StoreLayout
 from pipeline.quality import metrics as M
 from pipeline.quality.config import Analysis
+from pipeline.quality.plan import rows_of
+from pipeline.quality.scorer import FrameScorer
 
-FP_KEY = b"villax.quality.fingerprint"
 STATE_SIG_POINTS = 4
 SCORE_BATCH = 16   # downscaled frames buffered between decoding and scoring (bounded: ~16 x 60 kB)
 
@@ -35,6 +48,8 @@ MEASURE_SCHEMA = pa.schema(
        pa.field("state_sample", pa.list_(pa.list_(pa.float32()))),
        pa.field("action_sample", pa.list_(pa.list_(pa.float32()))),
        pa.field("state_sig", pa.list_(pa.list_(pa.float32())))])
+
+LowDim = tuple[np.ndarray | None, np.ndarray | None]
 
 
 # --- low-dimensional data of a unit -----------------------------------------------------------------
@@ -56,20 +71,14 @@ def _matrix(col: pa.ChunkedArray | pa.Array) -> np.ndarray | None:
     return out
 
 
-def read_lowdim(root: str, dataset_id: str, ingest_unit: str, episode_ids: list[str]
-                ) -> dict[str, tuple[np.ndarray | None, np.ndarray | None]]:
-    """episode_id -> (states [T, Ds] | None, actions [T, Da] | None), read from the ingest unit's step part only."""
-    from pipeline import schema
-    from pipeline.store import EpisodeStore
-
-    uri = EpisodeStore(root).part_uri(dataset_id, "steps", ingest_unit)
-    if not episode_ids or not storage.exists(uri):
+def read_lowdim(step_parts: list[str], episode_ids: list[str]) -> dict[str, LowDim]:
+    """episode_id -> (states [T, Ds] | None, actions [T, Da] | None), from the ingest unit's committed step
+    parts (one filtered read each: only the unit's episodes, only four columns)."""
+    if not episode_ids or not step_parts:
         return {}
-    fs, path = storage.filesystem(uri)
-    pf = pq.ParquetFile(path, filesystem=fs)
-    schema.check_metadata(pf.schema_arrow.metadata or {}, "step", uri)
-    t = pq.read_table(path, filesystem=fs, columns=["episode_id", "step_index", "state", "action"],
-                      filters=[("episode_id", "in", sorted(set(episode_ids)))])
+    flt = pc.field("episode_id").isin(sorted(set(episode_ids)))
+    cols = ["episode_id", "step_index", "state", "action"]
+    t = pa.concat_tables([schema.read(u, "step", columns=cols, filters=flt) for u in step_parts])
     if not len(t):
         return {}
     t = t.sort_by([("episode_id", "ascending"), ("step_index", "ascending")])
@@ -89,28 +98,23 @@ def _rows(x: np.ndarray | None, positions: list[int]) -> list[list[float]] | Non
 
 
 # --- one episode --------------------------------------------------------------------------------------
-def measure_episode(ep: dict[str, Any], analysis: Analysis,
-                    lowdim: tuple[np.ndarray | None, np.ndarray | None] = (None, None)) -> dict[str, Any]:
-    """The pass-1 record of one episode (a row of the measurement table)."""
-    from pipeline import frames as F
-    from pipeline import video
-
-    n = int(ep["num_steps"])
-    rec: dict[str, Any] = dict(episode_id=ep["episode_id"], num_steps=n, num_frames=0, width=None, height=None,
-                               error=None, decode_s=None, cuts=None, hash_pos=[], hashes=[])
+def _lowdim_record(lowdim: LowDim, analysis: Analysis) -> dict[str, Any]:
     states, actions = lowdim
-    rec["nonfinite_count"] = M.nonfinite_count(states) + M.nonfinite_count(actions)
     pos = M.hash_positions(len(states) if states is not None else (len(actions) if actions is not None else 0),
                            analysis.lowdim_sample_rows)
-    rec["state_sample"] = _rows(states, pos)
-    rec["action_sample"] = _rows(actions, pos)
-    rec["state_sig"] = _rows(states, M.hash_positions(len(states), STATE_SIG_POINTS)) if states is not None else None
-    t0 = time.perf_counter()
-    scorer = M.FrameScorer(n, float(ep.get("fps") or ep.get("control_hz") or 30.0), analysis)
+    sig = _rows(states, M.hash_positions(len(states), STATE_SIG_POINTS)) if states is not None else None
+    return dict(nonfinite_count=M.nonfinite_count(states) + M.nonfinite_count(actions),
+                state_sample=_rows(states, pos), action_sample=_rows(actions, pos), state_sig=sig)
+
+
+def _score_video(ep: dict[str, Any], analysis: Analysis, scorer: FrameScorer) -> None:
+    """Stream the episode's video into ``scorer``: downscaled at once, scored in small batches (the
+    decoder and the metrics then take turns on warm caches instead of evicting each other per frame)."""
+    n = int(ep["num_steps"])
+    ref = F.video_ref(ep, analysis.camera)
+    hw = None
     buf: list[np.ndarray] = []
     try:
-        ref = F.video_ref(ep, analysis.camera)
-        hw = None
         with video.iter_frames(ref["uri"], start_s=float(ref["start_s"]), end_s=ref["end_s"]) as stream:
             for i, frame in stream:
                 if i >= n:
@@ -118,19 +122,34 @@ def measure_episode(ep: dict[str, Any], analysis: Analysis,
                 if hw is None:
                     scorer.set_native_size(frame.shape[0], frame.shape[1])
                     hw = scorer.analysis_hw
-                # downscale at once (the full frame is dropped), score in small batches: the decoder
-                # and the metrics then take turns on warm caches instead of evicting each other per frame
                 buf.append(M.downscale(frame, hw))
                 if len(buf) == SCORE_BATCH:
                     for f in buf:
                         scorer.add(f)
                     buf.clear()
+    finally:
+        for f in buf:          # frames decoded before an error are scored too
+            scorer.add(f)
+
+
+def measure_episode(ep: dict[str, Any], analysis: Analysis, lowdim: LowDim = (None, None)) -> dict[str, Any]:
+    """The pass-1 record of one episode (a row of the measurement table).
+
+    A decode failure is recorded in ``error``; a storage failure raises (it says nothing about the data)."""
+    rec: dict[str, Any] = dict(episode_id=ep["episode_id"], num_steps=int(ep["num_steps"]), num_frames=0,
+                               width=None, height=None, error=None, decode_s=None, cuts=None, hash_pos=[], hashes=[])
+    rec.update(_lowdim_record(lowdim, analysis))
+    t0 = time.perf_counter()
+    scorer = FrameScorer(int(ep["num_steps"]), float(ep.get("fps") or ep.get("control_hz") or 30.0), analysis)
+    try:
+        _score_video(ep, analysis, scorer)
     except BadInput as exc:
         rec["error"] = f"{exc.reason}: {exc.message}"
-    except Exception as exc:  # a decoder bug must not stop the run; it is recorded and the episode dropped
+    except Exception as exc:
+        if storage.is_infrastructure(exc):
+            raise
+        # a decoder bug must not stop the run; it is recorded and the episode dropped
         rec["error"] = f"unexpected: {type(exc).__name__}: {exc} | {traceback.format_exc(limit=2).splitlines()[-1]}"
-    for f in buf:          # frames decoded before an error are scored too
-        scorer.add(f)
     s = scorer.finish()
     rec["decode_s"] = time.perf_counter() - t0
     rec.update(num_frames=s.num_frames, width=s.width or None, height=s.height or None,
@@ -140,7 +159,7 @@ def measure_episode(ep: dict[str, Any], analysis: Analysis,
     return rec
 
 
-def measure_table(records: list[dict[str, Any]], fingerprint: str) -> pa.Table:
+def measure_table(records: list[dict[str, Any]]) -> pa.Table:
     cols = {}
     for f in MEASURE_SCHEMA:
         vals = [r.get(f.name) for r in records]
@@ -148,55 +167,69 @@ def measure_table(records: list[dict[str, Any]], fingerprint: str) -> pa.Table:
             cols[f.name] = pa.array([np.asarray(v, np.float32) for v in vals], type=f.type)
         else:
             cols[f.name] = pa.array(vals, type=f.type)
-    meta = {FP_KEY: fingerprint.encode()}
-    return pa.Table.from_pydict(cols, schema=MEASURE_SCHEMA.with_metadata(meta))
+    return pa.Table.from_pydict(cols, schema=MEASURE_SCHEMA)
 
 
-def measure_unit(root: str, dataset_id: str, unit_id: str, ingest_unit: str, episodes: list[dict[str, Any]],
-                 analysis_json: str, fingerprint: str) -> dict[str, Any]:
-    """Measure every episode of a unit and write its part file. Runs inside a Ray task."""
-    import cv2
-
-    analysis = Analysis.model_validate_json(analysis_json)
-    t0 = time.perf_counter()
-    need = [e["episode_id"] for e in episodes if e.get("has_state") or e.get("has_action")]
-    lowdim = read_lowdim(root, dataset_id, ingest_unit, need) if need else {}
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)   # tiny frames: cv2's thread pool costs more than it saves, and tasks run side by side
-    try:
-        records = [measure_episode(ep, analysis, lowdim.get(ep["episode_id"], (None, None))) for ep in episodes]
-    finally:
-        cv2.setNumThreads(threads)
-    uri = layout.part_uri(layout.measure_dir(root, dataset_id), unit_id)
-    with storage.atomic_output(uri) as (fs, tmp):
-        pq.write_table(measure_table(records, fingerprint), tmp, filesystem=fs)
-    return dict(unit=unit_id, episodes=len(records), frames=int(sum(r["num_frames"] for r in records)),
-                errors=sum(1 for r in records if r["error"]), seconds=time.perf_counter() - t0)
+def parquet_bytes(table: pa.Table) -> bytes:
+    buf = io.BytesIO()
+    pq.write_table(table, buf)
+    return buf.getvalue()
 
 
-def measured_fingerprint(uri: str) -> str | None:
-    """The pass-1 fingerprint stored in a measurement part (None if absent/unreadable)."""
-    if not storage.exists(uri):
-        return None
-    fs, path = storage.filesystem(uri)
-    try:
-        meta = pq.read_schema(path, filesystem=fs).metadata or {}
-    except (OSError, pa.ArrowInvalid):
-        return None
-    v = meta.get(FP_KEY)
-    return v.decode() if v else None
+def measure_digest(table: pa.Table) -> str:
+    """The measurements' content hash, timings left out: measuring the same episodes again gives the same."""
+    return bytes_digest(parquet_bytes(table.drop_columns(["decode_s"])))
+
+
+@dataclass(frozen=True)
+class MeasureWork:
+    """The measure pass of one unit, shipped to a Ray task: decode and measure its episodes, write its part.
+
+    ``unit.payload``: ``episodes`` (Arrow IPC bytes of the unit's episode rows) and ``steps`` (the
+    committed step parts of its ingest unit). The marker's details carry ``digest``, the measurement
+    part's content hash, which the decide pass's fingerprint includes."""
+
+    root: str
+    dataset_id: str
+    analysis_json: str
+
+    def __call__(self, unit: WorkUnit) -> UnitOutcome:
+        analysis = Analysis.model_validate_json(self.analysis_json)
+        t0 = time.perf_counter()
+        episodes = rows_of(unit.payload["episodes"])
+        need = [e["episode_id"] for e in episodes if e.get("has_state") or e.get("has_action")]
+        lowdim = read_lowdim(unit.payload["steps"], need) if need else {}
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)   # tiny frames: cv2's thread pool costs more than it saves, and tasks run side by side
+        try:
+            records = [measure_episode(ep, analysis, lowdim.get(ep["episode_id"], (None, None))) for ep in episodes]
+        finally:
+            cv2.setNumThreads(threads)
+        table = measure_table(records)
+        data = parquet_bytes(table)
+        uri = StoreLayout(self.root).measure_part(self.dataset_id, unit.id)
+        storage.write_bytes(uri, data)       # complete in memory first: one PUT, never a half-written part
+        frames = int(sum(r["num_frames"] for r in records))
+        details = dict(ingest_unit=unit.payload["ingest_unit"], digest=measure_digest(table), frames=frames,
+                       errors=sum(1 for r in records if r["error"]), seconds=time.perf_counter() - t0)
+        return UnitOutcome(files={"measure": [uri]}, counts=Counts(read=len(records), written=len(records)),
+                           details=details, items=frames)
 
 
 def read_measure(uri: str, columns: list[str] | None = None) -> pa.Table:
-    fs, path = storage.filesystem(uri)
+    """A measurement part (StorageError when it cannot be fetched, SchemaError when it cannot be read).
+
+    Parts are small (tens of bytes per frame): fetched whole in one GET rather than as a footer and
+    column chunks, which costs several requests each on an object store."""
+    data = storage.read_bytes(uri)
     try:
-        return pq.read_table(path, filesystem=fs, columns=columns)
+        return pq.read_table(pa.BufferReader(data), columns=columns)
     except (OSError, pa.ArrowInvalid) as exc:
         raise SchemaError(uri, None, f"cannot read quality measurements: {exc}") from None
 
 
 def record_from_row(row: dict[str, Any]) -> dict[str, Any]:
-    """A measurement row (as read back) -> the ``scan`` dict :func:`decide.decide_episode` expects."""
+    """A measurement row (as read back) -> the ``scan`` dict :func:`pipeline.quality.decide.decide_episode` expects."""
     frames = {k: np.asarray(row[k] if row.get(k) is not None else [], np.float32) for k in M.FRAME_FIELDS}
     return dict(num_frames=row["num_frames"], width=row["width"], height=row["height"], error=row["error"],
                 cuts=row["cuts"], nonfinite_count=row["nonfinite_count"], frames=frames)

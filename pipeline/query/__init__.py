@@ -3,12 +3,17 @@
     from pipeline.query import connect, open_labels, open_episodes
     connect(root).sql("SELECT dataset_id, pos, code, count(*) n FROM label_codes GROUP BY ALL").show()
 
-See docs/query.md for worked examples; ``villax query`` (cli.py) and ``villax labels`` (labels_cli.py).
+Modules: ``sources`` (the committed part files, from the units' markers, as pyarrow datasets),
+``manifests`` (the JSON side tables), ``views`` (DuckDB views, polars LazyFrames), ``stats`` (code
+statistics), ``report`` (the label QA report), ``label_probe`` (probing label sets against robot
+actions), ``cli`` (``villax query``) and ``labels_cli`` (``villax labels``). Worked examples: docs/query.md.
 """
-from pipeline.query.views import (TABLES, codebook, connect, label_manifest, list_label_sets, list_mixtures,
-                                  open_codebook, open_episodes, open_label_codes, open_labels, open_mixture_stats,
-                                  open_mixtures, open_quality, open_segments, open_steps, sql, table_glob, to_arrow)
+from pipeline.query.manifests import codebook, label_manifest, list_label_sets, list_mixtures
+from pipeline.query.sources import TABLES, Snapshot
+from pipeline.query.views import (collect, connect, open_codebook, open_episodes, open_label_codes, open_labels,
+                                  open_mixture_stats, open_mixtures, open_quality, open_segments, open_steps, run_sql,
+                                  sql, to_arrow)
 
-__all__ = ["TABLES", "codebook", "connect", "label_manifest", "list_label_sets", "list_mixtures", "open_codebook",
-           "open_episodes", "open_label_codes", "open_labels", "open_mixture_stats", "open_mixtures", "open_quality",
-           "open_segments", "open_steps", "sql", "table_glob", "to_arrow"]
+__all__ = ["TABLES", "Snapshot", "codebook", "collect", "connect", "label_manifest", "list_label_sets",
+           "list_mixtures", "open_codebook", "open_episodes", "open_label_codes", "open_labels", "open_mixture_stats",
+           "open_mixtures", "open_quality", "open_segments", "open_steps", "run_sql", "sql", "to_arrow"]

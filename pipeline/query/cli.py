@@ -2,40 +2,45 @@
 
     villax query --root /data/store "SELECT dataset_id, count(*) AS labels FROM labels GROUP BY ALL"
     villax query --root /data/store --format csv "SELECT * FROM label_codes WHERE code = 7" > hits.csv
-    villax query --root /data/store --format json "SELECT * FROM mixtures"
+    villax query --root s3://bucket/store --format json "SELECT * FROM mixtures"
 
 ``--format table`` prints at most ``--max-rows`` rows (and says how many there were); csv and json
 print every row. json is one array of objects (lists and structs as JSON arrays/objects).
-The lead mounts :func:`query_command` as ``villax query``; ``app`` here runs it standalone.
+:func:`query_command` is the ``villax query`` command (pipeline/cli.py); ``app`` runs it standalone.
 """
 from __future__ import annotations
 
 import csv
 import json
 import math
+import os
 import sys
 from typing import Annotated, Any
 
+import duckdb
+import pyarrow as pa
 import typer
+from rich.console import Console
+from rich.table import Table
 
+from pipeline import storage
 from pipeline.errors import VillaxError
+from pipeline.query.views import connect, run_sql
 
 FORMATS = ("table", "csv", "json")
 
 
-def run_query(root: str, sql: str, threads: int | None = None):
-    """The result of ``sql`` over ``root`` as an Arrow table; DuckDB errors become VillaxError."""
-    import duckdb
-
-    from pipeline.query.views import connect, to_arrow
-
+def run_query(root: str, sql: str, threads: int | None = None) -> pa.Table:
+    """The result of ``sql`` over ``root`` as an Arrow table; DuckDB errors become VillaxError (storage
+    failures StorageError)."""
     con = connect(root, threads=threads)
     try:
-        return to_arrow(con.sql(sql))
+        return run_sql(con, sql, root)
     except duckdb.Error as exc:
-        views = ", ".join(sorted(r[0] for r in con.sql("SELECT view_name FROM duckdb_views() WHERE NOT internal").fetchall()
-                                 if not r[0].startswith("_")))
-        raise VillaxError(f"query failed: {type(exc).__name__}: {str(exc).splitlines()[0]} (views over {root}: {views})") from None
+        names = con.sql("SELECT view_name FROM duckdb_views() WHERE NOT internal").fetchall()
+        views = ", ".join(sorted(r[0] for r in names if not r[0].startswith("_")))
+        first = str(exc).splitlines()[0]
+        raise VillaxError(f"query failed: {type(exc).__name__}: {first} (views over {root}: {views})") from None
     finally:
         con.close()
 
@@ -79,12 +84,10 @@ def write_result(table, fmt: str, out=None, max_rows: int = 100) -> None:
             w.writerow(["" if v is None else (json.dumps(_jsonable(v)) if isinstance(v, (list, dict)) else v)
                         for v in r.values()])
     elif fmt == "table":
-        from rich.console import Console
-        from rich.table import Table
-
         t = Table(show_header=True, header_style="bold")
         for name, typ in zip(table.column_names, table.schema.types):
-            t.add_column(f"{name}\n{typ}", justify="right" if str(typ).startswith(("int", "uint", "float", "double")) else "left")
+            numeric = str(typ).startswith(("int", "uint", "float", "double"))
+            t.add_column(f"{name}\n{typ}", justify="right" if numeric else "left")
         for r in rows[:max_rows]:
             t.add_row(*[_cell(v) for v in r.values()])
         console = Console(file=out, width=max(Console(file=out).width, 120))
@@ -96,22 +99,21 @@ def write_result(table, fmt: str, out=None, max_rows: int = 100) -> None:
 
 
 def query_command(
-    root: Annotated[str, typer.Option("--root", help="store root (local path)")],
-    sql: Annotated[str, typer.Argument(help="one SQL statement over the views: labels, label_codes, episodes, steps, "
-                                            "quality, segments, mixtures, mixture_shards, mixture_stats, label_sets, codebook")],
+    root: Annotated[str, typer.Option("--root", help="store root (local path or URI, e.g. s3://bucket/store)")],
+    sql: Annotated[str, typer.Argument(help="one SQL statement over the views: labels, label_codes, episodes, "
+                                            "steps, quality, segments, mixtures, mixture_shards, mixture_stats, "
+                                            "label_sets, codebook")],
     format: Annotated[str, typer.Option("--format", "-f", help="table | csv | json")] = "table",
     max_rows: Annotated[int, typer.Option("--max-rows", help="rows printed by --format table")] = 100,
     threads: Annotated[int, typer.Option("--threads", help="DuckDB threads (0: all cores)")] = 0,
 ) -> None:
     """Run SQL (DuckDB) over the tables under a root; print a table, CSV or JSON.
 
-    Example: villax query --root /data/store "SELECT dataset_id, pos, code, count(*) n FROM label_codes GROUP BY ALL ORDER BY ALL"
+    Example: villax query --root /data/store "SELECT dataset_id, pos, code, count(*) n FROM label_codes GROUP BY ALL"
     """
     if format not in FORMATS:
         raise VillaxError(f"--format '{format}': choose one of {', '.join(FORMATS)}")
-    import os
-
-    if "://" not in root and not os.path.isdir(root):
+    if not storage.is_remote(root) and not os.path.isdir(root):
         raise VillaxError(f"--root {root}: no such folder")
     write_result(run_query(root, sql, threads or None), format, max_rows=max_rows)
 
@@ -121,7 +123,7 @@ app.command("query")(query_command)
 
 
 def main() -> None:
-    from pipeline.cli import run
+    from pipeline.cli import run  # pipeline.cli mounts this module: a top-level import would be a cycle
 
     run(app)
 

@@ -1,4 +1,4 @@
-"""``villax labels``: label QA (``report``) and probing (``probe``). The lead mounts ``labels_app``.
+"""``villax labels``: label QA (``report``) and probing (``probe``); ``labels_app`` is mounted by pipeline/cli.py.
 
     villax labels report --root /data/store --label-set lam-v3 --out report.html
     villax labels probe --root /data/store --label-set lam-v3 --dataset bridge --compare lam-v3-nopp
@@ -6,22 +6,21 @@
 from __future__ import annotations
 
 import json
+import os
 from typing import Annotated, Optional
 
 import typer
 
+from pipeline import storage
 from pipeline.errors import VillaxError
+from pipeline.query.manifests import list_label_sets
 
 labels_app = typer.Typer(help="Label QA: an HTML report, and probing latent actions against robot actions.",
                          no_args_is_help=True, add_completion=False, rich_markup_mode=None)
 
 
 def _check_set(root: str, label_set: str) -> None:
-    import os
-
-    from pipeline.query.views import list_label_sets
-
-    if "://" not in root and not os.path.isdir(root):
+    if not storage.is_remote(root) and not os.path.isdir(root):
         raise VillaxError(f"--root {root}: no such folder")
     sets = list_label_sets(root)
     if label_set not in sets:
@@ -42,6 +41,8 @@ def report(root: Annotated[str, typer.Option("--root", help="store root")],
 
     Example: villax labels report --root /data/store --label-set lam-v3 --out report.html
     """
+    # Imported here: matplotlib and torch (for the FDM section) cost ~2 s (measured, -X importtime), which
+    # every `villax` command would pay when it mounts this module.
     from pipeline.query.report import build_report
 
     _check_set(root, label_set)
@@ -56,19 +57,22 @@ def report(root: Annotated[str, typer.Option("--root", help="store root")],
 def probe(root: Annotated[str, typer.Option("--root", help="store root")],
           label_set: Annotated[str, typer.Option("--label-set")],
           dataset: Annotated[str, typer.Option("--dataset", help="robot dataset to probe (needs actions)")],
-          compare: Annotated[Optional[list[str]], typer.Option("--compare", help="other label set(s), side by side")] = None,
+          compare: Annotated[Optional[list[str]], typer.Option("--compare",
+                                                               help="other label set(s), side by side")] = None,
           target: Annotated[str, typer.Option("--target", help="mean | sum | first of the K native actions")] = "mean",
           features: Annotated[str, typer.Option("--features", help="auto | tokens | vectors | onehot")] = "auto",
           steps: Annotated[int, typer.Option("--steps", help="training steps")] = 1500,
           val_fraction: Annotated[float, typer.Option("--val-fraction")] = 0.2,
           seed: Annotated[int, typer.Option("--seed")] = 0,
-          json_out: Annotated[Optional[str], typer.Option("--json", help="also write the results as JSON here")] = None) -> None:
+          json_out: Annotated[Optional[str], typer.Option("--json",
+                                                          help="also write the results as JSON here")] = None) -> None:
     """Probe latent actions: a 3-layer MLP from latents to the robot action over each transition; validation
     L1 per dimension and the histogram of each sample's max L1 over dimensions, vs the mean-action baseline.
 
     Example: villax labels probe --root /data/store --label-set lam-v3 --dataset bridge --compare lam-v3-nopp
     """
-    from villax_models.probe import ProbeConfig, format_comparison, run_probe
+    # Imported here: torch costs ~2 s (measured, -X importtime) on every `villax` command otherwise.
+    from pipeline.query.label_probe import ProbeConfig, format_comparison, run_probe
 
     sets = [label_set, *(compare or [])]
     for s in sets:
@@ -85,13 +89,11 @@ def probe(root: Annotated[str, typer.Option("--root", help="store root")],
             raise VillaxError(f"probe {s}/{dataset}: {exc}") from None
     typer.echo(format_comparison(results))
     if json_out:
-        from pipeline import storage
-
         storage.write_text(json_out, json.dumps([r.to_dict() for r in results], indent=1))
 
 
 def main() -> None:
-    from pipeline.cli import run
+    from pipeline.cli import run  # pipeline.cli mounts this module: a top-level import would be a cycle
 
     run(labels_app)
 

@@ -1,7 +1,13 @@
 """``ingest``: a source folder -> the episode store. One Ray task per work unit (file / episode).
 
+Source and root may each be a local path or an object-store URI. A local source on a cluster of
+several nodes pins the units to the driver's node (only it can read the folder); with a remote root,
+referenced source videos are then byte-copied into the store (:mod:`pipeline.ingest.writer`).
+
 Counts reconcile exactly: episodes read = written + quarantined. A unit whose reader fails as a
-whole counts as one episode read and quarantined (the reader could not say how many it held).
+whole counts as one episode read and quarantined (the reader could not say how many it held). A
+storage failure is not a property of the data: it fails the unit (and the stage, with ``UnitFailed``
+naming the unit and the object), never becomes a quarantine row; a rerun redoes only that unit.
 """
 from __future__ import annotations
 
@@ -85,6 +91,8 @@ class IngestWork:
                                    episode="", reason="unexpected_error", message=msg))
         files = store.write_parts(spec.dataset_id, unit.key, writer.episodes, writer.steps, quarantine)
         files["videos"] = sorted(writer.videos)
+        if writer.media:
+            files["media"] = sorted(writer.media)
         details = dict(steps=len(writer.steps), frames=writer.frames_written,
                        reasons=dict(Counter(q["reason"] for q in quarantine)))
         return UnitOutcome(files=files, counts=Counts(read=read, written=len(writer.episodes),
@@ -109,7 +117,6 @@ class IngestStage(Stage):
         units = [WorkUnit(unit_id_for(k), k, settings) for k in keys]
         store = EpisodeStore(config.root)
         work = IngestWork(config.root, spec.model_dump_json(), fmt, config.crf, config.preset)
-        ctx.ensure_ray()
         run = run_units(units, work, store.ledger(spec.dataset_id), ctx.tasks(num_cpus=1, local_source=config.source),
                         description=f"ingest {spec.dataset_id}", item_name="frames", quiet=ctx.quiet,
                         on_commit=_warn_unexpected)

@@ -1,17 +1,32 @@
 """``mixture``: a mixture spec + the episode store (+ kept segments) -> WebDataset shards, stats, manifest.
 
-One Ray task per dataset (clip index and statistics, 0.5 CPU) and one per shard (1 CPU). Reuse and
-outputs: :mod:`pipeline.mixture.build`. Bad input (a dataset not ingested, without kept segments,
-episodes shorter than a clip) never stops the build: it is listed in ``details.notes`` and in the
-manifest's notes, unless ``strict`` turns a weighted dataset without clips into an error raised
-before anything is written.
+``villax mixture build`` is this stage (options from :class:`MixtureConfig`), added to the mixture
+sub-commands of :mod:`pipeline.mixture.cli`. Work units through the one engine, as Ray tasks: one per
+dataset (clip index and statistics, 0.5 CPU) and one per shard (1 CPU), pinned to the driver's node
+only when the store root is a local folder on a multi-node cluster. Reuse and outputs:
+:mod:`pipeline.mixture.build`.
+
+Bad input (a dataset not ingested, without kept segments, episodes shorter than a clip, a video that
+does not decode) never stops the build: it is listed in ``details.notes`` and in the manifest's
+notes, unless ``strict`` turns a weighted dataset without clips into an error raised before anything
+is written. A storage failure (after retries) fails the build with the StorageError, and leaves no
+manifest claiming its shards. Counts: samples drawn (``count_in``) = written (``count_out``) + left
+out as unreadable (``count_dropped``); the clips available per dataset are in ``details.datasets``.
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
+import typer
 from pydantic import Field, model_validator
 
+from pipeline.cli_options import config_command
+from pipeline.errors import ConfigError
+from pipeline.fingerprint import bytes_digest
+from pipeline.mixture.build import build_mixture
+from pipeline.mixture.cli import mixture_app
+from pipeline.mixture.spec import load_spec, resolve_path
 from pipeline.stages.base import RunContext, Stage, StageConfig, StageResult, register
 
 
@@ -22,23 +37,19 @@ class MixtureConfig(StageConfig):
     strict: bool = Field(default=False, description="fail if a weighted dataset gives no clips")
     force: bool = Field(default=False, description="rewrite every shard even if its fingerprint matches")
     spec_sha256: str | None = Field(default=None, description="set automatically: the spec file's content hash, so "
-                                    "a DAG reruns this node when the file is edited (the path alone would not change)")
+                                    "a DAG reruns this node when the file is edited (the path alone would not change)",
+                                    json_schema_extra={"cli": False})
 
     @model_validator(mode="before")
     @classmethod
     def _hash_spec(cls, data: Any) -> Any:
-        import hashlib
-        from pathlib import Path
-
-        from pipeline.mixture.spec import resolve_path
-
         if isinstance(data, dict) and isinstance(data.get("spec"), str):
             try:
                 p = Path(resolve_path(data["spec"]))
-            except Exception:   # unknown builtin: load_spec reports it in run()
+            except ConfigError:   # unknown builtin: load_spec reports it in run()
                 return data
             if p.is_file():
-                data = {**data, "spec_sha256": hashlib.sha256(p.read_bytes()).hexdigest()[:16]}
+                data = {**data, "spec_sha256": bytes_digest(p.read_bytes())}
         return data
 
 
@@ -48,16 +59,29 @@ class MixtureStage(Stage):
     Config = MixtureConfig
 
     def run(self, config: MixtureConfig, ctx: RunContext) -> StageResult:
-        from pipeline.mixture.build import build_mixture
-        from pipeline.mixture.spec import load_spec
-
         registry = ctx.registry()
         spec = load_spec(config.spec, registry)
-        ctx.ensure_ray()
-        rep = build_mixture(spec, registry, config.root, config.out, use_ray=True, strict=config.strict,
-                            force=config.force, quiet=ctx.quiet)
+        rep = build_mixture(spec, registry, config.root, config.out, strict=config.strict, force=config.force,
+                            quiet=ctx.quiet, executors=lambda cpus: ctx.tasks(num_cpus=cpus, local_source=config.root))
         d = rep.details
-        available = sum(v["clips_available"] for v in d["datasets"].values())
-        return StageResult(count_in=available, count_out=sum(d["samples"].values()), count_dropped=d["sample_errors"],
-                           throughput=rep.samples_written / rep.shard_wall_s if rep.samples_written and rep.shard_wall_s else None,
+        c = d["counts"]         # reconciled by the engine: drawn = written + dropped
+        return StageResult(count_in=c["read"], count_out=c["written"], count_dropped=c["dropped"],
+                           throughput=(rep.samples_written / rep.shard_wall_s
+                                       if rep.samples_written and rep.shard_wall_s else None),
                            throughput_unit="clips/s", details=d)
+
+
+def _report(result: StageResult) -> None:
+    d = result.details
+    typer.echo(f"mixture {d['mixture']}: {d['samples']['train']} train / {d['samples']['val']} val samples; "
+               f"shards written {len(d['shards']['written'])}, reused {len(d['shards']['reused'])}; "
+               f"clip indices built {d['clip_index']['built']}, reused {d['clip_index']['reused']}")
+    for n in d["notes"]:
+        typer.echo(f"note: {n}")
+    typer.echo(f"manifest: {d['manifest']}")
+
+
+mixture_app.command("build")(config_command(
+    MixtureConfig, lambda config, ctx: MixtureStage().run(config, ctx), name="mixture build", report=_report,
+    summary="Build the shards, statistics and manifest (the `mixture` stage).",
+    example="villax mixture build --spec my_mix.yaml --root /data/store"))

@@ -77,17 +77,30 @@ def _bucket(uri: str) -> str:
     return uri.split("://", 1)[1].split("/", 1)[0]
 
 
+_BUCKETS_SEEN: set[tuple[str, str]] = set()
+
+
 def _bucket_exists(uri: str) -> bool:
+    """Whether ``uri``'s bucket exists; a positive answer is kept for the process (one request per bucket)."""
+    key = (uri.split("://", 1)[0], _bucket(uri))
+    if key in _BUCKETS_SEEN:
+        return True
     fs, _ = filesystem(uri)
     try:
-        return fs.get_file_info(_bucket(uri)).type != pafs.FileType.NotFound
+        found = fs.get_file_info(_bucket(uri)).type != pafs.FileType.NotFound
     except OSError:
         return True   # cannot tell: let the original error stand
+    if found:
+        _BUCKETS_SEEN.add(key)
+    return found
 
 
 def _s3() -> pafs.FileSystem:
     """An S3 file system from the standard AWS variables (pyarrow's own retries kept short: ours wrap them)."""
+    # allow_delayed_open: a small object is then one PUT instead of a 3-request multipart upload (a
+    # missing bucket is reported at close instead of at open, still as a StorageError after retries).
     kwargs: dict[str, Any] = dict(retry_strategy=pafs.AwsStandardS3RetryStrategy(max_attempts=2),
+                                  allow_delayed_open=True,
                                   connect_timeout=float(os.environ.get("VILLAX_S3_CONNECT_TIMEOUT_S", "5")),
                                   request_timeout=float(os.environ.get("VILLAX_S3_REQUEST_TIMEOUT_S", "60")))
     endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
@@ -111,7 +124,8 @@ def filesystem(uri: str) -> tuple[pafs.FileSystem, str]:
         return pafs.LocalFileSystem(), os.path.abspath(path)
     scheme, rest = uri.split("://", 1)
     env = tuple(os.environ.get(k) for k in ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_DEFAULT_REGION",
-                                            "AWS_REGION", "AWS_ACCESS_KEY_ID", "VILLAX_S3_CONNECT_TIMEOUT_S"))
+                                            "AWS_REGION", "AWS_ACCESS_KEY_ID", "VILLAX_S3_CONNECT_TIMEOUT_S",
+                                            "VILLAX_S3_REQUEST_TIMEOUT_S"))
     key = (scheme, env) if scheme == "s3" else (scheme, rest.split("/", 1)[0], env)
     with _FS_LOCK:
         fs = _FS_CACHE.get(key)
@@ -154,8 +168,12 @@ def is_temporary(name: str) -> bool:
 
 # ------------------------------------------------------------------------------------------ queries
 def info(uri: str) -> pafs.FileInfo:
+    """The file's info (type NotFound when absent). A missing bucket is a StorageError, not an absent file."""
     fs, path = filesystem(uri)
-    return call("stat", uri, lambda: fs.get_file_info(path))
+    i = call("stat", uri, lambda: fs.get_file_info(path))
+    if i.type == pafs.FileType.NotFound and is_remote(uri) and not _bucket_exists(uri):
+        raise StorageError(uri, "stat", f"bucket '{_bucket(uri)}' does not exist")
+    return i
 
 
 def exists(uri: str) -> bool:

@@ -34,10 +34,13 @@ import logging
 from dataclasses import dataclass
 from typing import Iterator, Sequence
 
+import av  # noqa: F401  (before decord, always: see _decord())
+import cv2
 import numpy as np
 
 from pipeline.errors import BadInput
-from pipeline.video.probe import TIME_EPS, Clock, check_file, clip_range, frame_times, open_video, stream_fps
+from pipeline.video.probe import TIME_EPS, Clock, clip_range, open_video, stream_fps, times_of
+from pipeline.video.source import Version, local_path, version
 
 log = logging.getLogger(__name__)
 
@@ -57,8 +60,6 @@ class DecodedFrames:
 def _resize(frame: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
     if size is None or frame.shape[:2] == tuple(size):
         return frame
-    import cv2
-
     return cv2.resize(frame, (int(size[1]), int(size[0])), interpolation=cv2.INTER_AREA)
 
 
@@ -80,9 +81,10 @@ def read_frames(uri: str, indices: Sequence[int] | None = None, *, start_s: floa
     resizes with cv2.INTER_AREA. ``decoder``: "auto" (PyAV for all frames, decord for indices, each
     falling back to the other), "decord" or "pyav" (forced, no fallback). Errors: BadInput
     ``missing_file``/``zero_byte``/``undecodable_video``, ``bad_range`` for a clip with no frames;
-    IndexError for an index outside the clip.
+    IndexError for an index outside the clip. A remote file is decoded from the node's local cache (one
+    GET); one that cannot be fetched raises StorageError, never BadInput.
     """
-    check_file(uri)
+    v = version(uri)
     _check_range(uri, start_s, end_s)
     want = None if indices is None else np.asarray(list(indices), dtype=np.int64).reshape(-1)
     if want is not None and len(want) and want.min() < 0:
@@ -90,11 +92,30 @@ def read_frames(uri: str, indices: Sequence[int] | None = None, *, start_s: floa
     if decoder not in ("auto", "decord", "pyav"):
         raise ValueError(f"decoder must be 'auto', 'decord' or 'pyav', not {decoder!r}")
     order = (["pyav", "decord"] if want is None else ["decord", "pyav"]) if decoder == "auto" else [decoder]
+    with local_path(uri) as path:
+        return _read_with(order, _Src(uri, path, v), want, start_s, end_s, size)
+
+
+@dataclass(frozen=True)
+class _Src:
+    """A video being decoded: ``uri`` for messages, ``path`` a local file with its bytes, ``v`` its version."""
+
+    uri: str
+    path: str
+    v: Version
+
+    def times(self) -> np.ndarray:
+        return times_of(self.v, self.path)
+
+
+def _read_with(order: list[str], src: _Src, want, start_s, end_s, size) -> DecodedFrames:
+    """The first decoder of ``order`` that serves the clip; the later ones are fallbacks."""
+    uri = src.uri
     reason = None
     for name in order:
         try:
             fn = _read_decord if name == "decord" else _read_pyav
-            out = fn(uri, want, start_s, end_s, size)
+            out = fn(src, want, start_s, end_s, size)
         except (_DecoderFailed, BadInput) as exc:
             if isinstance(exc, BadInput) and exc.reason != "undecodable_video":
                 raise
@@ -117,20 +138,29 @@ class _DecoderFailed(Exception):
     """The decoder could not serve this file (the other may)."""
 
 
-def _read_decord(uri, want, start_s, end_s, size) -> DecodedFrames:
-    times = frame_times(uri)
+def _decord():
+    """decord, imported on first use. Not at the top of the file, on purpose: decord bundles its own FFmpeg
+    libraries, and when they load before PyAV's, PyAV's libvpx-vp9 encoder fails to open (avcodec_open2
+    returns EINVAL; measured with this environment's wheels). Importing it after PyAV avoids the clash."""
+    try:
+        import decord
+    except ImportError as exc:   # no wheel for this platform: PyAV serves every read
+        raise _DecoderFailed(f"decord is not installed ({exc})") from None
+    return decord
+
+
+def _read_decord(src: _Src, want, start_s, end_s, size) -> DecodedFrames:
+    uri = src.uri
+    times = src.times()
     a, b = clip_range(times, start_s, end_s)
     if b == a:
         raise _empty_clip(uri, start_s, end_s)
     local = np.arange(b - a, dtype=np.int64) if want is None else want
     if len(local) and local.max() >= b - a:
         raise IndexError(f"{uri}: frame index {int(local.max())} outside the clip's {b - a} frames")
+    decord = _decord()
     try:
-        import decord
-    except ImportError as exc:
-        raise _DecoderFailed(f"decord is not installed ({exc})") from None
-    try:
-        vr = decord.VideoReader(uri, ctx=decord.cpu(0))
+        vr = decord.VideoReader(src.path, ctx=decord.cpu(0))
         if len(vr) != len(times):
             raise _DecoderFailed(f"decord counts {len(vr)} frames, the packet index {len(times)}")
         uniq, inverse = np.unique(local + a, return_inverse=True)
@@ -156,10 +186,11 @@ def _read_decord(uri, want, start_s, end_s, size) -> DecodedFrames:
     return DecodedFrames(frames=frames, decoder="decord", fps=fps, timestamps=ts, indices=local)
 
 
-def _decode_clip(uri: str, start_s: float, end_s: float | None, thread: bool = True
+def _decode_clip(src: _Src, start_s: float, end_s: float | None, thread: bool = True
                  ) -> Iterator[tuple[int, float, object, float]]:
     """(clip index, time, av.VideoFrame, fps) for each frame of the clip, in order (PyAV)."""
-    container, stream = open_video(uri)
+    uri = src.uri
+    container, stream = open_video(src.path, uri)
     try:
         if thread:
             stream.thread_type = "AUTO"
@@ -216,19 +247,20 @@ class _Buffer:
         return self.arr[: self.n] if self.n * 2 > len(self.arr) else self.arr[: self.n].copy()
 
 
-def _read_pyav(uri, want, start_s, end_s, size) -> DecodedFrames:
+def _read_pyav(src: _Src, want, start_s, end_s, size) -> DecodedFrames:
+    uri = src.uri
     wanted = None if want is None else set(want.tolist())
     last = None if want is None else (int(want.max()) if len(want) else -1)
     if want is None:
         try:
-            capacity = int(np.subtract(*clip_range(frame_times(uri), start_s, end_s)[::-1]))
+            capacity = int(np.subtract(*clip_range(src.times(), start_s, end_s)[::-1]))
         except BadInput:
             capacity = 64
     else:
         capacity = len(wanted)
     buf, times, got, fps, n = _Buffer(capacity), [], [], 0.0, 0
     if last != -1:
-        for i, t, frame, fps in _decode_clip(uri, start_s, end_s):
+        for i, t, frame, fps in _decode_clip(src, start_s, end_s):
             n = i + 1
             if wanted is None or i in wanted:
                 buf.add(_resize(frame.to_ndarray(format="rgb24"), size))
@@ -261,17 +293,18 @@ class FrameStream:
     def __init__(self, uri: str, start_s: float, end_s: float | None, size: tuple[int, int] | None, every: int):
         if every < 1:
             raise ValueError(f"every must be >= 1, not {every}")
-        check_file(uri)
+        self._v = version(uri)
         _check_range(uri, start_s, end_s)
         self.uri = uri
         self._gen = self._run(start_s, end_s, size, every)
 
     def _run(self, start_s, end_s, size, every):
         n = 0
-        for i, _, frame, _ in _decode_clip(self.uri, start_s, end_s):
-            n = i + 1
-            if i % every == 0:
-                yield i, _resize(frame.to_ndarray(format="rgb24"), size)
+        with local_path(self.uri) as path:   # a remote file stays in the cache while the stream is open
+            for i, _, frame, _ in _decode_clip(_Src(self.uri, path, self._v), start_s, end_s):
+                n = i + 1
+                if i % every == 0:
+                    yield i, _resize(frame.to_ndarray(format="rgb24"), size)
         if n == 0:
             raise _empty_clip(self.uri, start_s, end_s)
 

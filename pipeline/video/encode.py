@@ -1,4 +1,9 @@
-"""Frames -> an H.264 MP4 (PyAV + libx264), written atomically. Choices and measurements: :mod:`pipeline.video`."""
+"""Frames -> an H.264 MP4 (PyAV + libx264), written atomically. Choices and measurements: :mod:`pipeline.video`.
+
+The target may be a local path or an object-store URI: the encoder always writes a local file (PyAV
+needs one); for a URI it is uploaded when complete (:func:`pipeline.storage.atomic_local_path`), so no
+reader ever sees a partial MP4 and an upload that fails after retries raises StorageError.
+"""
 from __future__ import annotations
 
 import contextlib
@@ -7,7 +12,10 @@ from dataclasses import dataclass
 from fractions import Fraction
 from typing import Iterable
 
+import av
 import numpy as np
+
+from pipeline import storage
 
 
 @dataclass(frozen=True)
@@ -61,16 +69,12 @@ def encode_mp4(frames: np.ndarray | Iterable[np.ndarray], path: str, fps: float,
         first = _check(next(it), None, 0)
     except StopIteration:
         raise ValueError(f"{path}: no frames to encode") from None
-    if "://" in path:  # object store: encode to a local temporary file, then upload it atomically
-        from pipeline import storage
-
+    if storage.is_remote(path):  # object store: encode to a local temporary file, then upload it
         with storage.atomic_local_path(path) as local:
             info = _encode(first, it, local, fps, crf, preset, codec, gop)
         return EncodeInfo(**{**info.__dict__, "path": path})
     path = os.path.abspath(path)
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    from pipeline import storage
-
     tmp = storage.tmp_name(path)  # same directory, so os.replace is an atomic rename
     try:
         info = _encode(first, it, tmp, fps, crf, preset, codec, gop)
@@ -86,8 +90,6 @@ def encode_mp4(frames: np.ndarray | Iterable[np.ndarray], path: str, fps: float,
 
 def _encode(first: np.ndarray, rest: Iterable[np.ndarray], out: str, fps: float, crf: int, preset: str,
             codec: str, gop: int | None) -> EncodeInfo:
-    import av
-
     h, w = first.shape[:2]
     pix_fmt = "yuv420p" if h % 2 == 0 and w % 2 == 0 else "yuv444p"
     rate = Fraction(fps).limit_denominator(1001)

@@ -8,14 +8,17 @@ counts as *on* it (kept at the start, dropped at the end), which absorbs float n
 """
 from __future__ import annotations
 
-import functools
 import os
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from fractions import Fraction
 
+import av
 import numpy as np
 
 from pipeline.errors import BadInput
+from pipeline.video.source import Version, local_path, version
 
 TIME_EPS = 1e-6  # s; far below any frame interval (1 ms at 1000 fps)
 
@@ -31,20 +34,17 @@ class VideoInfo:
 
 
 def check_file(uri: str) -> None:
-    """BadInput ``missing_file`` / ``zero_byte`` before any decoder sees the file."""
-    if not os.path.isfile(uri):
-        raise BadInput("missing_file", f"{uri}: video file not found", uri)
-    if os.path.getsize(uri) == 0:
-        raise BadInput("zero_byte", f"{uri}: video file is empty (0 bytes)", uri)
+    """BadInput ``missing_file`` / ``zero_byte`` before any decoder sees the file (StorageError if unreachable)."""
+    version(uri)
 
 
-def open_video(uri: str):
-    """(PyAV input container, its first video stream); BadInput ``undecodable_video`` if it has none."""
-    import av
+def open_video(path: str, name: str | None = None):
+    """(PyAV input container, its first video stream) of the LOCAL file ``path``; messages name ``name``.
 
-    check_file(uri)
+    BadInput ``undecodable_video`` if it opens as no video or its sample index points past its end."""
+    uri = name or path
     try:
-        container = av.open(uri, metadata_errors="replace")
+        container = av.open(path, metadata_errors="replace")
     except Exception as exc:  # av.error.FFmpegError subclasses, OSError
         raise BadInput("undecodable_video", f"{uri}: cannot open as a video: truncated (MP4 index missing) or "
                        f"not a video ({exc})", uri) from None
@@ -52,7 +52,7 @@ def open_video(uri: str):
         container.close()
         raise BadInput("undecodable_video", f"{uri}: the file has no video stream", uri)
     stream = container.streams.video[0]
-    entries, size = stream.index_entries, os.path.getsize(uri)
+    entries, size = stream.index_entries, os.path.getsize(path)
     n = len(entries)   # MP4: the sample index; its last samples must lie inside the file (else: truncated)
     end = max((entries[i].pos + entries[i].size for i in range(max(0, n - 64), n)), default=0) if n > 1 else 0
     if end > size:
@@ -92,24 +92,42 @@ def clip_range(times: np.ndarray, start_s: float = 0.0, end_s: float | None = No
     return a, max(a, b)
 
 
-def _file_key(uri: str) -> tuple[str, int, int]:
-    st = os.stat(uri)
-    return os.path.abspath(uri), st.st_mtime_ns, st.st_size
+_TIMES_MAX = 32
+_times_cache: OrderedDict[Version, np.ndarray] = OrderedDict()
+_times_lock = threading.Lock()
 
 
 def frame_times(uri: str) -> np.ndarray:
     """float64 [num_frames] seconds of every frame in presentation order, from packet pts (no decoding).
 
-    Cost: one demux pass over the file (reads it, decodes nothing: ~3 ms for 300 packets here).
-    Cached per (path, mtime, size); the returned array is read-only.
+    Cost: one demux pass over the file (reads it, decodes nothing: ~3 ms for 300 packets here); an
+    object-store file is fetched once into the node's cache. Cached per file version (path or URI, size,
+    mtime); the returned array is read-only.
     """
-    check_file(uri)
-    return _frame_times(*_file_key(uri))
+    return times_of(version(uri))
 
 
-@functools.lru_cache(maxsize=32)
-def _frame_times(path: str, mtime_ns: int, size: int) -> np.ndarray:
-    container, stream = open_video(path)
+def times_of(v: Version, path: str | None = None) -> np.ndarray:
+    """:func:`frame_times` of a file version, read from ``path`` (its local copy) when not cached."""
+    with _times_lock:
+        hit = _times_cache.get(v)
+        if hit is not None:
+            _times_cache.move_to_end(v)
+            return hit
+    if path is None:
+        with local_path(v.uri) as local:
+            times = _read_times(local, v.uri)
+    else:
+        times = _read_times(path, v.uri)
+    with _times_lock:
+        _times_cache[v] = times
+        while len(_times_cache) > _TIMES_MAX:
+            _times_cache.popitem(last=False)
+    return times
+
+
+def _read_times(path: str, uri: str) -> np.ndarray:
+    container, stream = open_video(path, uri)
     try:
         clock = Clock(stream)
         pts, missing = [], 0
@@ -122,14 +140,14 @@ def _frame_times(path: str, mtime_ns: int, size: int) -> np.ndarray:
                 else:
                     pts.append(packet.pts)
         except Exception as exc:
-            raise BadInput("undecodable_video", f"{path}: cannot read packets ({exc})", path) from None
+            raise BadInput("undecodable_video", f"{uri}: cannot read packets ({exc})", uri) from None
         if missing:  # rare (raw streams in AVI/MKV): fall back to decoding for exact frame times
             container.seek(0, stream=stream)
             pts = [f.pts for f in container.decode(stream) if f.pts is not None]
     except BadInput:
         raise
     except Exception as exc:
-        raise BadInput("undecodable_video", f"{path}: cannot decode ({exc})", path) from None
+        raise BadInput("undecodable_video", f"{uri}: cannot decode ({exc})", uri) from None
     finally:
         container.close()
     times = clock.seconds_array(np.sort(np.asarray(pts, dtype=np.int64)))
@@ -144,20 +162,24 @@ def probe(uri: str, *, check_tail: bool = True) -> VideoInfo:
     the MP4 sample index does not point past the end of the file (an exact truncation test for MP4 with
     the index first); the first frame decodes; with ``check_tail``, the last GOP decodes and (for
     containers without a sample index, e.g. WebM) reaches the declared duration. Cost: one GOP of
-    decoding at each end. Any failure -> ``BadInput("undecodable_video", "<file>: ...")``.
+    decoding at each end. Any failure of the content -> ``BadInput("undecodable_video", "<file>: ...")``;
+    a remote file that cannot be fetched -> StorageError.
     """
-    container, stream = open_video(uri)
-    try:
-        return _probe(uri, container, stream, check_tail)
-    except BadInput:
-        raise
-    except Exception as exc:
-        raise BadInput("undecodable_video", f"{uri}: cannot decode ({type(exc).__name__}: {exc})", uri) from None
-    finally:
-        container.close()
+    v = version(uri)
+    with local_path(uri) as path:
+        container, stream = open_video(path, uri)
+        try:
+            return _probe(uri, path, v, container, stream, check_tail)
+        except BadInput:
+            raise
+        except Exception as exc:
+            raise BadInput("undecodable_video", f"{uri}: cannot decode ({type(exc).__name__}: {exc})",
+                           uri) from None
+        finally:
+            container.close()
 
 
-def _probe(uri: str, container, stream, check_tail: bool) -> VideoInfo:
+def _probe(uri: str, path: str, v: Version, container, stream, check_tail: bool) -> VideoInfo:
     def bad(why: str) -> BadInput:
         return BadInput("undecodable_video", f"{uri}: {why}", uri)
 
@@ -165,7 +187,7 @@ def _probe(uri: str, container, stream, check_tail: bool) -> VideoInfo:
     if fps <= 0:
         raise bad("no frame rate in the header")
     ctx = stream.codec_context
-    size = os.path.getsize(uri)
+    size = v.size
     entries = stream.index_entries
     if len(entries) > 1:
         end = max(e.pos + e.size for e in entries)
@@ -199,7 +221,7 @@ def _probe(uri: str, container, stream, check_tail: bool) -> VideoInfo:
         one_stream = len(container.streams) == 1
         if not len(entries) > 1 and one_stream and declared - duration > max(2.0 / fps, 0.1):
             raise bad(f"truncated: frames end at {duration:.3f} s but the header declares {declared:.3f} s")
-    num_frames = int(stream.frames) if stream.frames else len(_frame_times(*_file_key(uri)))
+    num_frames = int(stream.frames) if stream.frames else len(times_of(v, path))
     if num_frames == 0:
         raise bad("no frames")
     return VideoInfo(fps=fps, num_frames=num_frames, width=width, height=height,

@@ -6,7 +6,7 @@ import os
 import pytest
 
 from pipeline.errors import BadInput
-from pipeline.paths import resolve_inside
+from pipeline.paths import relative_to_root, resolve_inside
 
 
 @pytest.fixture()
@@ -58,6 +58,22 @@ def test_symlinks(root, tmp_path):
 
 
 def test_empty_or_nul_paths_are_rejected(root):
+    for bad in ("", "a\x00b.mp4"):
+        with pytest.raises(BadInput) as ei:
+            resolve_inside(root, bad)
+        assert ei.value.reason == "bad_path"
+
+
+@pytest.mark.parametrize("root", ["s3://bucket/data", "s3://bucket/data/"])
+def test_object_store_roots_are_contained_lexically(root):
+    assert resolve_inside(root, "videos/a.mp4") == "s3://bucket/data/videos/a.mp4"
+    assert resolve_inside(root, "videos/../videos/./a.mp4") == "s3://bucket/data/videos/a.mp4"
+    assert resolve_inside(root, "s3://bucket/data/videos/a.mp4") == "s3://bucket/data/videos/a.mp4"
+    assert relative_to_root(root, resolve_inside(root, "videos/a.mp4")) == "videos/a.mp4"
+    for bad in ("../secret.mp4", "videos/../../secret.mp4", "../data-other/b.mp4", "../../other-bucket/x.mp4",
+                "/etc/passwd", "s3://bucket/data-other/b.mp4", "s3://other/data/a.mp4", "gs://bucket/data/a.mp4"):
+        err = _escape(root, bad)
+        assert bad in err.message and err.path == bad and "outside the dataset root" in err.message
     for bad in ("", "a\x00b.mp4"):
         with pytest.raises(BadInput) as ei:
             resolve_inside(root, bad)

@@ -8,7 +8,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from pipeline import video
+from pipeline import storage, video
 from pipeline.errors import BadInput
 from pipeline.fixtures.video import damage_file, synthetic_frames, write_synthetic_video
 
@@ -178,7 +178,8 @@ def test_probe_and_read_errors_name_the_file(tmp_path, store_mp4):
         damage_file(p, how)
         cases.append((reason, p))
     for reason, p in cases:
-        for call in (lambda: video.probe(p), lambda: video.read_frames(p), lambda: video.read_frames(p, [0, 39])):
+        for call in (lambda p=p: video.probe(p), lambda p=p: video.read_frames(p),
+                     lambda p=p: video.read_frames(p, [0, 39])):
             with pytest.raises(BadInput) as ei:
                 call()
             assert ei.value.reason == reason and p in ei.value.message, (p, ei.value)
@@ -190,3 +191,66 @@ def test_probe_and_read_errors_name_the_file(tmp_path, store_mp4):
     with pytest.raises(BadInput, match="truncated") as ei:
         video.probe(webm)
     assert ei.value.reason == "undecodable_video" and webm in ei.value.message
+
+
+# --- object storage (a real S3 server on loopback) ------------------------------------------------
+
+@pytest.fixture()
+def small_cache(tmp_path, monkeypatch):
+    """A private, small local cache: what a node keeps of remote videos must stay within its budget."""
+    d = tmp_path / "cache"
+    monkeypatch.setenv("VILLAX_CACHE_DIR", str(d))
+    monkeypatch.setenv("VILLAX_CACHE_BYTES", "60000")
+    return d
+
+
+def test_remote_videos_decode_like_local_ones(s3_root, x264, store_mp4, small_cache):
+    frames, info = store_mp4
+    for path in (x264.path, info.path):
+        uri = f"{s3_root}/videos/{os.path.basename(path)}"
+        storage.upload(path, uri)
+        assert video.probe(uri) == video.probe(path)
+        assert np.array_equal(video.frame_times(uri), video.frame_times(path))
+        for idx in (None, [7, 0, 7, 21]):
+            a, b = video.read_frames(path, idx, start_s=0.5), video.read_frames(uri, idx, start_s=0.5)
+            assert a.decoder == b.decoder and np.array_equal(a.frames, b.frames)
+            assert np.array_equal(a.timestamps, b.timestamps)
+        assert np.array_equal(np.stack([f for _, f in video.iter_frames(uri, every=3)]),
+                              np.stack([f for _, f in video.iter_frames(path, every=3)]))
+    enc = video.encode_mp4(frames, f"{s3_root}/videos/encoded.mp4", fps=10)     # encoded locally, uploaded
+    assert enc.path == f"{s3_root}/videos/encoded.mp4" and storage.size(enc.path) == enc.bytes
+    got = video.read_frames(enc.path).frames
+    assert got.shape == frames.shape and _err(got, frames).mean() <= MAE_TOL
+    cached = sum(p.stat().st_size for p in small_cache.iterdir() if p.suffix == ".mp4")
+    assert 0 < cached <= 60000                                                    # the cache stays bounded
+
+
+def test_remote_errors_bad_content_vs_unreachable_store(s3_root, store_mp4, small_cache, tmp_path, monkeypatch):
+    _, info = store_mp4
+    storage.write_bytes(f"{s3_root}/bad/zero.mp4", b"")
+    storage.write_bytes(f"{s3_root}/bad/garbage.mp4", b"\x00not a video" * 100)
+    truncated = tmp_path / "cut.mp4"
+    truncated.write_bytes(open(info.path, "rb").read())
+    damage_file(str(truncated), "truncate")
+    storage.upload(str(truncated), f"{s3_root}/bad/cut.mp4")
+    cases = [("missing_file", "nope.mp4"), ("zero_byte", "zero.mp4"), ("undecodable_video", "garbage.mp4"),
+             ("undecodable_video", "cut.mp4")]
+    for reason, name in cases:                  # the content is bad: BadInput naming the URI, not the cache
+        uri = f"{s3_root}/bad/{name}"
+        calls = [lambda u=uri: video.probe(u), lambda u=uri: video.read_frames(u),
+                 lambda u=uri: video.read_frames(u, [0]), lambda u=uri: list(video.iter_frames(u))]
+        if reason != "undecodable_video":       # check_file looks at existence and size only
+            calls.append(lambda u=uri: video.check_file(u))
+        for call in calls:
+            with pytest.raises(BadInput) as ei:
+                call()
+            assert ei.value.reason == reason and uri in ei.value.message and str(small_cache) not in ei.value.message
+    good = f"{s3_root}/good.mp4"
+    storage.upload(info.path, good)
+    monkeypatch.setenv("VILLAX_STORAGE_RETRIES", "1")       # retrying is pipeline.storage's (tests/pipeline/storage)
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")                  # the store cannot be reached
+    for call in (lambda: video.probe(good), lambda: video.read_frames(good, [0]), lambda: video.frame_times(good),
+                 lambda: video.iter_frames(good), lambda: video.check_file(good)):
+        with pytest.raises(storage.StorageError) as ei:                           # never BadInput
+            call()
+        assert good in str(ei.value)

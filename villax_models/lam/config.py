@@ -127,7 +127,3 @@ class LamConfig(BaseModel):
         if name not in PRESETS:
             raise ValueError(f"unknown LamConfig preset {name!r}; choose from {sorted(PRESETS)}")
         return cls(**{**PRESETS[name], **overrides})
-
-    def official_dict(self) -> dict[str, Any]:
-        """Every field, JSON-ready (tuples as lists), in the order the official config lists them."""
-        return self.model_dump(mode="json")

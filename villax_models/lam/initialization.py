@@ -1,4 +1,4 @@
-"""Fresh-model initialisation as released (spec section 9); only matters when training from scratch.
+"""Fresh-model initialisation as released; only matters when training from scratch.
 
 Linear: Xavier-uniform weight, zero bias. Patch-embed conv: Xavier-uniform on the [D, C*p*p] view
 (fan_in C*p*p, fan_out D; not the 4-D fans), bias left at PyTorch's default. Affine LayerNorms 1 / 0.

@@ -24,20 +24,38 @@ w_img = w_proprio = 1 by default because the paper weights the visual and propri
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
+from .config import LamConfig
 from .preprocess import preprocess
 from .proprio import masked_proprio_mse, proprio_targets
-from .vq import code_statistics
-
-if TYPE_CHECKING:
-    from .model import LatentActionModel
+from .vq import VectorQuantizer, code_statistics
 
 PROPRIO_KEYS = ("states", "actions", "state_dim", "action_dim", "stride", "has_proprio", "dataset_index",
                 "control_hz")
+
+
+class LossModel(Protocol):
+    """What the losses use of the model (``model.LatentActionModel``, which calls them): its parts by
+    their official names, and the extensions (None without a proprio-FDM)."""
+
+    config: LamConfig
+    training: bool
+    encoder: nn.Module
+    vq: VectorQuantizer
+    decoder: nn.Module
+    embodiment: nn.Module | None
+    proprio_fdm: nn.Module | None
+
+    @property
+    def device(self) -> torch.device: ...
+
+    @property
+    def has_proprio_fdm(self) -> bool: ...
 
 
 def _check_proprio(batch: dict[str, torch.Tensor], b: int, t: int, cfg) -> dict[str, torch.Tensor]:
@@ -76,7 +94,7 @@ def _check_proprio(batch: dict[str, torch.Tensor], b: int, t: int, cfg) -> dict[
     return out
 
 
-def training_losses(model: "LatentActionModel", batch: dict[str, torch.Tensor],
+def training_losses(model: LossModel, batch: dict[str, torch.Tensor],
                     generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
     """-> scalars loss, image_loss, proprio_loss, proprio_state_loss, proprio_action_loss, vq_loss,
     perplexity, codes_used; and for the trainer `code_counts` [K] and `latents` [M, d] (pre-VQ rows,

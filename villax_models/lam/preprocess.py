@@ -3,11 +3,11 @@
 Resize. The release calls torchvision's tensor `Resize((res, res))` (bilinear, antialias=True). For a
 tensor, torchvision v1 casts uint8 to float32, calls `torch.nn.functional.interpolate(mode="bilinear",
 align_corners=False, antialias=True)`, rounds (`torch.round`, half to even) and casts back to uint8;
-float input is interpolated and returned unrounded. The spec records that a manual
-float32-interpolate-round pipeline reproduces torchvision bit-exactly [verified there], so that is what
-`resize` does. Bilinear weights are non-negative, so the clamp to [0, 255] before the cast never
-changes a value; it only guards the cast. Aspect ratio is not preserved (squash), and frames already
-at the target size are returned untouched.
+float input is interpolated and returned unrounded. A float32-interpolate-round pipeline written out
+by hand reproduces torchvision bit-exactly, so that is what `resize` does (its known answers:
+tests/villax_models/lam/test_preprocess.py). Bilinear weights are non-negative, so the clamp to
+[0, 255] before the cast never changes a value; it only guards the cast. Aspect ratio is not
+preserved (squash), and frames already at the target size are returned untouched.
 
 Normalisation (float32): x / 255, minus ImageNet mean, divided by ImageNet std, in that order.
 Post-processing of FDM output: patches in (row, col, channel) order -> image, de-normalise, clamp to

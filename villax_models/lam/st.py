@@ -1,6 +1,6 @@
 """Spatial-temporal (ST) block of the IDM, adapted in the release from Open-Sora's STDiT block.
 
-Quirks that change numbers and are reproduced on purpose (spec checklist item 4):
+Quirks of the release that change numbers and are reproduced on purpose:
 * the six rows of `scale_shift_table` are the whole modulation (there is no timestep input);
 * temporal attention runs on the *un-normalised, un-modulated* residual stream;
 * the temporal branch is scaled by the *spatial* gate (there is no temporal gate);

@@ -1,6 +1,6 @@
 """The release's IDM windowing rule as data, so long segments can be labelled in batched windows.
 
-For a segment of T frames and window length d_t (spec section 7.2):
+For a segment of T frames and window length d_t (the release's `IgorModel.idm`):
 * T <= d_t: one pass over all T frames; it yields transitions 0..T-2.
 * T >  d_t: windows of d_t frames start at s = 0, 1, ..., T - d_t. Window 0 yields transitions
   0..d_t-2; every later window s yields only its last transition, s + d_t - 2.

@@ -98,3 +98,21 @@ def test_ray_tasks_on_s3(ray_cluster, s3_root):
     with pytest.raises(UnitFailed, match="boom in k3"):
         run_units(_units(keys, "v2"), Work(s3_root, fail_on="k3"), ledger, RayTasks(num_cpus=0.5), description="t",
                   quiet=True)
+
+
+def test_prune_keeps_files_that_a_kept_unit_also_lists(tmp_path):
+    root = str(tmp_path / "scope")
+    shared = storage.join(root, "media", "shared.mp4")
+    storage.write_bytes(shared, b"video")
+
+    def work(unit):
+        own = storage.join(root, "table", f"part-{unit.id}.json")
+        storage.write_text(own, unit.key)
+        return UnitOutcome(files={"table": [own], "media": [shared]}, counts=Counts(read=1, written=1))
+
+    ledger = UnitLedger(storage.join(root, "_units"))
+    run_units(_units(["a", "b"]), work, ledger, InProcess(), description="t", quiet=True)
+    run_units(_units(["a"]), work, ledger, InProcess(), description="t", quiet=True, prune=True)
+    assert storage.exists(shared) and len(ledger.files("table")) == 1
+    run_units([], work, ledger, InProcess(), description="t", quiet=True, prune=True)
+    assert not storage.exists(shared)

@@ -38,7 +38,8 @@ def datasets(tmp_path_factory):
     base = tmp_path_factory.mktemp("ego")
     out = {fmt: write_egocentric_dataset(str(base / fmt), fmt, num_videos=2, clips_per_video=3, seed=7)
            for fmt in FORMATS}
-    out["jsonl"] = write_egocentric_dataset(str(base / "jsonl"), "video_manifest", 1, 2, seed=8, manifest_format="jsonl")
+    out["jsonl"] = write_egocentric_dataset(str(base / "jsonl"), "video_manifest", 1, 2, seed=8,
+                                            manifest_format="jsonl")
     return out
 
 

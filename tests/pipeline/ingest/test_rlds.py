@@ -23,8 +23,9 @@ import pytest
 from pipeline.errors import BadInput, ConfigError
 from pipeline.fixtures.rlds import corrupt_tfrecord, fixture_episodes, record_offsets, write_rlds
 from pipeline.ingest.base import RawEpisode
-from pipeline.ingest.rlds import RldsReader, _crc32c_numpy, _crc_reg_py, crc32c, masked_crc32c
+from pipeline.ingest.rlds import RldsReader
 from pipeline.ingest.rlds_standardize import decode_zlib_float32
+from pipeline.ingest.tfrecord import _crc32c_numpy, _crc_reg_py, crc32c, masked_crc32c
 from pipeline.registry import DatasetSpec, load_registry
 
 REAL_BRIDGE = Path(__file__).resolve().parents[3].parent / "shared/data/rlds/bridge_dataset/1.0.0"
@@ -437,7 +438,8 @@ def test_list_units_source_forms(fixtures, registry, tmp_path):
     vdir = fixtures["bridge_dataset"]
     units = reader.list_units(str(vdir))
     assert reader.list_units(str(vdir.parent)) == units == reader.list_units(str(vdir.parent.parent / "bridge_dataset"))
-    assert [Path(u).name for u in units] == ["bridge_dataset-train.tfrecord-00000", "bridge_dataset-train.tfrecord-00001",
+    assert [Path(u).name for u in units] == ["bridge_dataset-train.tfrecord-00000",
+                                             "bridge_dataset-train.tfrecord-00001",
                                              "bridge_dataset-val.tfrecord-00000"]
     with pytest.raises(ConfigError):
         reader.list_units(str(vdir.parent.parent))                           # holds many version dirs

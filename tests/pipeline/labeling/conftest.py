@@ -3,12 +3,11 @@ each other and make the tiny model 10-100x slower (measured: 0.9 s vs 18 s for t
 from __future__ import annotations
 
 import pytest
+import torch
 
 
 @pytest.fixture(autouse=True, scope="module")
 def _torch_one_thread():
-    import torch
-
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

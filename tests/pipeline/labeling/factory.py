@@ -8,25 +8,38 @@ Datasets (registry below):
 Segments per robot episode: the whole episode, except ``split`` ([0, 13) + [16, 30)) and ``short``
 ([0, 3): one frame at K = 3, not eligible for phase 0). ``broken`` gets its MP4 overwritten with junk after
 ingest (quarantined at labelling time).
+
+``root`` may be a URI (``s3://...``): the store is then written there exactly as ingest writes it (videos
+encoded locally and uploaded, the human source video byte-copied under the root), so the same episodes,
+segments and frames exist locally and remotely.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
+import cv2
 import numpy as np
+import torch
+
+from pipeline import storage, video
+from pipeline.ingest.base import RawEpisode, VideoRef
+from pipeline.ingest.writer import EpisodeWriter
+from pipeline.quality.results import commit_result, write_done
+from pipeline.registry import load_registry
+from pipeline.store import EpisodeStore
+from villax_models.lam import LamConfig, LatentActionModel
 
 REGISTRY = """
 datasets:
-  - {dataset_id: lab_robot, index: 9801, kind: robot, source_format: rlds, control_hz: 10, embodiment: test_arm, cameras: [image]}
-  - {dataset_id: lab_human, index: 9802, kind: human, source_format: video_manifest, control_hz: 10, stride: 2, embodiment: human, cameras: [ego]}
+  - {dataset_id: lab_robot, index: 9801, kind: robot, source_format: rlds, control_hz: 10, embodiment: test_arm,
+     cameras: [image]}
+  - {dataset_id: lab_human, index: 9802, kind: human, source_format: video_manifest, control_hz: 10, stride: 2,
+     embodiment: human, cameras: [ego]}
 """
 
 
 def frames(seed: int, n: int, h: int, w: int) -> np.ndarray:
     """A smooth texture panning diagonally plus a moving bright block: clear motion, compressible."""
-    import cv2
-
     rng = np.random.default_rng(seed)
     tex = cv2.GaussianBlur(rng.integers(0, 256, (h + 2 * n + 8, w + 2 * n + 8, 3), dtype=np.uint8), (0, 0), 2.0)
     out = np.empty((n, h, w, 3), np.uint8)
@@ -39,29 +52,21 @@ def frames(seed: int, n: int, h: int, w: int) -> np.ndarray:
 
 
 def write_segments(root: str, dataset_id: str, rows: list[dict]) -> None:
-    from pipeline import schema, storage
-    from pipeline.quality import layout
-
-    uri = layout.part_uri(layout.segments_dir(root, dataset_id), "labeltest0000000")
-    schema.write(schema.table_from_rows(rows, "segment", uri), uri, "segment")
-    storage.write_text(layout.done_uri(root, dataset_id), json.dumps({"dataset_id": dataset_id, "test": True}))
+    """Kept segments as the quality stage commits them: one decide unit (parts + marker), then ``_done.json``."""
+    commit_result(root, dataset_id, "labeltest", scores=[], segments=rows)
+    write_done(root, dataset_id, {"dataset_id": dataset_id, "test": True})
 
 
 def build_store(tmp: Path, n_robot: int = 4, robot_steps: int = 30, human_clips: int = 2,
-                broken: bool = True, short: bool = True, split: bool = True, units: int = 1) -> dict:
+                broken: bool = True, short: bool = True, split: bool = True, units: int = 1,
+                root: str | None = None) -> dict:
     """Returns dict(root, registry, ids: name -> episode_id, segments: dataset -> segment rows)."""
-    from pipeline import video
-    from pipeline.ingest.base import RawEpisode, VideoRef
-    from pipeline.ingest.writer import EpisodeWriter
-    from pipeline.registry import load_registry
-    from pipeline.store import EpisodeStore
-
     tmp = Path(tmp)
     tmp.mkdir(parents=True, exist_ok=True)
     reg_file = tmp / "registry.yaml"
     reg_file.write_text(REGISTRY)
     reg = load_registry([reg_file])
-    root = str(tmp / "root")
+    root = root or str(tmp / "root")
     store = EpisodeStore(root)
     ids: dict[str, str] = {}
     segs: dict[str, list[dict]] = {"lab_robot": [], "lab_human": []}
@@ -92,10 +97,10 @@ def build_store(tmp: Path, n_robot: int = 4, robot_steps: int = 30, human_clips:
             segs["lab_robot"].append(dict(dataset_id="lab_robot", episode_id=eid, segment_index=0, start_step=0,
                                           end_step=n, reason="whole"))
     for k, w in enumerate(writers):
-        store.commit_unit("lab_robot", f"robot-unit-{k}", w.episodes, w.steps, [], {"test": True})
+        store.commit_unit("lab_robot", f"robot-unit-{k}", w.episodes, w.steps, [], {"test": True}, videos=w.videos)
     if broken:
         ep = next(e for w in writers for e in w.episodes if e["episode_id"] == ids["broken"])
-        Path(ep["videos"][0]["uri"]).write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"junk" * 200)
+        storage.write_bytes(ep["videos"][0]["uri"], b"\x00\x00\x00\x18ftypmp42" + b"junk" * 200)
     write_segments(root, "lab_robot", segs["lab_robot"])
 
     if human_clips:
@@ -114,7 +119,8 @@ def build_store(tmp: Path, n_robot: int = 4, robot_steps: int = 30, human_clips:
             ids[f"clip{c}"] = eid
             segs["lab_human"].append(dict(dataset_id="lab_human", episode_id=eid, segment_index=0, start_step=0,
                                           end_step=per, reason="whole"))
-        store.commit_unit("lab_human", "human-unit-0", hw.episodes, hw.steps, [], {"test": True})
+        store.commit_unit("lab_human", "human-unit-0", hw.episodes, hw.steps, [], {"test": True},
+                          videos=[*hw.videos, *hw.media])
         write_segments(root, "lab_human", segs["lab_human"])
     return dict(root=root, registry=str(reg_file), ids=ids, segments=segs)
 
@@ -122,10 +128,6 @@ def build_store(tmp: Path, n_robot: int = 4, robot_steps: int = 30, human_clips:
 def tiny_checkpoint(path: Path, seed: int = 0, official: bool = False, **overrides) -> str:
     """A random-init tiny LAM saved in the official layout (official=True: only model_config.json +
     model.safetensors, i.e. a model without the proprio-FDM extensions, like the released one)."""
-    import torch
-
-    from villax_models.lam import LamConfig, LatentActionModel
-
     torch.manual_seed(seed)
     cfg = LamConfig.preset("tiny", use_proprio_fdm=not official, **overrides)
     model = LatentActionModel(cfg)

@@ -35,7 +35,8 @@ def _label(labeler, seqs, full, mode, max_chunk_frames=256, check=False):
         parts = sorted(by_seq[s.episode_id], key=lambda r: r["t"][0])
         t = np.concatenate([p["t"] for p in parts])
         codes = np.concatenate([np.reshape(p["codes"], (-1, n)) for p in parts])
-        vec = np.concatenate([np.reshape(p["code_vectors"], (-1, dim)) for p in parts]) if labeler.store_vectors else None
+        vec = (np.concatenate([np.reshape(p["code_vectors"], (-1, dim)) for p in parts])
+               if labeler.store_vectors else None)
         tok = np.concatenate([np.reshape(p["tokens"], (-1, dim)) for p in parts]) if labeler.store_tokens else None
         res.append((t, codes, vec, tok, parts))
     return res

@@ -3,9 +3,17 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.labeling.decode import chunk_plan, fast_window_plan, is_check_sample, window_plan
-from pipeline.labeling.plan import (NOT_ELIGIBLE_SHORT, LabelSequence, decode_jobs, first_check_key, plan_dataset,
-                                    resolve_phases)
+from pipeline.labeling.decode import chunk_plan, fast_window_plan, window_plan
+from pipeline.labeling.plan import (
+    NOT_ELIGIBLE_SHORT,
+    LabelSequence,
+    decode_jobs,
+    first_check_key,
+    is_check_sample,
+    plan_dataset,
+    resolve_phases,
+)
+from villax_models.idm_windows import idm_window_plan
 
 
 def _segs(*spans, eid="e0"):
@@ -59,8 +67,6 @@ def test_missing_episode_is_planned_for_quarantine():
 @pytest.mark.parametrize("d_t", [2, 4, 8])
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 8, 9, 17, 30])
 def test_window_plans(n, d_t):
-    from villax_models.lam import idm_window_plan
-
     ex = window_plan("exact", n, d_t)  # the labeller's exact mode is the model's (release) rule
     assert [(w.start, w.length, w.keep_from, w.first_transition) for w in ex] == \
            [(w.start, w.length, w.keep_from, w.first_transition) for w in idm_window_plan(n, d_t)]

@@ -1,4 +1,5 @@
-"""Tiny episode stores for mixture tests, written exactly as ingest writes them.
+"""Tiny episode stores for mixture tests, written exactly as ingest and quality write them, to any root
+(a local folder or an object-store URI).
 
 Frames encode their step: every pixel of step i has value (8 * i + 40) % 256 in the red channel, so a
 decoded frame tells which step it shows (H.264 + JPEG keep it within a few levels). States and actions
@@ -6,16 +7,16 @@ encode (episode number, step) so the proprio round trip can be checked element b
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 
 import numpy as np
+import yaml
 
-from pipeline import schema, storage
 from pipeline.ingest.base import RawEpisode
 from pipeline.ingest.writer import EpisodeWriter
+from pipeline.quality import results as quality_results
 from pipeline.registry import load_registry
-from pipeline.store import EpisodeStore, unit_id_for
+from pipeline.store import EpisodeStore
 
 SIZE = (32, 48)
 
@@ -84,13 +85,12 @@ def make_store(root: str, datasets: list[Ds], units_per_dataset: int = 1) -> dic
 
 
 def write_segments(root: str, dataset_id: str, rows: list[tuple[str, int, int, int]], part: str = "a") -> None:
-    """Kept segments (episode_id, segment_index, start, end) in the quality stage's output layout."""
+    """Kept segments (episode_id, segment_index, start, end) committed as the quality stage commits them:
+    a decide unit's parts and marker, then the dataset's completion record."""
     recs = [dict(dataset_id=dataset_id, episode_id=e, segment_index=i, start_step=s, end_step=t,
                  reason="whole" if i == 0 else "split") for e, i, s, t in rows]
-    uri = f"{root}/quality/{dataset_id}/segments/part-{unit_id_for(part)}.parquet"
-    schema.write(schema.table_from_rows(recs, "segment", uri), uri, "segment")
-    storage.write_text(f"{root}/quality/{dataset_id}/_done.json",   # the quality stage's completion record
-                       json.dumps(dict(fingerprint="test", episodes=len(rows), kept=len(rows))))
+    quality_results.commit_result(str(root), dataset_id, f"{dataset_id}/test-{part}", [], recs)
+    quality_results.write_done(str(root), dataset_id, dict(fingerprint="test", episodes=len(rows), kept=len(rows)))
 
 
 def whole_segments(root: str, dataset_id: str) -> None:
@@ -99,8 +99,6 @@ def whole_segments(root: str, dataset_id: str) -> None:
 
 
 def write_spec(path, name: str, datasets: list[dict], **top) -> str:
-    import yaml
-
     doc = dict(name=name, seed=top.pop("seed", 0), clip_frames=top.pop("clip_frames", 4),
                image=top.pop("image", dict(size=[32, 32], encoding="jpeg", quality=90)), **top, datasets=datasets)
     path.write_text(yaml.safe_dump(doc, sort_keys=False))

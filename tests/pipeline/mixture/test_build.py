@@ -1,4 +1,5 @@
-"""End-to-end builds on a tiny store (in-process, no Ray; the Ray path is tested by the stage test)."""
+"""End-to-end builds on a tiny store (in process, no Ray; the Ray and object-store paths: test_object_store.py
+and the stage test)."""
 import hashlib
 import json
 import os
@@ -6,19 +7,24 @@ import tarfile
 
 import numpy as np
 import pytest
+import torch
+from typer.testing import CliRunner
 
 from pipeline.errors import ConfigError
+from pipeline.layout import MixtureLayout, StoreLayout
 from pipeline.mixture import edit
 from pipeline.mixture.build import build_mixture
-from pipeline.mixture.sample import episode_selected, split_of
+from pipeline.mixture.cli import mixture_app
+from pipeline.mixture.draws import episode_selected, split_of
+from pipeline.mixture.reader import mixture_dataset
 from pipeline.mixture.spec import load_spec
-from pipeline.mixture.stats import BINS
+from pipeline.mixture.stats import BINS, compute_stats
 from pipeline.registry import load_registry
 from pipeline.store import EpisodeStore
 from tests.pipeline.mixture.factory import Ds, make_store, step_value, whole_segments, write_segments, write_spec
 
 REG = load_registry()
-QUIET = dict(use_ray=False, log=lambda m: None)
+QUIET = dict(log=lambda m: None)
 
 
 @pytest.fixture(scope="module")
@@ -38,10 +44,15 @@ def store(tmp_path_factory):
 
 
 def spec_file(tmp_path, name="m", **top):
-    ds = top.pop("datasets", [dict(dataset_id="demo_rlds", weight=50), dict(dataset_id="fractal20220817_data", weight=20),
+    ds = top.pop("datasets", [dict(dataset_id="demo_rlds", weight=50),
+                              dict(dataset_id="fractal20220817_data", weight=20),
                               dict(dataset_id="bridge", weight=5), dict(dataset_id="something_something_v2", weight=5)])
     top.setdefault("split", dict(train=0.75, val=0.25))
     return write_spec(tmp_path / f"{name}.yaml", name, ds, seed=5, shard_samples=10, **top)
+
+
+def tars(out):
+    return sorted(n for n in os.listdir(MixtureLayout(out).shards_dir) if n.endswith(".tar"))
 
 
 def shard_members(path):
@@ -51,11 +62,11 @@ def shard_members(path):
 
 def json_of_shards(out, split=None):
     recs = []
-    m = json.load(open(os.path.join(out, "manifest.json")))
+    m = json.load(open(MixtureLayout(out).manifest))
     for s in m["shards"]:
         if split and s["split"] != split:
             continue
-        with tarfile.open(os.path.join(out, s["path"])) as t:
+        with tarfile.open(MixtureLayout(out).resolve(s["path"])) as t:
             recs += [json.loads(t.extractfile(x).read()) for x in t if x.name.endswith(".json")]
     return recs
 
@@ -66,7 +77,7 @@ def test_incremental_rebuild_determinism_and_bad_input(store, tmp_path):
     spec = load_spec(sp, REG)
     with pytest.raises(ConfigError, match="strict build"):
         build_mixture(spec, REG, str(root), str(tmp_path / "strict"), strict=True, **QUIET)
-    assert not (tmp_path / "strict" / "manifest.json").exists()
+    assert not os.path.exists(MixtureLayout(str(tmp_path / "strict")).manifest)
 
     r1 = build_mixture(spec, REG, str(root), **QUIET)
     d = r1.details
@@ -78,9 +89,9 @@ def test_incremental_rebuild_determinism_and_bad_input(store, tmp_path):
     assert d["datasets"]["bridge"]["status"] == "no_segments"
     assert d["datasets"]["something_something_v2"]["status"] == "not_ingested"
     out = d["out"]
-    names = sorted(os.listdir(os.path.join(out, "shards")))
+    names = tars(out)
     assert names[0] == "train-000000.tar" and any(n.startswith("val-") for n in names)
-    for name, mtime, uid, gid, uname, gname, mode in shard_members(os.path.join(out, "shards", names[0])):
+    for _, mtime, uid, gid, uname, gname, mode in shard_members(MixtureLayout(out).shard("train-000000")):
         assert (mtime, uid, gid, uname, gname, mode) == (0, 0, 0, "villax", "villax", 0o444)
 
     # realised shares: among the datasets that have clips, within 1/N of the renormalised weights
@@ -110,12 +121,12 @@ def test_incremental_rebuild_determinism_and_bad_input(store, tmp_path):
     r3 = build_mixture(load_spec(sp, REG), REG, str(root), **QUIET)
     assert r3.details["clip_index"] == dict(reused=["demo_rlds", "fractal20220817_data"], built=["demo_ego"])
     assert r3.details["stats"]["computed"] == ["demo_ego"]
-    assert len(os.listdir(os.path.join(out, "clip_index"))) == 3
+    assert len(os.listdir(MixtureLayout(out).clip_index_dir)) == 3
 
     # nothing changed: every shard is reused; a deleted shard is the only one rewritten
     r4 = build_mixture(load_spec(sp, REG), REG, str(root), **QUIET)
     assert r4.details["shards"]["written"] == [] and r4.manifest["shards"] == r3.manifest["shards"]
-    os.remove(os.path.join(out, "shards", "train-000001.tar"))
+    os.remove(MixtureLayout(out).shard("train-000001"))
     r5 = build_mixture(load_spec(sp, REG), REG, str(root), **QUIET)
     assert r5.details["shards"]["written"] == ["train-000001"]
     assert r5.manifest["shards"] == r3.manifest["shards"]
@@ -124,7 +135,7 @@ def test_incremental_rebuild_determinism_and_bad_input(store, tmp_path):
     r6 = build_mixture(load_spec(sp, REG), REG, str(root), str(tmp_path / "again"), **QUIET)
     assert [s["sha256"] for s in r6.manifest["shards"]] == [s["sha256"] for s in r3.manifest["shards"]]
     for s in r6.manifest["shards"]:
-        data = open(os.path.join(tmp_path / "again", s["path"]), "rb").read()
+        data = open(MixtureLayout(str(tmp_path / "again")).resolve(s["path"]), "rb").read()
         assert hashlib.sha256(data).hexdigest() == s["sha256"] and len(data) == s["bytes"]
     assert r6.manifest["fingerprint"] == r3.manifest["fingerprint"]
 
@@ -132,18 +143,17 @@ def test_incremental_rebuild_determinism_and_bad_input(store, tmp_path):
     text = open(sp).read().replace("shard_samples: 10", "shard_samples: 1000")
     open(sp, "w").write(text)
     r7 = build_mixture(load_spec(sp, REG), REG, str(root), **QUIET)
-    assert sorted(os.listdir(os.path.join(out, "shards"))) == ["train-000000.tar", "val-000000.tar"]
+    assert tars(out) == ["train-000000.tar", "val-000000.tar"]
+    assert sorted(os.listdir(MixtureLayout(out).shards_dir)) == ["train-000000.index.json", "train-000000.tar",
+                                                               "val-000000.index.json", "val-000000.tar"]
     assert "shards/train-000002.tar" in r7.details["shards"]["deleted"]
     assert r7.details["clip_index"]["built"] == []
 
 
 def test_shard_round_trip_with_webdataset_and_dataloader(store, tmp_path):
-    import torch
-
-    from pipeline.mixture.reader import mixture_dataset
-
     root, ids = store
-    sp = spec_file(tmp_path, "rt", datasets=[dict(dataset_id="demo_rlds", weight=2), dict(dataset_id="demo_ego", weight=1),
+    sp = spec_file(tmp_path, "rt", datasets=[dict(dataset_id="demo_rlds", weight=2),
+                                             dict(dataset_id="demo_ego", weight=1),
                                              dict(dataset_id="fractal20220817_data", weight=1)])
     rep = build_mixture(load_spec(sp, REG), REG, str(root), **QUIET)
     out = rep.details["out"]
@@ -172,7 +182,8 @@ def test_shard_round_trip_with_webdataset_and_dataloader(store, tmp_path):
                     continue
                 if (ds, eid) not in steps:
                     t = st.episode_steps(ds, eid)
-                    steps[(ds, eid)] = (np.array(t["state"].to_pylist(), np.float32), np.array(t["action"].to_pylist(), np.float32))
+                    steps[(ds, eid)] = (np.array(t["state"].to_pylist(), np.float32),
+                                        np.array(t["action"].to_pylist(), np.float32))
                 S, A = steps[(ds, eid)]
                 dsd, dad = S.shape[1], A.shape[1]
                 assert int(b["state_dim"][i]) == dsd and int(b["action_dim"][i]) == dad
@@ -181,7 +192,8 @@ def test_shard_round_trip_with_webdataset_and_dataloader(store, tmp_path):
                 np.testing.assert_array_equal(states[:span, :dsd], S[t0:t0 + span])      # native-rate states
                 np.testing.assert_array_equal(actions[:span - 1, :dad], A[t0:t0 + span - 1])
                 assert not states[span:].any() and not states[:, dsd:].any()             # zero padding
-                fs, fa, mask = b["future_states"][i].numpy(), b["future_actions"][i].numpy(), b["future_mask"][i].numpy()
+                fs, fa = b["future_states"][i].numpy(), b["future_actions"][i].numpy()
+                mask = b["future_mask"][i].numpy()
                 for j in range(3):                    # transition j: q_{t+1..t+K}, a_{t..t+K-1}, t = t0 + jK
                     t = t0 + j * K
                     np.testing.assert_array_equal(b["frame_states"][i][j, :dsd].numpy(), S[t])
@@ -192,14 +204,15 @@ def test_shard_round_trip_with_webdataset_and_dataloader(store, tmp_path):
                             np.testing.assert_array_equal(fa[j, k, :dad], A[t + k])
                         else:
                             assert not fs[j, k].any() and not fa[j, k].any()
-    stats = json.load(open(os.path.join(out, "stats.json")))["datasets"]
+    stats = json.load(open(MixtureLayout(out).stats))["datasets"]
     for smp in mixture_dataset(out, "train", normalise=True):             # per-dataset normalisation
         if smp["dataset_id"] == "demo_ego":
             continue
         raw = next(b for b in mixture_dataset(out, "train") if b["key"] == smp["key"])
         s = stats[smp["dataset_id"]]["state"]
         dsd = int(smp["state_dim"])
-        want = (raw["states"][:3 * int(smp["stride"]) + 1, :dsd].numpy() - np.array(s["mean"])) / np.maximum(s["std"], 1e-6)
+        span = 3 * int(smp["stride"]) + 1
+        want = (raw["states"][:span, :dsd].numpy() - np.array(s["mean"])) / np.maximum(s["std"], 1e-6)
         np.testing.assert_allclose(smp["states"][:len(want), :dsd].numpy(), want, rtol=1e-5, atol=1e-5)
         break
     assert len(seen) == sum(s["num_samples"] for s in m["shards"])        # every sample exactly once
@@ -213,8 +226,9 @@ def test_stats_match_numpy_over_the_same_steps(store, tmp_path):
     root, ids = store
     sp = spec_file(tmp_path, "st", datasets=[dict(dataset_id="demo_rlds", weight=1, fraction=0.8)])
     rep = build_mixture(load_spec(sp, REG), REG, str(root), **QUIET)
-    stats = json.load(open(os.path.join(rep.details["out"], "stats.json")))["datasets"]["demo_rlds"]
-    segs = {(e, s, t) for e, s, t in [(ids["demo_rlds"][0], 0, 12), (ids["demo_rlds"][0], 16, 30), (ids["demo_rlds"][1], 2, 30)]}
+    stats = json.load(open(MixtureLayout(rep.details["out"]).stats))["datasets"]["demo_rlds"]
+    r = ids["demo_rlds"]
+    segs = {(r[0], 0, 12), (r[0], 16, 30), (r[1], 2, 30)}
     segs |= {(e, 0, 30) for e in ids["demo_rlds"][2:8]} | {(ids["demo_rlds"][8], 0, 5)}
     st = EpisodeStore(str(root))
     xs, us = [], []
@@ -238,8 +252,6 @@ def test_stats_match_numpy_over_the_same_steps(store, tmp_path):
 
 
 def test_compute_stats_streaming_against_numpy():
-    from pipeline.mixture.stats import compute_stats
-
     rng = np.random.default_rng(0)
     xs = [rng.normal(size=(n, 3)) * [1, 10, 0.1] + [0, 5, -2] for n in (500, 1, 2000, 37)]
     st = compute_stats(lambda: ({"state": x, "action": None} for x in xs))
@@ -256,28 +268,26 @@ def test_compute_stats_streaming_against_numpy():
 
 
 def test_show_with_root_lists_clips_and_bad_input_and_writes_nothing(store, tmp_path):
-    from typer.testing import CliRunner
-
-    from pipeline.mixture.cli import mixture_app
-
     root, _ = store
     sp = spec_file(tmp_path, "shown")
     r = CliRunner().invoke(mixture_app, ["show", sp, "--root", str(root)])
     assert r.exit_code == 0, r.output
     row = next(line for line in r.output.splitlines() if line.startswith("demo_rlds "))
     # dataset, index, kind, Hz, K, weight, share, fraction, episodes, clips avail, draws, realised, status
-    assert row.split()[:10] == ["demo_rlds", "900", "robot", "5", "2", "50", "62.50%", "1", "9", "31"]   # 1+2+4 from the split/trimmed ones + 6 x 4
+    # clips available: 1+2+4 from the split/trimmed ones + 6 x 4
+    assert row.split()[:10] == ["demo_rlds", "900", "robot", "5", "2", "50", "62.50%", "1", "9", "31"]
     assert "note: bridge: no kept segments" in r.output and "note: something_something_v2: not ingested" in r.output
     assert "shorter than one clip" in r.output
-    assert not (root / "mixtures" / "shown").exists()
+    assert not os.path.exists(StoreLayout(str(root)).mixture_dir("shown"))
 
 
-def test_a_mixture_without_any_clips_fails_before_writing(store, tmp_path):
+def test_a_mixture_without_any_clips_fails_before_writing_shards(store, tmp_path):
     root, _ = store
     sp = spec_file(tmp_path, "empty", datasets=[dict(dataset_id="bridge", weight=1), dict(dataset_id="kuka", weight=1)])
     with pytest.raises(ConfigError, match="no train samples to draw: bridge: no kept segments"):
         build_mixture(load_spec(sp, REG), REG, str(root), **QUIET)
-    assert not (root / "mixtures" / "empty").exists()
+    out = MixtureLayout(StoreLayout(str(root)).mixture_dir("empty"))   # only preparation markers: no shard, no manifest
+    assert not any(os.path.exists(p) for p in (out.manifest, out.shards_dir, out.units))
 
 
 def test_an_unreadable_video_drops_its_samples_with_a_note_not_the_build(tmp_path):

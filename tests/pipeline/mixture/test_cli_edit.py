@@ -91,7 +91,8 @@ def test_validate_show_diff(tmp_path):
     row = next(line for line in r.output.splitlines() if line.startswith("ego4d "))
     assert "21.46" in row and "30" in row and " 10 " in row        # weight, Hz, K
     q = tmp_path / "other.yaml"
-    q.write_text(SPEC.replace("weight: 40", "weight: 30").replace("weight: 25", "weight: 35").replace("seed: 3", "seed: 4"))
+    q.write_text(SPEC.replace("weight: 40", "weight: 30").replace("weight: 25", "weight: 35")
+                 .replace("seed: 3", "seed: 4"))
     r = _run("diff", p, q)
     assert r.exit_code == 0
     assert "~ seed: 3 -> 4" in r.output and "~ kuka: weight 40.0 -> 30.0, share 40.00% -> 30.00%" in r.output

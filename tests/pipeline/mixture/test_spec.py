@@ -50,15 +50,18 @@ BASE = "name: m\n"
     (BASE + "datasets: [{dataset_id: kukaa, weight: 1}]", "datasets[0].dataset_id", "unknown dataset 'kukaa'"),
     (BASE + "weights_sum: 100\ndatasets: [{dataset_id: kuka, weight: 60}, {dataset_id: bc_z, weight: 30}]",
      "weights_sum", "weights sum to 90, declared 100"),
-    (BASE + "datasets: [{dataset_id: kuka, weight: 1}, {dataset_id: kuka, weight: 2}]", "datasets[1] (kuka).dataset_id", "twice"),
+    (BASE + "datasets: [{dataset_id: kuka, weight: 1}, {dataset_id: kuka, weight: 2}]",
+     "datasets[1] (kuka).dataset_id", "twice"),
     (BASE + "image: {encoding: webp}\ndatasets: [{dataset_id: kuka, weight: 1}]", "image.encoding", "jpeg"),
     (BASE + "datasets: [{dataset_id: kuka, weight: 1, fraction: 0}]", "datasets[0] (kuka).fraction", "greater than 0"),
     (BASE + "datasets: [{dataset_id: kuka, weight: 1, strid: 2}]", "datasets[0] (kuka).strid", "Extra inputs"),
-    (BASE + "total_clips: lots\ndatasets: [{dataset_id: kuka, weight: 1}]", "total_clips", "'auto' or a positive integer"),
+    (BASE + "total_clips: lots\ndatasets: [{dataset_id: kuka, weight: 1}]", "total_clips",
+     "'auto' or a positive integer"),
     (BASE + "split: {train: 0.9, val: 0.2}\ndatasets: [{dataset_id: kuka, weight: 1}]", "split", "must be 1"),
     (BASE + "datasets: [{dataset_id: kuka, weight: 0}]", "datasets[].weight", "all weights are 0"),
     (BASE + "datasets: []", "datasets", "non-empty"),
-    (BASE + "datasets: [{dataset_id: jaco_play, weight: 1, cameras: [wrist]}]", "datasets[0] (jaco_play).cameras", "none of"),
+    (BASE + "datasets: [{dataset_id: jaco_play, weight: 1, cameras: [wrist]}]", "datasets[0] (jaco_play).cameras",
+     "none of"),
 ])
 def test_validation_errors_name_the_field(text, field, words):
     with pytest.raises(ConfigError) as e:

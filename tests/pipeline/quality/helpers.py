@@ -18,12 +18,21 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
+
+from pipeline import video
+from pipeline.ingest.base import RawEpisode, VideoRef
+from pipeline.ingest.writer import EpisodeWriter
+from pipeline.registry import load_registry
+from pipeline.store import EpisodeStore, episode_id_for
 
 REGISTRY = """
 datasets:
-  - {dataset_id: q_robot, index: 9701, kind: robot, source_format: rlds, control_hz: 10, embodiment: test_arm, cameras: [image], requires_language: true}
-  - {dataset_id: q_human, index: 9702, kind: human, source_format: video_manifest, control_hz: 15, embodiment: human, cameras: [ego]}
+  - {dataset_id: q_robot, index: 9701, kind: robot, source_format: rlds, control_hz: 10, embodiment: test_arm,
+     cameras: [image], requires_language: true}
+  - {dataset_id: q_human, index: 9702, kind: human, source_format: video_manifest, control_hz: 15, embodiment: human,
+     cameras: [ego]}
 """
 
 N_ROBOT, N_HUMAN = 40, 60
@@ -33,8 +42,6 @@ CUT = 30
 
 def texture(seed: int, h: int, w: int, sigma: float = 1.2, octaves: bool = False) -> np.ndarray:
     """Random RGB texture; ``octaves``: natural-image-like (large blobs plus fine detail)."""
-    import cv2
-
     rng = np.random.default_rng(seed)
     if octaves:
         acc = np.zeros((h, w, 3), np.float32)
@@ -57,8 +64,8 @@ def robot_frames(path: np.ndarray, bg: np.ndarray, obj: np.ndarray) -> np.ndarra
     oh, ow = obj.shape[:2]
     for i, (x, y) in enumerate(path):
         f = bg.copy()
-        x0 = int(round(x - ow / 2)); y0 = int(round(y - oh / 2))
-        x0 = min(max(x0, 0), bg.shape[1] - ow); y0 = min(max(y0, 0), bg.shape[0] - oh)
+        x0 = min(max(int(round(x - ow / 2)), 0), bg.shape[1] - ow)
+        y0 = min(max(int(round(y - oh / 2)), 0), bg.shape[0] - oh)
         f[y0:y0 + oh, x0:x0 + ow] = obj
         out[i] = f
     return out
@@ -85,22 +92,16 @@ def human_pan(tex: np.ndarray, n: int, h: int = 120, w: int = 160, speed: float 
     return out
 
 
-def build_store(tmp: Path) -> dict:
-    """Write both datasets under ``tmp/root``; returns root, registry file and source_key -> episode_id."""
-    import cv2
-
-    from pipeline import video
-    from pipeline.ingest.base import RawEpisode, VideoRef
-    from pipeline.ingest.writer import EpisodeWriter
-    from pipeline.registry import load_registry
-    from pipeline.store import EpisodeStore, episode_id_for
-
+def build_store(tmp: Path, root: str | None = None) -> dict:
+    """Write both datasets under ``root`` (default ``tmp/root``; a URI such as ``s3://...`` works too: the
+    source videos stay in ``tmp`` and ingest's writer copies them under the root); returns root,
+    registry file and source_key -> episode_id."""
     tmp = Path(tmp)
     reg_file = tmp / "registry.yaml"
     reg_file.write_text(REGISTRY)
     reg = load_registry([reg_file])
-    root = tmp / "root"
-    store = EpisodeStore(str(root))
+    root = root or str(tmp / "root")
+    store = EpisodeStore(root)
 
     # --- robot
     spec = reg.get("q_robot")
@@ -121,8 +122,8 @@ def build_store(tmp: Path) -> dict:
     blurred = np.stack([cv2.GaussianBlur(f, (0, 0), 2.5) for f in clean])
     w.add(RawEpisode("q_robot", "blurred", "mem://blurred", language="stack the block", states=st, actions=ac,
                      frames={"image": blurred}))
-    w.add(RawEpisode("q_robot", "no_lang", "mem://no_lang", language="", states=robot_lowdim(circle_path(N_ROBOT, 3.0))[0],
-                     actions=robot_lowdim(circle_path(N_ROBOT, 3.0))[1],
+    st3, ac3 = robot_lowdim(circle_path(N_ROBOT, 3.0))
+    w.add(RawEpisode("q_robot", "no_lang", "mem://no_lang", language="", states=st3, actions=ac3,
                      frames={"image": robot_frames(circle_path(N_ROBOT, 3.0), bg, obj)}))
     store.commit_unit("q_robot", "robot-unit-0", w.episodes, w.steps, [], {"test": True})
     # NaN states cannot pass ingest's check: write that episode's steps by hand (a second unit)
@@ -143,7 +144,8 @@ def build_store(tmp: Path) -> dict:
     fps = 15.0
     clips = {
         "pan": human_pan(texture(10, 160, 320, octaves=True), N_HUMAN),
-        "cut": np.concatenate([human_pan(texture(11, 160, 320, octaves=True), CUT), human_pan(texture(12, 160, 320, octaves=True), N_HUMAN - CUT)]),
+        "cut": np.concatenate([human_pan(texture(11, 160, 320, octaves=True), CUT),
+                               human_pan(texture(12, 160, 320, octaves=True), N_HUMAN - CUT)]),
         "orig": human_pan(texture(13, 160, 320, octaves=True), N_HUMAN, speed=1.0),
         "dark": (human_pan(texture(14, 160, 320, octaves=True), N_HUMAN).astype(np.float32) * 0.06).astype(np.uint8),
         "shaky": human_pan(texture(15, 160, 320, octaves=True), N_HUMAN, jitter=16.0, seed=3),
@@ -160,5 +162,6 @@ def build_store(tmp: Path) -> dict:
                           videos={"ego": VideoRef(str(src / f"{name}.mp4"), 0.0, None)}))
     store.commit_unit("q_human", "human-unit-0", hw.episodes, hw.steps, [], {"test": True})
     ids = {k: episode_id_for("q_robot", k) for k in ("clean", "static", "blurred", "nan_state", "no_lang")}
-    ids.update({k: episode_id_for("q_human", f"{k}.mp4#0") for k in ("pan", "cut", "orig", "exact", "reenc", "dark", "shaky")})
-    return dict(root=str(root), registry=str(reg_file), ids=ids)
+    ids.update({k: episode_id_for("q_human", f"{k}.mp4#0")
+                for k in ("pan", "cut", "orig", "exact", "reenc", "dark", "shaky")})
+    return dict(root=root, registry=str(reg_file), ids=ids)

@@ -5,6 +5,7 @@ import pytest
 
 from pipeline.errors import ConfigError
 from pipeline.quality.config import load_config
+from pipeline.quality.plan import settings_fingerprint
 
 
 def _write(tmp_path, text):
@@ -18,7 +19,7 @@ def test_packaged_defaults_differ_per_kind():
     r, h = c.resolve("x", "robot"), c.resolve("y", "human")
     assert r.analysis.detect_cuts is False and h.analysis.detect_cuts is True
     assert r.thresholds.split_at_cuts is False and h.thresholds.split_at_cuts is True
-    assert r.fingerprint() != h.fingerprint()
+    assert settings_fingerprint(r) != settings_fingerprint(h)
 
 
 def test_user_file_wins_and_dataset_beats_kind(tmp_path):

@@ -1,14 +1,17 @@
 """Decision rules on constructed measurements (no video): the right decision is known for each."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
 from pipeline.quality import metrics as M
-from pipeline.quality.config import load_config
-from pipeline.quality.decide import DatasetContext, decide_episode
+from pipeline.quality.config import Thresholds, load_config
+from pipeline.quality.decide import DROP_ORDER, DatasetContext, decide_episode
+from pipeline.quality.facts import EpisodeFacts
+from pipeline.quality.rules import DROP_RULES
 
 
 def _ep(kind="robot", n=40, language="pick up", hz=10.0):
@@ -34,7 +37,8 @@ def _th(kind="robot", **over):
 def _ctx(kind="robot", **over):
     acts = np.random.default_rng(0).normal(0, 0.05, (500, 7))
     acts[:, 6] = 1.0
-    return DatasetContext(kind=kind, requires_language=over.pop("requires_language", kind == "robot"), blur_median=300.0,
+    return DatasetContext(kind=kind, requires_language=over.pop("requires_language", kind == "robot"),
+                          blur_median=300.0,
                           num_episodes=10, action_stats=M.robust_stats(acts), **over)
 
 
@@ -109,7 +113,8 @@ def test_nonfinite_and_out_of_range_lowdim_drop():
 
 def test_language_required_by_registry_or_config():
     assert decide_episode(_ep(language=""), _scan(), _ctx(), _th(), _actions()).row["reason"] == "missing_language"
-    assert decide_episode(_ep(language=""), _scan(), _ctx(requires_language=False), _th(), _actions()).row["decision"] == "keep"
+    d = decide_episode(_ep(language=""), _scan(), _ctx(requires_language=False), _th(), _actions())
+    assert d.row["decision"] == "keep"
     d = decide_episode(_ep(language=""), _scan(), _ctx(requires_language=False), _th(require_language=True), _actions())
     assert d.row["reason"] == "missing_language" and d.row["has_language"] is False
 
@@ -163,3 +168,20 @@ def test_missing_frames_are_trimmed():
     d = decide_episode(_ep(), _scan(n=30), _ctx(), _th(), _actions())   # video holds 30 of 40 steps
     assert d.row["decision"] == "trim" and d.row["reason"] == "missing_frames"
     assert [(s["start_step"], s["end_step"]) for s in d.segments] == [(0, 30)]
+
+
+def test_rules_name_a_metric_a_threshold_and_a_reason():
+    fields = {f.name for f in dataclasses.fields(EpisodeFacts)}
+    for rule in DROP_RULES:
+        assert rule.metric in fields and all(t in Thresholds.model_fields for t in rule.thresholds), rule
+    assert list(DROP_ORDER) == [r.reason for r in DROP_RULES] == [     # the documented order of the reason column
+        "undecodable", "nonfinite_lowdim", "out_of_range_lowdim", "missing_language", "too_short", "too_long",
+        "low_resolution", "bad_aspect", "duplicate", "dark", "overexposed", "blur", "low_contrast", "shake", "static"]
+    # every threshold of a rule disabled (None where allowed): that rule never drops
+    scan = _scan(w=48, h=32)                                             # low resolution
+    assert decide_episode(_ep(), scan, _ctx(), _th(), _actions()).row["reason"] == "low_resolution"
+    d = decide_episode(_ep(), scan, _ctx(), _th(min_width=None, min_height=None), _actions())
+    assert d.row["decision"] == "keep"
+    # several rules hold: every reason, in rule order
+    d = decide_episode(_ep(language=""), _scan(w=48, h=32), _ctx(duplicates={"e1": ("e0", 0.5)}), _th(), _actions())
+    assert d.row["reason"] == "missing_language,low_resolution,duplicate"

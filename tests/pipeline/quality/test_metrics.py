@@ -7,6 +7,7 @@ import pytest
 
 from pipeline.quality import metrics as M
 from pipeline.quality.config import Analysis
+from pipeline.quality.scorer import score_frames
 from tests.pipeline.quality.helpers import human_pan, texture
 
 
@@ -69,8 +70,8 @@ def test_phase_correlation_measures_global_shift():
 def test_shake_separates_jitter_from_smooth_pan():
     tex = texture(4, 160, 320, octaves=True)
     a = Analysis(detect_cuts=False)
-    smooth = M.score_frames(human_pan(tex, 40), 15, a)
-    shaky = M.score_frames(human_pan(tex, 40, jitter=16, seed=1), 15, a)
+    smooth = score_frames(human_pan(tex, 40), 15, a)
+    shaky = score_frames(human_pan(tex, 40, jitter=16, seed=1), 15, a)
     s0 = M.shake_score(smooth.frames["shift_x"], smooth.frames["shift_y"])
     s1 = M.shake_score(shaky.frames["shift_x"], shaky.frames["shift_y"])
     assert s0 < 1.0 < 5.0 < s1
@@ -107,7 +108,7 @@ def test_robust_stats_out_of_range_spares_binary_dims():
 
 def test_scorer_streams_and_reports_native_size():
     frames = human_pan(texture(9, 300, 400, octaves=True), 12, h=240, w=320)
-    s = M.score_frames(frames, 15, Analysis(detect_cuts=True, hash_frames=4))
+    s = score_frames(frames, 15, Analysis(detect_cuts=True, hash_frames=4))
     assert (s.width, s.height, s.num_frames) == (320, 240, 12)
     assert s.analysis_hw == (128, 171)
     assert len(s.hashes) == 4 and s.hash_positions == [0, 4, 7, 11]

@@ -8,20 +8,34 @@ World (``make_world``):
 Frames tell what they show: red = (8 * step + 40) % 256, green = the dataset's GREEN (+100 on the
 wrist camera), blue = 40 * episode number. States / actions encode (episode, step, dim) exactly.
 Labels: one per kept t with t + K inside the segment; codes from ``code_fn`` (default below).
+
+Every table is committed as the stages commit it: parts first, then the unit's marker (episodes through
+EpisodeStore, quality through pipeline.quality.results, labels through a label-set ledger), at paths
+from pipeline.layout, so ``root`` may be a local folder or a URI (``s3://...``).
 """
 from __future__ import annotations
 
 import json
+import tempfile
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+import torch
+import yaml
 
 from pipeline import schema, storage
+from pipeline.engine import Counts, UnitOutcome, WorkUnit, commit_unit
 from pipeline.ingest.base import RawEpisode
 from pipeline.ingest.writer import EpisodeWriter
+from pipeline.labeling import labelset
+from pipeline.layout import StoreLayout
+from pipeline.mixture.build import build_mixture as _build
+from pipeline.mixture.spec import parse_spec
+from pipeline.quality import results as quality_results
 from pipeline.registry import load_registry
 from pipeline.store import EpisodeStore, unit_id_for
+from villax_models.lam import LamConfig, LatentActionModel
 
 SIZE = (32, 64)   # width a multiple of 32: decord serves random access (it fails on 48-wide frames)
 GREEN = {"bridge": 60, "jaco_play": 90, "demo_ego": 120}
@@ -116,11 +130,8 @@ def write_quality(root: str, dataset_id: str, eids: list[str], ds: DsSpec) -> No
         for i, (a, b) in enumerate(kept or []):
             segs.append(dict(dataset_id=dataset_id, episode_id=eid, segment_index=i, start_step=a, end_step=b,
                              reason="whole" if decision == "keep" else ("split" if decision == "split" else "trimmed")))
-    base = f"{root}/quality/{dataset_id}"
-    for table, rows, sid in (("scores", scores, "quality"), ("segments", segs, "segment")):
-        uri = f"{base}/{table}/part-{unit_id_for(dataset_id)}.parquet"
-        schema.write(schema.table_from_rows(rows, sid, uri), uri, sid)
-    storage.write_text(f"{base}/_done.json", json.dumps(dict(fingerprint="test", episodes=len(eids))))
+    quality_results.commit_result(root, dataset_id, dataset_id, scores, segs, fingerprint="test")
+    quality_results.write_done(root, dataset_id, dict(fingerprint="test", episodes=len(eids)))
 
 
 def default_code_fn(dataset_index: int, ep: int, t: int) -> list[int]:
@@ -152,25 +163,38 @@ def world_labels(world: World, label_set: str, code_fn: Callable = default_code_
     return out
 
 
-def write_labels(root: str, label_set: str, dataset_id: str, rows: list[dict], parts: int = 1) -> list[str]:
-    """Rows into ``<root>/labels/<set>/dataset_id=<id>/part-<unit>.parquet`` (split into ``parts`` files)."""
-    uris = []
+def write_labels(root: str, label_set: str, dataset_id: str, rows: list[dict], parts: int = 1,
+                 commit: bool = True) -> list[str]:
+    """Rows into ``<root>/labels/<set>/dataset_id=<id>/part-<unit>.parquet`` (split into ``parts`` units),
+    each part then its unit's marker; ``commit=False`` writes the parts only (a unit killed before its marker)."""
+    layout, uris = StoreLayout(root), []
     for p in range(parts):
         chunk = rows[p::parts]
-        uri = f"{root}/labels/{label_set}/dataset_id={dataset_id}/part-{unit_id_for(f'{dataset_id}/{p}')}.parquet"
-        schema.write(schema.table_from_rows(chunk, "latent_label", uri), uri, "latent_label")
+        unit = WorkUnit(unit_id_for(f"{dataset_id}/{p}"), f"{dataset_id}/{p}", f"test-{label_set}")
+        uri = layout.label_part(label_set, dataset_id, unit.id)
+
+        def work(_: WorkUnit, chunk=chunk, uri=uri) -> UnitOutcome:
+            schema.write(schema.table_from_rows(chunk, "latent_label", uri), uri, "latent_label")
+            return UnitOutcome(files={labelset.LABELS: [uri]}, counts=Counts(read=len(chunk), written=len(chunk)),
+                               details=dict(dataset_id=dataset_id))
+        if commit:
+            commit_unit(labelset.ledger(root, label_set), work, unit)
+        else:
+            work(unit)
         uris.append(uri)
     return uris
 
 
 def write_label_manifest(root: str, label_set: str, codebook: np.ndarray, counts: dict[str, int],
-                         checkpoint: str | None = None, n_tokens: int = N_TOK, strides: dict[str, int] | None = None) -> str:
+                         checkpoint: str | None = None, n_tokens: int = N_TOK,
+                         strides: dict[str, int] | None = None) -> str:
     """The manifest in pipeline.labeling.manifest's layout (identity + per-dataset counts)."""
     cb = np.asarray(codebook, np.float32)
     doc = dict(manifest_version=1, label_set=label_set, mode="exact",
                checkpoint=dict(path=checkpoint or "", hash="ckpt-" + label_set, architecture="IgorModel", version=0,
                                description="test"),
-               lam_config=dict(num_learned_tokens=n_tokens, n_codes=int(cb.shape[0]), action_latent_dim=int(cb.shape[1])),
+               lam_config=dict(num_learned_tokens=n_tokens, n_codes=int(cb.shape[0]),
+                               action_latent_dim=int(cb.shape[1])),
                n_tokens=n_tokens, code_dim=int(cb.shape[1]), d_t=4,
                codebook=dict(n_codes=int(cb.shape[0]), dim=int(cb.shape[1]), vectors=cb.tolist()),
                schema=dict(id="latent_label", version="1.0"), columns=dict(code_vectors=True, tokens=False),
@@ -178,7 +202,7 @@ def write_label_manifest(root: str, label_set: str, codebook: np.ndarray, counts
                datasets={d: dict(stride=(strides or {}).get(d, 1), eligible=n, labeled=n, quarantined=0, units=1,
                                  phases={}, not_eligible={}) for d, n in counts.items()},
                agreement=None)
-    uri = f"{root}/labels/{label_set}/manifest.json"
+    uri = StoreLayout(root).label_manifest(label_set)
     storage.write_text(uri, json.dumps(doc, indent=1, sort_keys=True))
     return uri
 
@@ -202,26 +226,39 @@ def label_world(world: World, label_set: str = "v1", code_fn: Callable = default
 def build_mixture(root: str, name: str, entries: list[dict], *, val: float = 0.0, seed: int = 0,
                   clip_frames: int = 3) -> str:
     """A real mixture build (no Ray) over the world: manifest.json, stats.json and shards."""
-    from pipeline.mixture.build import build_mixture as _build
-    from pipeline.mixture.spec import parse_spec
-    import yaml
-
     doc = dict(name=name, seed=seed, clip_frames=clip_frames, image=dict(size=[16, 16], encoding="jpeg", quality=90),
                split=dict(train=1.0 - val, val=val), datasets=entries)
     reg = load_registry()
     spec = parse_spec(yaml.safe_dump(doc), f"{name}.yaml", reg)
-    _build(spec, reg, str(root), use_ray=False, quiet=True, log=lambda m: None)
-    return f"{root}/mixtures/{name}"
+    _build(spec, reg, str(root), quiet=True, log=lambda m: None)
+    return StoreLayout(str(root)).mixture_dir(name)
+
+
+DOC_MIXTURE = [dict(dataset_id="bridge", weight=2), dict(dataset_id="jaco_play", weight=1),
+               dict(dataset_id="demo_ego", weight=1)]
+
+
+def make_doc_world(root: str) -> World:
+    """The root docs/query.md's examples run against: the world, label sets lam-v3 and lam-v2 (made with the
+    tiny checkpoint under the root, which their manifests name) and the mixture ``pretrain``."""
+    w = make_world(root)
+    ck, cb = make_checkpoint(root)
+    label_world(w, "lam-v3", codebook=cb, checkpoint=ck)
+    label_world(w, "lam-v2", code_fn=lambda i, e, t: [(t + 3 * e) % 16, (i + t) % 16], codebook=cb, checkpoint=ck)
+    build_mixture(root, "pretrain", DOC_MIXTURE)
+    return w
 
 
 def make_checkpoint(root: str, seed: int = 0) -> tuple[str, np.ndarray]:
-    """A tiny LAM saved under <root>/lam/tiny/final; returns (path, its codebook [16, 16])."""
-    import torch
-
-    from villax_models.lam import LamConfig, LatentActionModel
-
+    """A tiny LAM saved under <root>/lam/tiny/final (uploaded when the root is a URI); returns (path, its
+    codebook [16, 16])."""
     torch.manual_seed(seed)
     model = LatentActionModel(LamConfig.preset("tiny", use_proprio_fdm=False)).eval()
-    path = f"{root}/lam/tiny/final"
-    model.save_pretrained(path)
+    path = storage.join(StoreLayout(str(root)).lam_run("tiny"), "final")
+    if storage.is_remote(path):
+        with tempfile.TemporaryDirectory(prefix="villax-ckpt-") as d:
+            model.save_pretrained(d)
+            storage.copy_tree(d, path)
+    else:
+        model.save_pretrained(path)
     return path, model.vq.embedding.weight.detach().numpy().astype(np.float32).copy()

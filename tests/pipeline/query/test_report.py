@@ -5,13 +5,17 @@ import base64
 import math
 import re
 
+import cv2
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from pipeline.query.labels_cli import labels_app
-from pipeline.query.report import _frames, build_report
+from pipeline.query.report import build_report
+from pipeline.query.report_page import episode_frames as _frames
 from tests.pipeline.query import factory as F
+from villax_models.lam import LatentActionModel
 
 
 def _ppl(values: list[int]) -> float:
@@ -30,8 +34,8 @@ def test_report_renders_self_contained(report):
     res, out = report
     html = open(out, encoding="utf-8").read()
     assert html == res.html and html.startswith("<!doctype html>") and html.rstrip().endswith("</html>")
-    for h in ("1. Label set", "2. Coverage and code usage", "3. Code histograms and dead codes", "4. Code co-occurrence",
-              "5. Frame pairs sharing a latent action", "6. FDM reconstructions"):
+    for h in ("1. Label set", "2. Coverage and code usage", "3. Code histograms and dead codes",
+              "4. Code co-occurrence", "5. Frame pairs sharing a latent action", "6. FDM reconstructions"):
         assert h in html
     imgs = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', html)
     assert len(imgs) == 6
@@ -52,7 +56,8 @@ def test_report_numbers_match_the_rows(world, report):
             assert d["usage"][p] == pytest.approx(len({x["codes"][p] for x in r}) / 16)
         used = {c for x in r for c in x["codes"]}
         assert d["dead_codes"] == sorted(set(range(16)) - used)
-    assert s["datasets"]["bridge"]["kept_frames"] == 29 and s["datasets"]["bridge"]["coverage"] == pytest.approx(21 / 29)
+    bridge = s["datasets"]["bridge"]
+    assert bridge["kept_frames"] == 29 and bridge["coverage"] == pytest.approx(21 / 29)
     all_used = {c for r in rows.values() for x in r for c in x["codes"]}
     assert s["dead_codes"] == sorted(set(range(16)) - all_used)
 
@@ -77,10 +82,6 @@ def test_shared_latent_examples_are_real_labels_across_embodiments(world, report
 
 
 def test_fdm_section_uses_the_manifest_checkpoint(world, report):
-    import torch
-
-    from villax_models.lam import LatentActionModel
-
     fdm = report[0].summary["fdm"]
     assert fdm["status"] == "ok" and len(fdm["samples"]) == 3 and fdm["notes"] == []
     # one reconstruction recomputed by hand: the stored code_vectors through apply_latent_action
@@ -89,8 +90,6 @@ def test_fdm_section_uses_the_manifest_checkpoint(world, report):
     model = LatentActionModel.from_pretrained(world["checkpoint"])
     a, b = _frames(world["root"], s["dataset_id"], s["episode_id"], [row["t"], row["t_next"]], {})
     pred = model.apply_latent_action(a, torch.tensor(row["code_vectors"]).reshape(1, -1)).permute(1, 2, 0).numpy()
-    import cv2
-
     b_r = cv2.resize(b, (32, 32), interpolation=cv2.INTER_AREA)
     assert s["mse"] == pytest.approx(float(((pred.astype(np.float64) - b_r) ** 2).mean()))
 

@@ -5,17 +5,23 @@ import csv
 import io
 import json
 import math
+import shutil
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
+from pipeline.engine import Counts, UnitOutcome, WorkUnit, commit_unit
 from pipeline.errors import VillaxError
+from pipeline.labeling import labelset
 from pipeline.query import (connect, list_label_sets, open_episodes, open_label_codes, open_labels, open_quality,
                             open_segments, open_steps, sql)
 from pipeline.query.cli import app, run_query
 from pipeline.query.stats import code_stats, perplexity, usage
+from tests.pipeline.query import factory as F
 
 
 # The tiny set by hand: bridge pos0 {1: 2, 4: 1}, pos1 {2: 2, 3: 1}; demo_ego pos0 {1: 1, 0: 1}, pos1 {2: 1, 0: 1}
@@ -39,7 +45,8 @@ def test_histogram_sql_polars_and_stats_match_hand_counts(world):
     # co-occurrence (pos0 code, pos1 code): bridge (1,2) (1,3) (4,2), demo_ego (1,2) (0,0)
     co = st.cooccurrence()
     assert co[1, 2] == 2 and co[1, 3] == 1 and co[4, 2] == 1 and co[0, 0] == 1 and co.sum() == 5
-    assert perplexity(st.counts["bridge"][0]) == pytest.approx(math.exp(-(2 / 3 * math.log(2 / 3) + 1 / 3 * math.log(1 / 3))))
+    h = -(2 / 3 * math.log(2 / 3) + 1 / 3 * math.log(1 / 3))
+    assert perplexity(st.counts["bridge"][0]) == pytest.approx(math.exp(h))
     assert perplexity([5, 0, 0]) == pytest.approx(1.0) and perplexity([1, 1, 1, 1]) == pytest.approx(4.0)
     assert usage(st.counts["bridge"][0]) == pytest.approx(2 / 5)
 
@@ -67,9 +74,11 @@ def test_coverage_labeled_vs_kept(world):
         WITH kept AS (SELECT dataset_id, sum(end_step - start_step) AS kept FROM segments GROUP BY ALL),
              lab AS (SELECT dataset_id, count(*) AS labeled FROM labels WHERE label_set = 'v1' GROUP BY ALL)
         SELECT dataset_id, labeled, kept FROM kept LEFT JOIN lab USING (dataset_id) ORDER BY dataset_id""").fetchall()
-    assert [(d, int(a), int(b)) for d, a, b in rows] == [("bridge", 21, 29), ("demo_ego", 16, 22), ("jaco_play", 19, 25)]
+    want = [("bridge", 21, 29), ("demo_ego", 16, 22), ("jaco_play", 19, 25)]
+    assert [(d, int(a), int(b)) for d, a, b in rows] == want
     # polars: the same through the LazyFrame API
-    kept = open_segments(world["root"]).group_by("dataset_id").agg((pl.col("end_step") - pl.col("start_step")).sum().alias("kept"))
+    length = (pl.col("end_step") - pl.col("start_step")).sum().alias("kept")
+    kept = open_segments(world["root"]).group_by("dataset_id").agg(length)
     lab = open_labels(world["root"], "v1").group_by("dataset_id").len("labeled")
     got = kept.join(lab, on="dataset_id").sort("dataset_id").collect()
     assert got.rows() == [("bridge", 29, 21), ("demo_ego", 22, 16), ("jaco_play", 25, 19)]
@@ -81,8 +90,10 @@ def test_pattern_join_language(world):
     rows = connect(world["root"]).sql("""
         SELECT l.dataset_id, l.t, e.language FROM labels l JOIN episodes e USING (dataset_id, episode_id)
         WHERE l.label_set = 'tiny' AND l.codes[1] = 1 ORDER BY l.dataset_id, l.t""").fetchall()
-    assert rows == [("bridge", 0, "task 0 of bridge"), ("bridge", 1, "task 0 of bridge"), ("demo_ego", 0, "task 0 of demo_ego")]
-    exact = connect(world["root"]).sql("SELECT episode_id, t FROM labels WHERE label_set = 'tiny' AND codes = [4, 2]").fetchall()
+    assert rows == [("bridge", 0, "task 0 of bridge"), ("bridge", 1, "task 0 of bridge"),
+                    ("demo_ego", 0, "task 0 of demo_ego")]
+    exact = connect(world["root"]).sql(
+        "SELECT episode_id, t FROM labels WHERE label_set = 'tiny' AND codes = [4, 2]").fetchall()
     assert exact == [(w.ids["bridge"][1], 5)]
 
 
@@ -91,7 +102,8 @@ def test_other_views(world):
     con = connect(root)
     assert con.sql("SELECT count(*) FROM episodes").fetchall() == [(8,)]
     assert con.sql("SELECT count(*) FROM steps").fetchall() == [(12 + 10 + 9 + 8 + 14 + 11,)]     # robot only
-    assert con.sql("SELECT decision, count(*) FROM quality WHERE dataset_id = 'bridge' GROUP BY ALL ORDER BY 1").fetchall() \
+    assert con.sql("SELECT decision, count(*) FROM quality WHERE dataset_id = 'bridge' GROUP BY ALL ORDER BY 1"
+                   ).fetchall() \
         == [("drop", 1), ("keep", 1), ("split", 1), ("trim", 1)]
     assert sorted(r[0] for r in con.sql("SELECT label_set FROM label_sets").fetchall()) == ["tiny", "v1"]
     assert con.sql("SELECT count(*), max(len(vector)) FROM codebook WHERE label_set = 'v1'").fetchall() == [(16, 16)]
@@ -113,8 +125,6 @@ def test_empty_root_has_typed_empty_views(tmp_path):
 
 
 def test_mixture_views(world, tmp_path):
-    from tests.pipeline.query import factory as F
-
     root = str(tmp_path / "r")
     w = F.make_world(root, [F.WORLD[0], F.WORLD[2]])
     F.build_mixture(root, "mix", [dict(dataset_id="bridge", weight=3), dict(dataset_id="demo_ego", weight=1)])
@@ -129,7 +139,8 @@ def test_mixture_views(world, tmp_path):
 
 def test_query_cli_formats(world):
     runner = CliRunner()
-    q = "SELECT dataset_id, count(*) AS n, list(t ORDER BY t) AS ts FROM labels WHERE label_set = 'tiny' GROUP BY ALL ORDER BY 1"
+    q = ("SELECT dataset_id, count(*) AS n, list(t ORDER BY t) AS ts FROM labels WHERE label_set = 'tiny' "
+         "GROUP BY ALL ORDER BY 1")
     res = runner.invoke(app, ["--root", world["root"], "--format", "json", q])
     assert res.exit_code == 0, res.output
     assert json.loads(res.output) == [{"dataset_id": "bridge", "n": 3, "ts": [0, 1, 5]},
@@ -147,17 +158,19 @@ def test_query_cli_formats(world):
 
 def test_older_minor_schema_files_read_with_nulls(world, tmp_path):
     """A part written without the optional columns still reads (code_vectors/tokens NULL)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     root = str(tmp_path)
-    t = pa.table({"label_set": ["s"], "dataset_id": ["bridge"], "episode_id": ["e"], "segment_index": pa.array([0], pa.int32()),
+    t = pa.table({"label_set": ["s"], "dataset_id": ["bridge"], "episode_id": ["e"],
+                  "segment_index": pa.array([0], pa.int32()),
                   "t": [3], "t_next": [5], "stride": pa.array([2], pa.int32()), "phase": pa.array([1], pa.int32()),
                   "codes": pa.array([[1, 2]], pa.list_(pa.int16())), "checkpoint_hash": ["h"], "unit": ["u"]})
     t = t.replace_schema_metadata({b"villax.schema": b"latent_label", b"villax.schema_version": b"1.0"})
     path = tmp_path / "labels" / "s" / "dataset_id=bridge"
     path.mkdir(parents=True)
-    pq.write_table(t, path / "part-x.parquet")
+
+    def work(_):
+        pq.write_table(t, path / "part-x.parquet")
+        return UnitOutcome(files={labelset.LABELS: [str(path / "part-x.parquet")]}, counts=Counts(1, 1))
+    commit_unit(labelset.ledger(root, "s"), work, WorkUnit("x", "x", "old"))
     assert connect(root).sql("SELECT t, code_vectors IS NULL FROM labels").fetchall() == [(3, True)]
     df = open_labels(root, "s").collect()
     assert df["t"].to_list() == [3] and df["tokens"].to_list() == [None]
@@ -165,19 +178,15 @@ def test_older_minor_schema_files_read_with_nulls(world, tmp_path):
 
 
 def test_code_counts_cache_and_view(world, tmp_path):
-    """connect(code_counts=True): the histogram from per-part cached counts; a rewritten part is recounted."""
-    import shutil
-
-    from tests.pipeline.query import factory as F
-
+    """connect(code_counts=True): the histogram from per-part cached counts; a relabelled unit is recounted."""
     root = str(tmp_path / "r")
     shutil.copytree(world["root"], root, ignore=shutil.ignore_patterns("_cache", "videos"))
     con = connect(root, code_counts=True)
     got = {(d, p, c): n for d, p, c, n in con.sql(
         "SELECT dataset_id, pos, code, n FROM code_counts WHERE label_set = 'tiny'").fetchall()}
     assert got == TINY_HIST
-    assert (tmp_path / "r" / "_cache" / "query" / "labels" / "tiny" / "bridge").is_dir()
-    # rewrite bridge's tiny part with one label less: the cache notices (size / mtime) and recounts
+    assert (tmp_path / "r" / "_cache" / "query" / "tiny" / "bridge").is_dir()
+    # relabel bridge's tiny unit with one label less: the cache notices (the unit's new marker) and recounts
     w = world["world"]
     rows = [dict(label_set="tiny", dataset_id="bridge", episode_id=w.ids["bridge"][0], segment_index=0, t=0, t_next=2,
                  stride=2, phase=0, codes=[1, 2], checkpoint_hash="h", unit="u")]

@@ -7,22 +7,26 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pytest
+import torch
 
-from pipeline import schema, storage
+from pipeline import schema, storage, video
 from pipeline.errors import VillaxError
-from pipeline.labeling import layout, manifest
+from pipeline.frames import video_ref
+from pipeline.labeling import label_files, manifest, quarantine_files
+from pipeline.labeling.checkpoint import checkpoint_hash
 from pipeline.labeling.manifest import LabelSetMismatch
+from pipeline.layout import StoreLayout
 from pipeline.stages import RunContext
 from pipeline.stages.label import LabelConfig, LabelStage
+from pipeline.store import EpisodeStore
 from tests.pipeline.labeling.factory import build_store, tiny_checkpoint
+from villax_models.lam import LatentActionModel
 
 TOL = 1e-5
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory, ray_cluster):
-    import torch
-
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # see tests/pipeline/labeling/conftest.py
     tmp = tmp_path_factory.mktemp("label")
@@ -35,10 +39,9 @@ def world(tmp_path_factory, ray_cluster):
     torch.set_num_threads(threads)
 
 
-def read_set(root: str, label_set: str) -> pa.Table:
-    files = [f for ds in ("lab_robot", "lab_human")
-             for f in storage.list_files(layout.dataset_dir(root, label_set, ds), ".parquet")]
-    return pa.concat_tables([schema.read(f, "latent_label") for f in files])
+def read_set(root: str, label_set: str, datasets=None) -> pa.Table:
+    """The committed rows of a label set (files from the unit markers, as every reader takes them)."""
+    return pa.concat_tables([schema.read(f, "latent_label") for f in label_files(root, label_set, datasets)])
 
 
 def keys(t: pa.Table) -> list[tuple]:
@@ -47,13 +50,6 @@ def keys(t: pa.Table) -> list[tuple]:
 
 def test_exact_mode_equals_idm_on_the_decoded_segment(world):
     """Every kept segment: labels == model.idm(all decoded frames of the segment at stride K)."""
-    import torch
-
-    from pipeline import video
-    from pipeline.frames import video_ref
-    from pipeline.store import EpisodeStore
-    from villax_models.lam import LatentActionModel
-
     model = LatentActionModel.from_pretrained(world["ckpt"])
     t = read_set(world["root"], "exact")
     rows = {}
@@ -71,12 +67,14 @@ def test_exact_mode_equals_idm_on_the_decoded_segment(world):
                 assert got == []
                 continue
             ref = video_ref(eps[s["episode_id"]])
-            frames = video.read_frames(ref["uri"], idx, start_s=ref["start_s"], end_s=ref["end_s"], decoder="pyav").frames
+            frames = video.read_frames(ref["uri"], idx, start_s=ref["start_s"], end_s=ref["end_s"],
+                                       decoder="pyav").frames
             out = model.idm(torch.from_numpy(frames), return_dict=True)
             assert [r["t"] for r in got] == idx[:-1] and [r["t_next"] for r in got] == idx[1:]
             assert all(r["stride"] == k and r["phase"] == 0 for r in got)
             assert np.array_equal(np.array([r["codes"] for r in got]), out["indices"][0].numpy())
-            np.testing.assert_allclose(np.array([r["tokens"] for r in got]), out["tokens"][0][:, 0].numpy(), atol=TOL, rtol=0)
+            np.testing.assert_allclose(np.array([r["tokens"] for r in got]), out["tokens"][0][:, 0].numpy(),
+                                       atol=TOL, rtol=0)
             np.testing.assert_allclose(np.array([r["code_vectors"] for r in got]), out["vq_tokens"][0, :, 0].numpy(),
                                        atol=TOL, rtol=0)
             checked += len(got)
@@ -92,9 +90,9 @@ def test_counts_quarantine_and_not_eligible(world):
     assert robot["quarantined"] == 9 and robot["quarantined_episodes"] == 1       # 'broken': 30 steps, K=3
     assert robot["quarantine_reasons"] == {"undecodable_video": 1}
     assert robot["not_eligible"] == {"shorter_than_one_transition": 1}            # 'short': [0, 3) at K=3
-    q = pa.concat_tables([schema.read(f, "quarantine") for f in
-                          storage.list_files(layout.quarantine_dir(world["root"], "exact"), ".parquet")]).to_pylist()
-    assert [(r["stage"], r["episode"], r["reason"]) for r in q] == [("label", world["ids"]["broken"], "undecodable_video")]
+    q = pa.concat_tables([schema.read(f, "quarantine") for f in quarantine_files(world["root"], "exact")]).to_pylist()
+    assert [(r["stage"], r["episode"], r["reason"]) for r in q] == \
+        [("label", world["ids"]["broken"], "undecodable_video")]
     assert world["ids"]["broken"] in q[0]["message"] or ".mp4" in q[0]["message"]
     assert res.throughput and res.throughput_unit == "frames/s" and d["rows_per_s"] > 0
     man = manifest.read(world["root"], "exact")
@@ -103,7 +101,7 @@ def test_counts_quarantine_and_not_eligible(world):
 
 
 def test_rerun_skips_complete_units(world):
-    parts = storage.list_files(layout.dataset_dir(world["root"], "exact", "lab_robot"), ".parquet")
+    parts = label_files(world["root"], "exact", ["lab_robot"])
     before = {p: Path(p).stat().st_mtime_ns for p in parts}
     res = LabelStage().run(LabelConfig(root=world["root"], checkpoint=world["ckpt"], label_set="exact",
                                        store_vectors=True, store_tokens=True), world["ctx"])
@@ -113,7 +111,7 @@ def test_rerun_skips_complete_units(world):
 
 def test_manifest_codebook_and_hash(world):
     man = manifest.read(world["root"], "exact")
-    assert man["checkpoint"]["hash"] == manifest.checkpoint_hash(world["ckpt"]) == world["exact"].details["checkpoint_hash"]
+    assert man["checkpoint"]["hash"] == checkpoint_hash(world["ckpt"]) == world["exact"].details["checkpoint_hash"]
     assert man["lam_config"]["d_t"] == 4 and man["codebook"]["n_codes"] == 16 and man["mode"] == "exact"
     t = read_set(world["root"], "exact").slice(0, 20)
     codes = np.array(t["codes"].to_pylist())
@@ -124,7 +122,7 @@ def test_manifest_codebook_and_hash(world):
 def test_all_phases_fast_mode_and_agreement(world):
     res = LabelStage().run(LabelConfig(root=world["root"], checkpoint=world["ckpt"], label_set="fast", mode="fast",
                                        phases="all", agreement_fraction=1.0, datasets=["lab_robot"]), world["ctx"])
-    t = read_set_one(world["root"], "fast", "lab_robot")
+    t = read_set(world["root"], "fast", ["lab_robot"])
     ks = keys(t)
     assert len(set(ks)) == len(ks) == res.count_out
     for s in world["segments"]["lab_robot"]:
@@ -136,7 +134,8 @@ def test_all_phases_fast_mode_and_agreement(world):
     assert ag["transitions"] == res.count_out and 0 <= ag["transition_agreement"] <= 1
     assert manifest.read(world["root"], "fast")["agreement"]["transitions"] == ag["transitions"]
     # phase 0 of fast mode: the first d_t - 1 = 3 transitions of each segment equal exact mode's
-    ex = {k: c for k, c in zip(keys(read_set(world["root"], "exact")), read_set(world["root"], "exact")["codes"].to_pylist())}
+    exact = read_set(world["root"], "exact")
+    ex = dict(zip(keys(exact), exact["codes"].to_pylist()))
     fa = dict(zip(ks, t["codes"].to_pylist()))
     for s in world["segments"]["lab_robot"]:
         for x in range(s["start_step"], min(s["end_step"], s["start_step"] + 9), 3):
@@ -145,23 +144,19 @@ def test_all_phases_fast_mode_and_agreement(world):
                 assert fa[k] == ex[k]
 
 
-def read_set_one(root, label_set, ds):
-    return pa.concat_tables([schema.read(f, "latent_label")
-                             for f in storage.list_files(layout.dataset_dir(root, label_set, ds), ".parquet")])
-
-
 def test_official_layout_checkpoint_and_refusals(world, tmp_path):
     ck = tiny_checkpoint(tmp_path / "official", seed=2, official=True)
     assert sorted(p.name for p in Path(ck).iterdir()) == ["model.safetensors", "model_config.json"]
     res = LabelStage().run(LabelConfig(root=world["root"], checkpoint=ck, label_set="official",
                                        datasets=["lab_human"]), world["ctx"])
     assert res.count_out == 20 and res.count_quarantined == 0
-    for f in storage.list_files(layout.dataset_dir(world["root"], "official", "lab_human"), ".parquet"):
+    for f in label_files(world["root"], "official", ["lab_human"]):
         schema.read(f, "latent_label")
     with pytest.raises(LabelSetMismatch, match="was made by checkpoint"):
         LabelStage().run(LabelConfig(root=world["root"], checkpoint=ck, label_set="exact"), world["ctx"])
     with pytest.raises(LabelSetMismatch, match="mode 'exact'"):
-        LabelStage().run(LabelConfig(root=world["root"], checkpoint=ck, label_set="official", mode="fast"), world["ctx"])
+        LabelStage().run(LabelConfig(root=world["root"], checkpoint=ck, label_set="official", mode="fast"),
+                         world["ctx"])
 
 
 def test_bad_checkpoint_is_one_clear_error(world, tmp_path):
@@ -174,4 +169,4 @@ def test_bad_checkpoint_is_one_clear_error(world, tmp_path):
             LabelStage().run(LabelConfig(root=world["root"], checkpoint=str(path), label_set="x"), world["ctx"])
         msg = str(ei.value)
         assert "\n" not in msg and str(path) in msg and "does not load" in msg
-    assert not storage.exists(layout.manifest_uri(world["root"], "x"))
+    assert not storage.exists(StoreLayout(world["root"]).label_manifest("x"))

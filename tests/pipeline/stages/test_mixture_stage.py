@@ -1,8 +1,9 @@
 """The mixture stage on Ray, run through the DAG runner: run record, reuse across an edit."""
 import json
-import os
+from pathlib import Path
 
 from pipeline.dag import load_dag
+from pipeline.layout import MixtureLayout, StoreLayout
 from pipeline.mixture import edit
 from pipeline.registry import load_registry
 from pipeline.runner import last_run, run_dag
@@ -21,7 +22,8 @@ def test_mixture_stage_on_ray_records_notes_and_reuses_clip_work(ray_cluster, tm
                                                           dict(dataset_id="kuka", weight=10)],
                       shard_samples=8, split=dict(train=0.7, val=0.3))
     dag = tmp_path / "dag.yaml"
-    dag.write_text(f"name: mixdag\nnodes:\n  mixture:\n    stage: mixture\n    params: {{spec: '{spec}', root: '{root}'}}\n")
+    dag.write_text(f"name: mixdag\nnodes:\n  mixture:\n    stage: mixture\n"
+                   f"    params: {{spec: '{spec}', root: '{root}'}}\n")
     ctx = RunContext(workdir=str(tmp_path / "w"), quiet=True)
 
     rows = run_dag(load_dag(str(dag), ctx.workdir), ctx, log=lambda m: None)
@@ -31,9 +33,10 @@ def test_mixture_stage_on_ray_records_notes_and_reuses_clip_work(ray_cluster, tm
     assert any("demo_rlds: 1 episode(s) shorter than one clip" in n for n in details["notes"])
     assert details["clip_index"] == {"reused": [], "built": ["demo_ego", "demo_rlds"]}
     assert rows[0]["throughput_unit"] == "clips/s" and rows[0]["count_out"] == sum(details["samples"].values())
-    out = root / "mixtures" / "stage_mix"
-    m = json.loads((out / "manifest.json").read_text())
-    assert m["notes"] == details["notes"] and len(m["shards"]) == len(os.listdir(out / "shards"))
+    assert rows[0]["count_in"] == rows[0]["count_out"] + rows[0]["count_dropped"] == details["counts"]["read"]
+    out = MixtureLayout(StoreLayout(str(root)).mixture_dir("stage_mix"))
+    m = json.loads(open(out.manifest).read())
+    assert m["notes"] == details["notes"] and len(m["shards"]) == len(list(Path(out.shards_dir).glob("*.tar")))
 
     # an edit of the spec file reruns the node (its content is part of the config) and reuses the clip work
     edit.edit_file(spec, edit.set_weight, load_registry(), dataset_id="demo_ego", weight=40)

@@ -82,6 +82,8 @@ def test_local_copy_of_remote_file_is_cached_and_bounded(s3_root, tmp_path, monk
 
 
 def test_missing_key_is_an_answer_missing_bucket_is_a_storage_error(s3_server):
+    with pytest.raises(storage.StorageError, match="does not exist"):
+        storage.exists("s3://no-such-bucket/key")
     with pytest.raises(FileNotFoundError):
         storage.read_bytes("s3://villax-test/no/such/key")
     with pytest.raises(storage.StorageError, match="bucket 'no-such-bucket' does not exist"):

@@ -31,3 +31,17 @@ def make_batch(cfg: LamConfig, seed: int = 0, hw: int = 36) -> dict[str, torch.T
         "dataset_index": torch.tensor([0, 3, cfg.num_datasets - 1]),
         "control_hz": torch.tensor([5.0, 10.0, 30.0]),
     }
+
+
+class ClipList:
+    """A ClipSource over clips in memory (villax_models.lam.data.ClipSource): what the library needs of
+    a data source, without shards (the pipeline's shard reader is tested in tests/pipeline/lam)."""
+
+    def __init__(self, samples: list[dict]):
+        self.samples = list(samples)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def read(self, i: int) -> dict:
+        return {k: self.samples[i][k] for k in ("frames", "state", "action", "meta", "key")}

@@ -1,4 +1,4 @@
-"""Visual FDM inference (spec section 8): patch2image order, truncation, shapes."""
+"""Visual FDM inference as released: patch2image order, truncation, shapes."""
 from __future__ import annotations
 
 import torch

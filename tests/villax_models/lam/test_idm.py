@@ -1,4 +1,4 @@
-"""IDM inference: windowing rule, output forms, batched labelling (spec section 7, checklist 1, 8)."""
+"""IDM inference: the release's windowing rule, output forms, batched labelling."""
 from __future__ import annotations
 
 import torch

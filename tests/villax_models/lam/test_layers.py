@@ -1,4 +1,4 @@
-"""Known-answer tests for the building blocks (spec sections 4-5, checklist items 5 and 9)."""
+"""Known-answer tests for the building blocks (PEs, norms, MLPs, patch embedding) against the release's formulas."""
 from __future__ import annotations
 
 import math
@@ -12,7 +12,7 @@ from villax_models.lam.preprocess import patchify, unpatchify
 
 
 def _omega(dim: int) -> np.ndarray:
-    """w_i = 1 / 1e4^(i / (dim/2)), the exponent in float32 as the spec says."""
+    """w_i = 1 / 1e4^(i / (dim/2)), the exponent in float32 as the release computes it."""
     return (1.0 / 10000 ** (np.arange(dim // 2, dtype=np.float32) / np.float32(dim / 2))).astype(np.float32)
 
 

@@ -1,4 +1,4 @@
-"""Pre/post-processing numerics (spec section 6, checklist items 2-3)."""
+"""Pre/post-processing numerics: torchvision-exact resize, rounding, normalisation, crops (as released)."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,9 +6,18 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from villax_models.lam.preprocess import (IMAGENET_MEAN, IMAGENET_STD, color_jitter, normalize, preprocess,
-                                          random_resized_crop, random_resized_crop_params, resize,
-                                          to_channel_first, to_uint8)
+from villax_models.lam.preprocess import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    color_jitter,
+    normalize,
+    preprocess,
+    random_resized_crop,
+    random_resized_crop_params,
+    resize,
+    to_channel_first,
+    to_uint8,
+)
 
 
 def _aa_weights(n_in: int, n_out: int) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""VQ semantics (spec section 5 "VQ", checklist item 7)."""
+"""VQ semantics as released (nearest code, straight-through, beta 0.25), usage statistics, dead-code restarts."""
 from __future__ import annotations
 
 import torch

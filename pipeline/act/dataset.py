@@ -1,6 +1,6 @@
 """PyTorch readers for ACT pretraining (mixture-weighted) and finetuning (one embodiment).
 
-    from villax_models.act import ActConfig, ActDataset, MixtureSampler
+    from pipeline.act import ActConfig, ActDataset, MixtureSampler
     ds = ActDataset.pretrain(root, "villax_pretrain", label_set="lam-v3")          # mixture stats
     dl = DataLoader(ds, batch_size=64, num_workers=8, sampler=MixtureSampler(ds, num_samples=10**6))
     ft = ActDataset.finetune(root, "bridge_dataset", label_set="lam-v3")            # its own stats
@@ -29,7 +29,9 @@ here from the dataset's train-split kept steps with the same code, pipeline.mixt
 ``q01_q99``: 2 (x - q01) / (q99 - q01) - 1 clipped to [-1, 1]; ``none``.
 
 Workers: the dataset pickles to plain numpy / dicts; the step table and the frames are read lazily in
-each worker (a small LRU of step parts per worker), nothing is opened in the constructor.
+each worker (a small LRU of step parts per worker), nothing is opened in the constructor. The root may
+be an object store (``s3://``): step parts are read through pipeline.storage, frames through
+pipeline.frames, each worker with the AWS variables it inherits.
 """
 from __future__ import annotations
 
@@ -38,11 +40,20 @@ from collections import OrderedDict
 from dataclasses import dataclass, replace
 from typing import Any, Iterator
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset, IterableDataset, Sampler, get_worker_info
 
-from villax_models.act.index import ActIndex, DatasetEntry, build_index, mixture_datasets
+from pipeline import schema
+from pipeline.act.index import ActIndex, DatasetEntry, build_index, mixture_datasets
+from pipeline.errors import VillaxError
+from pipeline.frames import read_episode_frames
+from pipeline.mixture.clips import load_segments
+from pipeline.mixture.draws import split_of
+from pipeline.mixture.stats import dataset_stats
+from pipeline.registry import load_registry
+from pipeline.store import EpisodeStore
 
 NORMS = ("mean_std", "q01_q99", "none")
 
@@ -106,8 +117,6 @@ class ActDataset(Dataset):
                  seed: int = 0, val_ratio: float = 0.05, segments: str = "quality", config: ActConfig | None = None,
                  stats: dict[str, Any] | None = None, wrist_camera: str | None = None) -> "ActDataset":
         """One dataset, normalised with its own statistics (computed over its train-split kept steps)."""
-        from pipeline.registry import load_registry
-
         config = config or ActConfig(image_size=None)
         reg = load_registry().get(dataset_id)
         if stats is None:
@@ -140,20 +149,14 @@ class ActDataset(Dataset):
 
     # ------------------------------------------------------------------ lazy per-worker reads
     def _episode_steps(self, ep: dict[str, Any]) -> tuple[np.ndarray | None, np.ndarray | None]:
-        import pyarrow.parquet as pq
-
-        from pipeline import storage
-        from pipeline.store import EpisodeStore
-
         if not (ep["has_state"] or ep["has_action"]):
             return None, None
         if self._parts is None:
             self._parts = OrderedDict()
         uri = EpisodeStore(self.index.root).part_uri(ep["dataset_id"], "steps", ep["ingest_unit"])
         part = self._parts.get(uri)
-        if part is None:
-            fs, path = storage.filesystem(uri)
-            t = pq.read_table(path, filesystem=fs, columns=["episode_id", "step_index", "state", "action"])
+        if part is None:   # the episode's own ingest unit's part: committed with the episode row itself
+            t = schema.read(uri, "step", columns=["episode_id", "step_index", "state", "action"])
             part = {}
             if len(t):
                 t = t.sort_by([("episode_id", "ascending"), ("step_index", "ascending")])
@@ -185,17 +188,10 @@ class ActDataset(Dataset):
             return
         self._pid = pid
         if get_worker_info() is not None:
-            try:
-                import cv2
-
-                cv2.setNumThreads(0)
-            except ImportError:
-                pass
+            cv2.setNumThreads(0)
             torch.set_num_threads(1)
 
     def _frame(self, ep: dict[str, Any], camera: str, t: int) -> np.ndarray:
-        from pipeline.frames import read_episode_frames
-
         size = tuple(self.size) if self.size else None
         return read_episode_frames(ep, [t], camera=camera, size=size)[0]
 
@@ -248,7 +244,8 @@ class ActDataset(Dataset):
         if cb is not None and lmask.any():
             vectors[lmask] = cb[codes[lmask]]
         return dict(
-            image=torch.from_numpy(np.ascontiguousarray(image)), wrist_image=torch.from_numpy(np.ascontiguousarray(wrist)),
+            image=torch.from_numpy(np.ascontiguousarray(image)),
+            wrist_image=torch.from_numpy(np.ascontiguousarray(wrist)),
             has_wrist=torch.tensor(wrist_cam is not None), language=ep["language"],
             state=torch.from_numpy(state), state_mask=torch.from_numpy(state_mask),
             actions=torch.from_numpy(actions), action_mask=torch.from_numpy(action_mask),
@@ -283,16 +280,9 @@ def _dense(idx: np.ndarray, x: np.ndarray | None, n: int) -> np.ndarray | None:
 def dataset_own_stats(root: str, dataset_id: str, *, seed: int = 0, val_ratio: float = 0.05,
                       segments: str = "quality") -> dict[str, Any]:
     """Statistics of one dataset's train-split kept steps (pipeline.mixture.stats, as the mixture does)."""
-    from pipeline.mixture.clips import load_segments
-    from pipeline.mixture.sample import split_of
-    from pipeline.mixture.stats import dataset_stats
-    from pipeline.store import EpisodeStore
-
     eps = EpisodeStore(root).episodes(dataset_id)
     src = load_segments(root, dataset_id, eps, segments)
     if src.table is None:
-        from pipeline.errors import VillaxError
-
         raise VillaxError(f"{dataset_id}: {src.note}")
     train = {e for e in eps["episode_id"].to_pylist() if split_of(e, seed, val_ratio) == "train"}
     return dataset_stats(root, dataset_id, src.table, train)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.errors import VillaxError
+from pipeline.query.label_probe import (ProbeConfig, format_comparison, load_probe_data, run_probe, split_by_episode,
+                                        train_probe, transition_actions)
 from tests.pipeline.query import factory as F
-from villax_models.probe import (ProbeConfig, format_comparison, load_probe_data, run_probe, split_by_episode,
-                                 train_probe, transition_actions)
 
 N_EP, EP_LEN, DA = 16, 40, 3
 
@@ -110,7 +111,8 @@ def test_probe_beats_baseline_only_with_informative_latents(probe_root):
     assert sum(good.hist) == good.n_val == sum(good.baseline_hist)
     assert sum(good.hist[:3]) > sum(good.baseline_hist[:3])
     text = format_comparison([good, noise])
-    assert "good (tokens)" in text and "noise (tokens)" in text and "mean baseline" in text and "lowest mean L1: good" in text
+    assert "good (tokens)" in text and "noise (tokens)" in text
+    assert "mean baseline" in text and "lowest mean L1: good" in text
 
 
 def test_probe_is_deterministic(probe_root):
@@ -123,9 +125,8 @@ def test_probe_is_deterministic(probe_root):
 
 
 def test_probe_refuses_human_video(tmp_path):
-    from pipeline.errors import VillaxError
-
-    w = F.make_world(str(tmp_path), [F.DsSpec("demo_ego", [10, 10], 0, 0, (), [[(0, 10)], [(0, 10)]])], with_frames=False)
+    human = F.DsSpec("demo_ego", [10, 10], 0, 0, (), [[(0, 10)], [(0, 10)]])
+    w = F.make_world(str(tmp_path), [human], with_frames=False)
     F.label_world(w, "v")
     with pytest.raises(VillaxError, match="no robot actions"):
         run_probe(str(tmp_path), "v", "demo_ego", CFG)

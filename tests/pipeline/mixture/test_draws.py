@@ -1,11 +1,11 @@
-"""Sampling without I/O: clip tables and episode rows built in memory."""
+"""Draws without I/O: clip tables and episode rows built in memory."""
 import numpy as np
 import pyarrow as pa
 import pytest
 
 from pipeline.mixture.clips import CLIP_SCHEMA, ClipParams, build_clips
-from pipeline.mixture.sample import DatasetInputs, apportion, draw, plan_mixture, shard_bounds, split_of
-from pipeline.mixture.spec import parse_spec
+from pipeline.mixture.draws import DatasetInputs, apportion, draw, plan_mixture, shard_bounds, split_of
+from pipeline.mixture.spec import load_spec, parse_spec
 from pipeline.registry import load_registry
 
 REG = load_registry()
@@ -78,7 +78,8 @@ def test_split_is_by_episode_and_stable():
 
 def test_weight_change_keeps_other_datasets_draw_order_and_auto_total():
     a = parse_spec(SPEC.format(total="auto"), "t.yaml", REG)
-    b = parse_spec(SPEC.format(total="auto").replace("weight: 50", "weight: 40").replace("weight: 20", "weight: 30"), "t.yaml", REG)
+    b = parse_spec(SPEC.format(total="auto").replace("weight: 50", "weight: 40").replace("weight: 20", "weight: 30"),
+                   "t.yaml", REG)
     sizes = {"fractal20220817_data": 200, "bridge": 60, "ego4d": 30}
     pa_, pb = plan_mixture(a, REG, inputs(a, sizes)), plan_mixture(b, REG, inputs(b, sizes))
     assert pa_.totals["train"] == sum(d.pool_size("train") for d in pa_.datasets)     # auto: clips available
@@ -128,12 +129,13 @@ def test_clip_index_offsets_and_short_segments():
 
 
 def test_ablation_mix_takes_fractions_of_episodes_and_draws_by_size():
-    from pipeline.mixture.spec import load_spec
-
     spec = load_spec("builtin:villax_ablation", REG)
-    plan = plan_mixture(spec, REG, inputs(spec, {"fractal20220817_data": 2000, "bridge": 1000, "something_something_v2": 300}))
+    sizes = {"fractal20220817_data": 2000, "bridge": 1000, "something_something_v2": 300}
+    plan = plan_mixture(spec, REG, inputs(spec, sizes))
     frac, bridge, ssv2 = plan.datasets
-    eps = lambda d: len(set(d.pools["train"]["episode_id"].to_pylist()) | set(d.pools["val"]["episode_id"].to_pylist()))
+    def eps(d) -> int:
+        return len(set(d.pools["train"]["episode_id"].to_pylist()) | set(d.pools["val"]["episode_id"].to_pylist()))
+
     assert 160 <= eps(frac) <= 240 and 70 <= eps(bridge) <= 130 and eps(ssv2) == 300      # 10 %, 10 %, all
     n = plan.totals["train"]
     assert n == sum(d.pool_size("train") for d in plan.datasets)

@@ -1,32 +1,43 @@
-"""ACT readers checked element by element against the tables they read."""
+"""ACT readers checked element by element against the tables they read, on a local root and on the
+loopback S3 server."""
 from __future__ import annotations
 
 import json
 import pickle
+import uuid
 
 import numpy as np
 import pytest
 import torch
 
+from pipeline import storage
+from pipeline.act import ActConfig, ActDataset, ActIterable, MixtureSampler
 from pipeline.registry import load_registry
 from tests.pipeline.query import factory as F
-from villax_models.act import ActConfig, ActDataset, ActIterable, MixtureSampler
 
 SHARES = {"bridge": 0.5, "jaco_play": 0.25, "demo_ego": 0.25}
 REG = load_registry()
 
 
-@pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    root = str(tmp_path_factory.mktemp("act"))
+def make_env(root: str) -> dict:
     w = F.make_world(root)
     cb = F.make_codebook(seed=1)
     rows = F.label_world(w, "v1", codebook=cb)
     mix = F.build_mixture(root, "mix", [dict(dataset_id="bridge", weight=2), dict(dataset_id="jaco_play", weight=1),
                                         dict(dataset_id="demo_ego", weight=1)])
-    stats = json.load(open(f"{mix}/stats.json"))["datasets"]
+    stats = json.loads(storage.read_text(storage.join(mix, "stats.json")))["datasets"]
     ds = ActDataset.pretrain(root, "mix", "v1")
     return dict(root=root, world=w, cb=cb, rows=rows, stats=stats, ds=ds)
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    return make_env(str(tmp_path_factory.mktemp("act")))
+
+
+@pytest.fixture(scope="module")
+def env_s3(s3_server):
+    return make_env(f"s3://villax-test/{uuid.uuid4().hex[:12]}")
 
 
 def _segment(w: F.World, dataset_id: str, k: int, t: int) -> tuple[int, int, int]:
@@ -96,7 +107,7 @@ def test_index_covers_the_kept_steps(env):
     assert sizes == {"bridge": 29, "jaco_play": 25, "demo_ego": 16}
     assert len(ds) == 70 and ds.index.max_state_dim == 4 and ds.index.max_action_dim == 3
     np.testing.assert_allclose(ds.weights(), [SHARES[d.dataset_id] for d in ds.index.datasets])
-    seen = {(s_ := ds.index.sample(i)) for i in range(len(ds))}
+    seen = {ds.index.sample(i) for i in range(len(ds))}
     assert len(seen) == 70
 
 
@@ -183,7 +194,8 @@ def test_finetune_uses_its_own_statistics(env):
     lo, hi = np.asarray(stats["action"]["q01"]), np.asarray(stats["action"]["q99"])
     k = w.ep_number("jaco_play", s["episode_id"])
     raw = F.action_for(k, spec.lengths[k], 3)[int(s["t"])]
-    np.testing.assert_allclose(s["actions"][0].numpy(), np.clip(2 * (raw - lo) / (hi - lo) - 1, -1, 1), rtol=1e-5, atol=1e-5)
+    want = np.clip(2 * (raw - lo) / (hi - lo) - 1, -1, 1)
+    np.testing.assert_allclose(s["actions"][0].numpy(), want, rtol=1e-5, atol=1e-5)
 
 
 def test_split_by_episode(env):
@@ -194,3 +206,28 @@ def test_split_by_episode(env):
     e_va = {e["episode_id"] for e in va.index.episodes}
     assert not e_tr & e_va and e_tr | e_va == set(env["world"].ids["bridge"][:3])        # ep 3 has no kept segment
     assert len(tr) + len(va) == 29
+
+
+def _same(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        if isinstance(a[k], torch.Tensor):
+            assert torch.equal(a[k], b[k]), k
+        else:
+            assert a[k] == b[k], k
+
+
+def test_s3_root_gives_the_same_samples(env, env_s3):
+    """The same world written to the loopback S3 server: the same index and the same samples (frames
+    decoded from the uploaded MP4s, steps read from the object store), pretraining and finetuning."""
+    local, remote = env["ds"], env_s3["ds"]
+    assert len(remote) == len(local) and remote.index.notes == local.index.notes
+    assert remote.index.dataset_sizes() == local.index.dataset_sizes()
+    for i in range(0, len(local), 3):
+        _same(remote[i], local[i])
+        check_sample(remote[i], env)
+    ft_l = ActDataset.finetune(env["root"], "jaco_play", "v1", val_ratio=0.0)
+    ft_r = ActDataset.finetune(env_s3["root"], "jaco_play", "v1", val_ratio=0.0)
+    assert ft_r.index.datasets[0].stats == ft_l.index.datasets[0].stats
+    for i in (0, 11, 24):
+        _same(ft_r[i], ft_l[i])

@@ -1,4 +1,4 @@
-"""Probing latent actions: how much of the robot action does a label set's latent action carry?
+"""Probing a stored label set: how much of the robot action does its latent action carry?
 
 The protocol (villa-X's probing experiment, as we run it):
 
@@ -28,7 +28,7 @@ The protocol (villa-X's probing experiment, as we run it):
   dimensions of different scales, e.g. a gripper in {0, 1} and centimetre deltas, are comparable) is
   counted into ``bins`` (default edges 0, 0.1, 0.25, 0.5, 1, 2, inf).
 
-    from villax_models.probe import ProbeConfig, run_probe, format_comparison
+    from pipeline.query.label_probe import ProbeConfig, run_probe, format_comparison
     a = run_probe(root, "lam-v3", "bridge")
     b = run_probe(root, "lam-v3-nopp", "bridge")
     print(format_comparison([a, b]))
@@ -41,6 +41,13 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
+import polars as pl
+import torch
+
+from pipeline.errors import VillaxError
+from pipeline.query.manifests import codebook as load_codebook
+from pipeline.query.views import collect, open_labels, open_steps
+from villax_models.mlp import make_mlp
 
 DEFAULT_BINS = (0.0, 0.1, 0.25, 0.5, 1.0, 2.0, math.inf)
 TARGETS = ("mean", "sum", "first")
@@ -138,7 +145,8 @@ def split_by_episode(episode_ids: Sequence[str], val_fraction: float, seed: int)
     return np.array([e in val for e in eps.tolist()], dtype=bool)
 
 
-def transition_actions(actions: np.ndarray, t: np.ndarray, t_next: np.ndarray, target: str) -> tuple[np.ndarray, np.ndarray]:
+def transition_actions(actions: np.ndarray, t: np.ndarray, t_next: np.ndarray,
+                       target: str) -> tuple[np.ndarray, np.ndarray]:
     """Targets for transitions [t, t_next) of one episode whose actions are ``actions`` [T, Da].
     Returns (y [N, Da], ok [N]) where ok is False when a needed action is missing (past the end)."""
     T = len(actions)
@@ -158,18 +166,12 @@ def transition_actions(actions: np.ndarray, t: np.ndarray, t_next: np.ndarray, t
 def load_probe_data(root: str, label_set: str, dataset_id: str, *, target: str = "mean", features: str = "auto",
                     max_samples: int | None = None, seed: int = 0) -> ProbeData:
     """Join a label set's labels of one dataset with the dataset's robot actions (see module doc)."""
-    import polars as pl
-
-    from pipeline.errors import VillaxError
-    from pipeline.query.views import codebook as load_codebook, open_labels, open_steps
-
-    lab = (open_labels(root, label_set, dataset_id)
-           .select("episode_id", "t", "t_next", "codes", "code_vectors", "tokens")
-           .sort("episode_id", "t").collect())
+    lab = collect(open_labels(root, label_set, dataset_id)
+                  .select("episode_id", "t", "t_next", "codes", "code_vectors", "tokens").sort("episode_id", "t"), root)
     if lab.height == 0:
         raise VillaxError(f"{root}: label set '{label_set}' has no labels of dataset '{dataset_id}'")
-    steps = (open_steps(root, dataset_id).select("episode_id", "step_index", "action")
-             .filter(pl.col("action").is_not_null()).sort("episode_id", "step_index").collect())
+    steps = collect(open_steps(root, dataset_id).select("episode_id", "step_index", "action")
+                    .filter(pl.col("action").is_not_null()).sort("episode_id", "step_index"), root)
     if steps.height == 0:
         raise VillaxError(f"{root}: dataset '{dataset_id}' has no robot actions to probe against "
                           f"(human video, or not ingested)")
@@ -233,13 +235,6 @@ def load_probe_data(root: str, label_set: str, dataset_id: str, *, target: str =
 
 
 # ---------------------------------------------------------------------------------------------- model
-def make_mlp(d_in: int, d_out: int, hidden: int):
-    from torch import nn
-
-    return nn.Sequential(nn.Linear(d_in, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(),
-                         nn.Linear(hidden, d_out))
-
-
 def _hist(v: np.ndarray, bins: Sequence[float]) -> list[int]:
     edges = np.asarray(bins, np.float64)
     idx = np.clip(np.searchsorted(edges, v, side="right") - 1, 0, len(edges) - 2)
@@ -253,8 +248,6 @@ def train_probe(data: ProbeData, config: ProbeConfig = ProbeConfig(), threads: i
     is fastest, and on a shared machine more threads spin-wait (measured: 1.3 ms vs 77 ms per step with
     2 threads at load 12 on 2 cores).
     """
-    import torch
-
     before = torch.get_num_threads()
     torch.set_num_threads(max(1, threads))
     try:
@@ -264,8 +257,6 @@ def train_probe(data: ProbeData, config: ProbeConfig = ProbeConfig(), threads: i
 
 
 def _train(data: ProbeData, config: ProbeConfig) -> ProbeResult:
-    import torch
-
     if len(data.x) == 0:
         raise ValueError(f"{data.label_set}/{data.dataset_id}: no labels with robot actions to probe")
     val = split_by_episode(data.episode_id, config.val_fraction, config.seed)
@@ -345,7 +336,8 @@ def format_comparison(results: Sequence[ProbeResult]) -> str:
     for d in range(dims):
         vals = [r.l1[d] if d < len(r.l1) else float("nan") for r in results] + [r0.baseline_l1[d]]
         lines.append(str(d).ljust(8) + "".join(f"{v:.4g}".rjust(w) for v in vals))
-    lines.append("mean".ljust(8) + "".join(f"{v:.4g}".rjust(w) for v in [r.l1_mean for r in results] + [r0.baseline_l1_mean]))
+    means = [r.l1_mean for r in results] + [r0.baseline_l1_mean]
+    lines.append("mean".ljust(8) + "".join(f"{v:.4g}".rjust(w) for v in means))
     lines.append("")
     lines.append("samples by max L1 over dimensions (in train-std units), share of validation samples")
     lines.append("bin".ljust(14) + "".join(n.rjust(w) for n in names))

@@ -1,4 +1,4 @@
-"""The LAM science experiment on the synthetic world (``villax_models.lam.synthetic``).
+"""The LAM science experiment on the synthetic world (``synthetic.py`` here).
 
 ``run_experiment`` (script: ``experiments/lam_science.py``) trains LAM variants on
 arm_a + arm_b + human clips and reports, on held-out episodes:
@@ -21,8 +21,15 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
-from ..probe import make_mlp
+from pipeline.mixture.codec import ShardIndex
+from villax_models.lam import LamConfig, LatentActionModel
+from villax_models.lam.data import Normaliser, collate
+from villax_models.lam.preprocess import preprocess
+from villax_models.lam.train import TrainConfig, TrainData, fit, read_metrics, train_local
+from villax_models.mlp import make_mlp
+
 from .synthetic import EMBODIMENTS, Embodiment, dataset_stats, make_samples, write_shards
 
 
@@ -58,7 +65,7 @@ class ExperimentConfig:
     untrained_row: bool = True        # also probe a randomly initialised LAM (a control)
 
 
-# The seconds-scale configuration of the test suite (tests/villax_models/lam/test_science.py).
+# The seconds-scale configuration of the test suite (tests/experiments/test_lam_science.py).
 SMOKE: dict[str, Any] = dict(lam_episodes={"synth_arm_a": 20, "synth_arm_b": 20, "synth_human": 20}, probe_episodes=40,
                              steps=150, batch_size=16, probe_steps=400, variants=("full",), untrained_row=False)
 
@@ -109,23 +116,21 @@ def build_world(cfg: ExperimentConfig, log: Callable[[str], None] = print) -> di
 def train_variant(cfg: ExperimentConfig, world: dict[str, Any], variant: str | None,
                   log: Callable[[str], None] = print):
     """Train one LAM variant through the real training loop; ``None`` = untrained (random init)."""
-    from villax_models.lam import LamConfig, LatentActionModel
-    from villax_models.lam.train import TrainConfig, fit, read_metrics, train_local
-
     lam_over, train_over = VARIANTS[variant] if variant else ({}, {})
     overrides = {"num_datasets": 8, "max_stride": 4, "proprio_state_dim": 3, "proprio_action_dim": 3,
                  **cfg.overrides, **lam_over}
     if variant is None:
         torch.manual_seed(cfg.seed)
         return LatentActionModel(LamConfig.preset(cfg.preset, **overrides)).eval(), []
-    tc = TrainConfig(shards=world["shards"], out=os.path.join(cfg.out, variant), preset=cfg.preset,
-                     overrides=overrides, stats=world["stats"], steps=cfg.steps, batch_size=cfg.batch_size,
+    tc = TrainConfig(preset=cfg.preset, overrides=overrides, steps=cfg.steps, batch_size=cfg.batch_size,
                      lr=cfg.lr, warmup_steps=cfg.warmup_steps, schedule="cosine",
                      checkpoint_every=cfg.checkpoint_every, dead_code_every=cfg.dead_code_every, seed=cfg.seed,
                      threads=cfg.threads, **train_over)
+    data = TrainData(ShardIndex(world["shards"]), world["stats"], tuple(os.path.basename(s) for s in world["shards"]))
+    out = os.path.join(cfg.out, variant)
     t0 = time.monotonic()
-    final = fit(tc) if cfg.use_ray else train_local(tc)
-    rows = read_metrics(tc.out)
+    final = fit(tc, data, out) if cfg.use_ray else train_local(tc, data, out)
+    rows = read_metrics(out)
     log(f"{variant}: {cfg.steps} steps in {time.monotonic() - t0:.0f} s; loss {rows[0]['loss']:.3f} -> "
         f"{rows[-1]['loss']:.3f}, codes used {rows[-1]['codes_used']}")
     return LatentActionModel.from_pretrained(final).eval(), rows
@@ -134,8 +139,6 @@ def train_variant(cfg: ExperimentConfig, world: dict[str, Any], variant: str | N
 @torch.no_grad()
 def latents(model, samples: list[dict[str, Any]], batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
     """Pre-VQ and post-VQ latents [N * (F-1), n*d] of every transition of the samples (eval path)."""
-    from villax_models.lam.preprocess import preprocess
-
     pre, post = [], []
     for i in range(0, len(samples), batch):
         video = torch.from_numpy(np.stack([s["frames"] for s in samples[i:i + batch]]))
@@ -152,10 +155,6 @@ def latent_gain(model, samples: list[dict[str, Any]], batch: int = 256, seed: in
     """Visual-FDM MSE when each transition gets another transition's (post-VQ) latent, minus the MSE
     with its own: 0 when the FDM ignores the latent (a collapsed LAM), larger the more the latent
     explains the next frame. The permutation is seeded and drawn within each batch of clips."""
-    import torch.nn.functional as F
-
-    from villax_models.lam.preprocess import preprocess
-
     g = torch.Generator().manual_seed(seed)
     own = other = 0.0
     for i in range(0, len(samples), batch):
@@ -173,8 +172,6 @@ def latent_gain(model, samples: list[dict[str, Any]], batch: int = 256, seed: in
 def proprio_eval(model, samples: list[dict[str, Any]], stats: dict[str, Any], context: bool,
                  batch: int = 128) -> dict[str, float]:
     """Mean image / proprio losses of the model on samples (no augmentation)."""
-    from villax_models.lam.data import Normaliser, collate
-
     cfg = model.config
     norm = Normaliser(stats)
     tot: dict[str, float] = {}
@@ -317,7 +314,8 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
     cols = [("image_loss", "val image MSE"), ("latent_gain", "FDM gain from latent"),
             ("proprio_loss", "val proprio MSE"),
             ("probe_seen_pre_vq", "probe L1 seen (pre-VQ)"), ("probe_seen_post_vq", "probe L1 seen (post-VQ)"),
-            ("probe_unseen_pre_vq", "probe L1 unseen C (pre-VQ)"), ("probe_unseen_post_vq", "probe L1 unseen C (post-VQ)"),
+            ("probe_unseen_pre_vq", "probe L1 unseen C (pre-VQ)"),
+            ("probe_unseen_post_vq", "probe L1 unseen C (post-VQ)"),
             ("codes_used", "codes used")]
     lines = ["| LAM | " + " | ".join(c for _, c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     any_row = next(iter(results.values()))

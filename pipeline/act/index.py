@@ -1,8 +1,9 @@
 """The sample index of the ACT readers: which (episode, t) can be sampled, and the latent labels.
 
-Built once in the main process from the tables (episodes, kept segments, labels), as flat numpy arrays
-that DataLoader workers share (fork: copy-on-write; spawn: pickled once per worker). Frames and the
-step table (q_t, actions) are *not* in the index: each worker reads them lazily (see dataset.py).
+Built once in the main process from the committed tables (episodes, kept segments, labels; local or on
+an object store), as flat numpy arrays that DataLoader workers share (fork: copy-on-write; spawn:
+pickled once per worker). Frames and the step table (q_t, actions) are *not* in the index: each worker
+reads them lazily (see dataset.py).
 
 Sample positions. For each kept segment [a, b) of a selected episode of the split:
   * a dataset with robot actions contributes every kept step t in [a, b);
@@ -23,6 +24,18 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import polars as pl
+
+from pipeline import storage
+from pipeline.layout import MixtureLayout, StoreLayout
+from pipeline.mixture.clips import load_segments
+from pipeline.mixture.draws import episode_selected, split_of
+from pipeline.mixture.manifest import read_manifest
+from pipeline.query.manifests import codebook as load_codebook
+from pipeline.query.manifests import label_manifest
+from pipeline.query.views import collect, open_labels
+from pipeline.registry import load_registry
+from pipeline.store import EpisodeStore
 
 WRIST_PATTERN = re.compile(r"wrist|gripper|hand", re.IGNORECASE)
 EPISODE_FIELDS = ("dataset_id", "episode_id", "language", "control_hz", "num_steps", "has_state", "has_action",
@@ -148,47 +161,61 @@ def _runs(ep: np.ndarray, seg: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, .
 
 def load_labels(root: str, label_set: str, dataset_ids: list[str], ep_pos: dict[tuple[str, str], int]):
     """Codes of the label set for the indexed episodes: (ep, seg, t, stride, codes [L, n]) sorted by (ep, seg, t)."""
-    import polars as pl
-
-    from pipeline.query.views import open_labels
-
     empty = (np.zeros(0, np.int64),) * 4 + (np.zeros((0, 0), np.int16),)
     if not ep_pos:
         return empty
     keys = pl.DataFrame({"dataset_id": [k[0] for k in ep_pos], "episode_id": [k[1] for k in ep_pos],
                          "_ep": np.fromiter(ep_pos.values(), np.int64, len(ep_pos))})
-    lfs = [open_labels(root, label_set, ds).select("dataset_id", "episode_id", "segment_index", "t", "stride", "codes")
-           for ds in dataset_ids]
-    df = (pl.concat(lfs).join(keys.lazy(), on=["dataset_id", "episode_id"], how="inner")
-          .sort("_ep", "segment_index", "t").collect())
+    lf = (open_labels(root, label_set).filter(pl.col("dataset_id").is_in(dataset_ids))   # other folders unopened
+          .select("dataset_id", "episode_id", "segment_index", "t", "stride", "codes"))
+    df = collect(lf.join(keys.lazy(), on=["dataset_id", "episode_id"], how="inner")
+                 .sort("_ep", "segment_index", "t"), root)
     if df.height == 0:
         return empty
     lens = df["codes"].list.len().to_numpy()
     n = int(lens.max())
     if (lens != n).any():
-        raise ValueError(f"label set '{label_set}': rows hold different numbers of codes ({sorted(set(lens.tolist()))})")
+        raise ValueError(f"label set '{label_set}': rows hold different numbers of codes "
+                         f"({sorted(set(lens.tolist()))})")
     codes = df["codes"].explode().to_numpy().astype(np.int16).reshape(df.height, n)
     return (df["_ep"].to_numpy().astype(np.int64), df["segment_index"].to_numpy().astype(np.int64),
             df["t"].to_numpy().astype(np.int64), df["stride"].to_numpy().astype(np.int64), codes)
 
 
-def build_index(root: str, datasets: list[DatasetEntry], *, split: str, seed: int, val_ratio: float,
-                fractions: dict[str, float] | None = None, segments_source: str = "quality",
-                label_set: str | None = None, wrist_cameras: dict[str, str] | None = None,
-                max_state_dim: int | None = None, max_action_dim: int | None = None,
-                image_size: tuple[int, int] | None = None) -> ActIndex:
-    """Index the split's samples of ``datasets`` (episodes selected by ``fractions``, split by episode)."""
-    from pipeline.mixture.clips import load_segments
-    from pipeline.mixture.sample import episode_selected, split_of
-    from pipeline.query.views import codebook as load_codebook, label_manifest
-    from pipeline.store import EpisodeStore
+@dataclass
+class _Episodes:
+    """The selected episodes of the split and their kept segments (the first half of an index)."""
 
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+    ep_ds: list[int] = field(default_factory=list)
+    cams: list[str] = field(default_factory=list)
+    wrists: list[str | None] = field(default_factory=list)
+    ep_pos: dict[tuple[str, str], int] = field(default_factory=dict)
+    seg_rows: list[tuple[int, int, int, int, int]] = field(default_factory=list)   # (slot, ep, seg, start, end)
+
+
+@dataclass
+class _Labels:
+    """The label runs of the indexed episodes (see the module doc)."""
+
+    n_tok: int = 0
+    codebook: np.ndarray | None = None
+    run_ep: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    run_seg: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    run_t0: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    run_len: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    run_off: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    ep_runs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    codes: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.int16))
+
+
+def _select_episodes(root: str, datasets: list[DatasetEntry], split: str, seed: int, val_ratio: float,
+                     fractions: dict[str, float], segments_source: str, wrist_cameras: dict[str, str],
+                     notes: list[str]) -> _Episodes:
+    """The episodes of ``split`` selected by ``fractions`` that have a camera, with their kept segments;
+    raises each dataset entry's state / action dims to its episodes' largest."""
     store = EpisodeStore(root)
-    notes: list[str] = []
-    episodes: list[dict[str, Any]] = []
-    ep_ds, cams, wrists = [], [], []
-    ep_pos: dict[tuple[str, str], int] = {}
-    seg_rows: list[tuple[int, int, int, int, int]] = []      # (slot, ep, seg, start, end)
+    out = _Episodes()
     for slot, d in enumerate(datasets):
         t = store.episodes(d.dataset_id)
         if not len(t):
@@ -199,7 +226,7 @@ def build_index(root: str, datasets: list[DatasetEntry], *, split: str, seed: in
             notes.append(f"{d.dataset_id}: {src.note}")
             continue
         rows = {r["episode_id"]: r for r in t.to_pylist()}
-        frac = (fractions or {}).get(d.dataset_id, 1.0)
+        frac = fractions.get(d.dataset_id, 1.0)
         segs = src.table.sort_by([("episode_id", "ascending"), ("segment_index", "ascending")]).to_pylist()
         for s in segs:
             eid = s["episode_id"]
@@ -207,67 +234,82 @@ def build_index(root: str, datasets: list[DatasetEntry], *, split: str, seed: in
             if row is None or split_of(eid, seed, val_ratio) != split or not episode_selected(eid, seed, frac):
                 continue
             key = (d.dataset_id, eid)
-            if key not in ep_pos:
+            if key not in out.ep_pos:
                 cam = pick_camera(row["cameras"], d.cameras)
                 if cam is None:
                     continue
-                ep_pos[key] = len(episodes)
-                episodes.append(_slim(row))
-                ep_ds.append(slot)
-                cams.append(cam)
-                wrists.append(pick_wrist(row["cameras"], cam, (wrist_cameras or {}).get(d.dataset_id)))
+                out.ep_pos[key] = len(out.episodes)
+                out.episodes.append(_slim(row))
+                out.ep_ds.append(slot)
+                out.cams.append(cam)
+                out.wrists.append(pick_wrist(row["cameras"], cam, wrist_cameras.get(d.dataset_id)))
                 d.state_dim = max(d.state_dim, int(row["state_dim"]))
                 d.action_dim = max(d.action_dim, int(row["action_dim"]))
             end = min(int(s["end_step"]), int(row["num_steps"]))
             if end > int(s["start_step"]):
-                seg_rows.append((slot, ep_pos[key], int(s["segment_index"]), int(s["start_step"]), end))
+                out.seg_rows.append((slot, out.ep_pos[key], int(s["segment_index"]), int(s["start_step"]), end))
+    return out
 
-    # labels
-    n_tok, cb = 0, None
-    lab = None
-    if label_set is not None:
-        lab = load_labels(root, label_set, [d.dataset_id for d in datasets], ep_pos)
-        n_tok = int(lab[4].shape[1]) if lab[4].size else 0
-        cb = load_codebook(root, label_set)
-        if label_manifest(root, label_set) is None:
-            notes.append(f"label set '{label_set}': no manifest.json (no codebook: latent vectors are zeros)")
-        ep_arr = lab[0]
-        for slot, d in enumerate(datasets):
-            in_ds = np.isin(ep_arr, np.flatnonzero(np.asarray(ep_ds, np.int64) == slot)) if len(ep_arr) else np.zeros(0, bool)
-            if in_ds.any():
-                vals, counts = np.unique(lab[3][in_ds], return_counts=True)
-                d.stride = int(vals[np.argmax(counts)])
-                if len(vals) > 1:
-                    notes.append(f"{d.dataset_id}: labels with strides {vals.tolist()}; latent spacing K={d.stride}")
 
-    E = len(episodes)
-    run_ep = run_seg = run_t0 = run_len = run_off = np.zeros(0, np.int64)
-    ep_runs = np.zeros((E, 2), np.int64)
-    codes = np.zeros((0, n_tok), np.int16)
-    if lab is not None and len(lab[0]):
-        ep_a, seg_a, t_a, _, codes = lab
+def _index_labels(root: str, label_set: str, datasets: list[DatasetEntry], eps: _Episodes,
+                  notes: list[str]) -> _Labels:
+    """The label set's codes of the indexed episodes as runs; sets each dataset entry's stride to its labels'."""
+    ep_a, seg_a, t_a, stride_a, codes = load_labels(root, label_set, [d.dataset_id for d in datasets], eps.ep_pos)
+    lab = _Labels(n_tok=int(codes.shape[1]) if codes.size else 0, codebook=load_codebook(root, label_set))
+    if label_manifest(root, label_set) is None:
+        notes.append(f"label set '{label_set}': no manifest.json (no codebook: latent vectors are zeros)")
+    for slot, d in enumerate(datasets):
+        slot_eps = np.flatnonzero(np.asarray(eps.ep_ds, np.int64) == slot)
+        in_ds = np.isin(ep_a, slot_eps) if len(ep_a) else np.zeros(0, bool)
+        if in_ds.any():
+            vals, counts = np.unique(stride_a[in_ds], return_counts=True)
+            d.stride = int(vals[np.argmax(counts)])
+            if len(vals) > 1:
+                notes.append(f"{d.dataset_id}: labels with strides {vals.tolist()}; latent spacing K={d.stride}")
+    E = len(eps.episodes)
+    lab.ep_runs = np.zeros((E, 2), np.int64)
+    lab.codes = np.zeros((0, lab.n_tok), np.int16)
+    if len(ep_a):
         starts, lengths = _runs(ep_a, seg_a, t_a)
-        run_ep, run_seg, run_t0 = ep_a[starts], seg_a[starts], t_a[starts]
-        run_len, run_off = lengths.astype(np.int64), starts.astype(np.int64)
-        first = np.searchsorted(run_ep, np.arange(E), side="left")
-        last = np.searchsorted(run_ep, np.arange(E), side="right")
-        ep_runs = np.stack([first, last], 1).astype(np.int64)
+        lab.run_ep, lab.run_seg, lab.run_t0 = ep_a[starts], seg_a[starts], t_a[starts]
+        lab.run_len, lab.run_off = lengths.astype(np.int64), starts.astype(np.int64)
+        first = np.searchsorted(lab.run_ep, np.arange(E), side="left")
+        last = np.searchsorted(lab.run_ep, np.arange(E), side="right")
+        lab.ep_runs = np.stack([first, last], 1).astype(np.int64)
+        lab.codes = codes
+    return lab
 
-    # sample ranges
-    has_action = [bool(e["has_action"]) for e in episodes]
-    ranges: list[tuple[int, int, int, int, int, int]] = []      # (slot, ep, seg, start, end, seg_end)
-    for slot, ep, seg, a, b in seg_rows:
-        if has_action[ep] or label_set is None:
+
+def _sample_ranges(eps: _Episodes, lab: _Labels | None) -> np.ndarray:
+    """int64 [R, 6] (slot, ep, seg, start, end, seg_end) sorted: a robot episode's (or, without labels, any
+    episode's) kept segments whole, a human episode's labelled runs inside them (module doc)."""
+    has_action = [bool(e["has_action"]) for e in eps.episodes]
+    ranges: list[tuple[int, int, int, int, int, int]] = []
+    for slot, ep, seg, a, b in eps.seg_rows:
+        if has_action[ep] or lab is None:
             ranges.append((slot, ep, seg, a, b, b))
             continue
-        ra, rb = ep_runs[ep] if E else (0, 0)
+        ra, rb = lab.ep_runs[ep]
         for r in range(ra, rb):
-            if run_seg[r] == seg:
-                s0, s1 = max(int(run_t0[r]), a), min(int(run_t0[r] + run_len[r]), b)
+            if lab.run_seg[r] == seg:
+                s0, s1 = max(int(lab.run_t0[r]), a), min(int(lab.run_t0[r] + lab.run_len[r]), b)
                 if s1 > s0:
                     ranges.append((slot, ep, seg, s0, s1, b))
     ranges.sort(key=lambda x: (x[0], x[1], x[2], x[3]))
-    arr = np.array(ranges, np.int64).reshape(-1, 6)
+    return np.array(ranges, np.int64).reshape(-1, 6)
+
+
+def build_index(root: str, datasets: list[DatasetEntry], *, split: str, seed: int, val_ratio: float,
+                fractions: dict[str, float] | None = None, segments_source: str = "quality",
+                label_set: str | None = None, wrist_cameras: dict[str, str] | None = None,
+                max_state_dim: int | None = None, max_action_dim: int | None = None,
+                image_size: tuple[int, int] | None = None) -> ActIndex:
+    """Index the split's samples of ``datasets`` (episodes selected by ``fractions``, split by episode)."""
+    notes: list[str] = []
+    eps = _select_episodes(root, datasets, split, seed, val_ratio, fractions or {}, segments_source,
+                           wrist_cameras or {}, notes)
+    lab = _index_labels(root, label_set, datasets, eps, notes) if label_set is not None else None
+    arr = _sample_ranges(eps, lab)
     counts = arr[:, 4] - arr[:, 3]
     cum = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     slots = arr[:, 0]
@@ -278,32 +320,32 @@ def build_index(root: str, datasets: list[DatasetEntry], *, split: str, seed: in
             notes.append(f"{d.dataset_id}: no samples in split '{split}'")
     ms = max([d.state_dim for d in datasets] + [max_state_dim or 0])
     ma = max([d.action_dim for d in datasets] + [max_action_dim or 0])
-    return ActIndex(root=root, split=split, datasets=datasets, episodes=episodes,
-                    episode_ds=np.asarray(ep_ds, np.int32), camera=cams, wrist=wrists,
+    lab = lab or _Labels(ep_runs=np.zeros((len(eps.episodes), 2), np.int64))
+    return ActIndex(root=root, split=split, datasets=datasets, episodes=eps.episodes,
+                    episode_ds=np.asarray(eps.ep_ds, np.int32), camera=eps.cams, wrist=eps.wrists,
                     r_ep=arr[:, 1].astype(np.int32), r_seg=arr[:, 2].astype(np.int32), r_start=arr[:, 3].copy(),
                     r_end=arr[:, 4].copy(), r_seg_end=arr[:, 5].copy(), r_cum=cum, ds_ranges=ds_ranges,
-                    label_set=label_set, n_tok=n_tok, codebook=cb, run_ep=run_ep.astype(np.int32),
-                    run_seg=run_seg.astype(np.int32), run_t0=run_t0.astype(np.int64), run_len=run_len,
-                    run_off=run_off, ep_runs=ep_runs, codes=codes, max_state_dim=ms, max_action_dim=ma,
+                    label_set=label_set, n_tok=lab.n_tok, codebook=lab.codebook, run_ep=lab.run_ep.astype(np.int32),
+                    run_seg=lab.run_seg.astype(np.int32), run_t0=lab.run_t0.astype(np.int64), run_len=lab.run_len,
+                    run_off=lab.run_off, ep_runs=lab.ep_runs, codes=lab.codes, max_state_dim=ms, max_action_dim=ma,
                     image_size=image_size, notes=notes)
+
+
+def mixture_folder(root: str, mixture: str) -> str:
+    """A mixture's folder: ``mixture`` names one under the root, or is a folder / manifest path itself."""
+    if storage.basename(mixture) == storage.basename(MixtureLayout("x").manifest):
+        return storage.parent(mixture)
+    if storage.exists(MixtureLayout(mixture).manifest):
+        return mixture
+    return StoreLayout(root).mixture_dir(mixture)
 
 
 def mixture_datasets(root: str, mixture: str) -> tuple[dict[str, Any], list[DatasetEntry], dict[str, Any]]:
     """(manifest, dataset entries with weights and stats, parsed spec) of a built mixture."""
-    from pipeline import storage
-    from pipeline.mixture.manifest import read_manifest
-    from pipeline.registry import load_registry
-
-    if mixture.endswith("manifest.json"):
-        folder = mixture[: -len("/manifest.json")]
-    elif storage.exists(storage.join(mixture, "manifest.json")):
-        folder = mixture
-    else:
-        folder = storage.join(root, "mixtures", mixture)
-    m = read_manifest(folder)
-    stats_doc = json.loads(storage.read_text(storage.join(folder, m["stats_path"]))) \
-        if storage.exists(storage.join(folder, m["stats_path"])) else {}
-    stats = stats_doc.get("datasets") or {}
+    folder = MixtureLayout(mixture_folder(root, mixture))
+    m = read_manifest(folder.dir)
+    stats_uri = folder.resolve(m["stats_path"])
+    stats = (json.loads(storage.read_text(stats_uri)) if storage.exists(stats_uri) else {}).get("datasets") or {}
     spec = json.loads(m["spec_json"]) if m.get("spec_json") else {}
     spec_entries = {e["dataset_id"]: e for e in spec.get("datasets", [])}
     reg = load_registry()

@@ -14,7 +14,7 @@
 The proprio-FDM and context comparisons are not asserted anywhere: they need the full experiment
 (experiments/lam_science.py), whose table is in the report. Why short runs cannot show them:
 the visual FDM ignores the latent for the first ~1000 steps (``latent_gain`` stays 0), see
-villax_models/lam/README.md.
+experiments/lam_science_results.md.
 """
 from __future__ import annotations
 
@@ -23,14 +23,24 @@ import os
 
 import numpy as np
 import pytest
-
 import torch
 
+from experiments.lam.science import (
+    SMOKE,
+    ExperimentConfig,
+    _embodiment,
+    build_world,
+    comparisons,
+    format_table,
+    latent_gain,
+    probe_l1,
+    probe_split,
+    run_experiment,
+)
+from experiments.lam.synthetic import EMBODIMENTS, dataset_stats, make_samples, simulate, write_shards
+from pipeline.mixture.codec import ShardIndex
 from villax_models.lam import LamConfig, LatentActionModel
-from villax_models.lam.data import Normaliser, ShardIndex, collate
-from villax_models.lam.science import (SMOKE, ExperimentConfig, build_world, comparisons, format_table,
-                                       latent_gain, probe_l1, probe_split, run_experiment)
-from villax_models.lam.synthetic import EMBODIMENTS, dataset_stats, make_samples, simulate, write_shards
+from villax_models.lam.data import Normaliser, collate
 
 
 @pytest.mark.parametrize("name", ["synth_arm_a", "synth_arm_b", "synth_arm_c"])
@@ -50,7 +60,8 @@ def test_recorded_actions_are_the_true_motion_in_each_embodiments_convention(nam
 
 
 def test_human_clips_have_no_proprio_and_travel_through_the_data_path(tmp_path):
-    samples = make_samples(EMBODIMENTS["synth_human"], 2, 4, 2, seed=0) + make_samples(EMBODIMENTS["synth_arm_b"], 1, 4, 2, 0)
+    samples = (make_samples(EMBODIMENTS["synth_human"], 2, 4, 2, seed=0)
+               + make_samples(EMBODIMENTS["synth_arm_b"], 1, 4, 2, 0))
     assert all(s["state"].shape[1] == 0 and s["true_action"] is None for s in samples[:4])
     index = ShardIndex(write_shards(samples, str(tmp_path)))
     read = [index.read(i) for i in range(len(index))]
@@ -71,8 +82,6 @@ def _transition_features(parts, fn):
 
 
 def test_world_variants_change_only_arm_bs_look():
-    from villax_models.lam.science import _embodiment
-
     same = _embodiment("synth_arm_b", ExperimentConfig(out="", same_look=True))
     other = _embodiment("synth_arm_b", ExperimentConfig(out="", arm_b_rgb=(40, 70, 210)))
     assert same.body_rgb == EMBODIMENTS["synth_arm_a"].body_rgb and other.body_rgb == (40, 70, 210)
@@ -94,7 +103,8 @@ def test_probe_protocol_finds_information_and_invents_none(smoke_world):
     rng = np.random.default_rng(0)
     mix = rng.normal(size=(3, 16))
     # the true mean action, linearly mixed into 16 dims, plus noise: the probe must recover most of it
-    informative = _transition_features(parts, lambda s: s["true_action"] @ mix + rng.normal(0, 0.1, (len(s["true_action"]), 16)))
+    informative = _transition_features(
+        parts, lambda s: s["true_action"] @ mix + rng.normal(0, 0.1, (len(s["true_action"]), 16)))
     noise = _transition_features(parts, lambda s: rng.normal(size=(len(s["true_action"]), 16)))
     good = probe_l1(informative, parts, world["stats"], cfg)
     bad = probe_l1(noise, parts, world["stats"], cfg)

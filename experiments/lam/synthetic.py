@@ -1,4 +1,4 @@
-"""A synthetic world where the true actions are known, and the LAM science experiment on it.
+"""A synthetic world where the true actions are known, written as mixture shards for LAM training.
 
 The world (``render_clip``): a square scene seen from above, with a per-episode background
 (colour gradient), two static objects, one *distractor* disc that drifts on its own (motion the
@@ -22,22 +22,27 @@ identify the embodiment; with ``science.ExperimentConfig.same_look`` synth_arm_b
 like synth_arm_a (two labs, same arm, different controllers) and only the embodiment context can
 tell the proprio-FDM which convention a clip uses.
 
-Samples are written as mixture shards (``write_shards``: the ``pipeline.mixture.shards`` layout,
-PNG frames) with a stats.json-style ``datasets`` dict (``dataset_stats``), so the experiment trains
-through the real training loop (``train.py``) and data path (``data.py``).
+Samples are written as mixture shards (``write_shards``: the mixture's own codec,
+pipeline/mixture/codec.py, PNG frames, on local disk or an object store) with a stats.json-style
+``datasets`` dict (``dataset_stats``), so the experiment trains through the real training loop
+(villax_models/lam/train.py) and the pipeline's shard reader (``codec.ShardIndex``).
 
-The experiment that trains LAMs on this world is ``villax_models.lam.science``.
+The experiment that trains LAMs on this world is ``science.py`` here (script: experiments/lam_science.py).
 """
 from __future__ import annotations
 
-import io
-import json
+import hashlib
 import math
-import os
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from pipeline import storage
+from pipeline.layout import shard_index_of
+from pipeline.mixture import codec
+
+TAR_USER = "bigdata"  # the tar headers' owner (what webdataset's TarWriter wrote before: same shard bytes)
 
 # ============================================================================================ the world
 
@@ -184,7 +189,8 @@ def simulate(emb: Embodiment, n_frames: int, rng: np.random.Generator, size: int
 
 
 def make_samples(emb: Embodiment, n_episodes: int, clip_frames: int, clips_per_episode: int, seed: int,
-                 size: int = 32, split: str = "train", objects: int = 2, distractor: bool = True) -> list[dict[str, Any]]:
+                 size: int = 32, split: str = "train", objects: int = 2,
+                 distractor: bool = True) -> list[dict[str, Any]]:
     """Clips of ``clip_frames`` frames cut back to back out of simulated episodes (episode ids are
     unique per (dataset, seed, index)). Each sample: frames, state, action, meta (shard_sample
     fields) and ``true_action`` [F-1, 3], the mean native action of each transition (raw units)."""
@@ -217,42 +223,28 @@ def make_samples(emb: Embodiment, n_episodes: int, clip_frames: int, clips_per_e
 
 # ============================================================================================ shards
 
-def sample_members(s: dict[str, Any], encoding: str = "png") -> dict[str, bytes | str]:
-    """The tar members of one sample in the ``pipeline.mixture.shards`` layout."""
-    import cv2
-
-    out: dict[str, bytes | str] = {"__key__": s["key"]}
-    ext = "png" if encoding == "png" else "jpg"
-    for j, f in enumerate(s["frames"]):
-        bgr = cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR)
-        params = [cv2.IMWRITE_PNG_COMPRESSION, 3] if ext == "png" else [cv2.IMWRITE_JPEG_QUALITY, 95]
-        ok, buf = cv2.imencode(f".{ext}", bgr, params)
-        assert ok
-        out[f"{j:03d}.{ext}"] = buf.tobytes()
-    for name in ("state", "action"):
-        b = io.BytesIO()
-        np.save(b, np.ascontiguousarray(s[name], np.float32), allow_pickle=False)
-        out[f"{name}.npy"] = b.getvalue()
-    out["json"] = json.dumps(s["meta"], sort_keys=True, separators=(",", ":")).encode()
-    return out
-
-
 def write_shards(samples: list[dict[str, Any]], out_dir: str, prefix: str = "train", shard_samples: int = 256,
                  encoding: str = "png", seed: int = 0) -> list[str]:
-    """Shuffle ``samples`` (seeded) and write them as ``<out_dir>/<prefix>-NNNNNN.tar``."""
-    import webdataset as wds
-
-    os.makedirs(out_dir, exist_ok=True)
+    """Shuffle ``samples`` (seeded) and write them as ``<out_dir>/<prefix>-NNNNNN.tar`` (a local folder or a
+    URI), each with its member index beside it, through the mixture's one codec (pipeline/mixture/codec.py:
+    the members a built mixture's shards hold, PNG or JPEG quality 95 frames)."""
+    storage.makedirs(out_dir)
     order = np.random.default_rng(seed).permutation(len(samples))
     paths = []
     for i in range(0, len(order), shard_samples):
-        path = os.path.join(out_dir, f"{prefix}-{i // shard_samples:06d}.tar")
-        with open(path, "wb") as f:
-            tw = wds.TarWriter(f, encoder=False, mtime=0)
-            for j in order[i:i + shard_samples]:
-                tw.write(sample_members(samples[j], encoding))
-            tw.close()
-        paths.append(path)
+        uri = storage.join(out_dir, f"{prefix}-{i // shard_samples:06d}.tar")
+        with storage.atomic_local_path(uri) as tmp:
+            with open(tmp, "wb") as f:
+                tw = codec.ShardTarWriter(f, user=TAR_USER)
+                for j in order[i:i + shard_samples]:
+                    s = samples[j]
+                    tw.write(codec.encode_members(s["key"], np.ascontiguousarray(s["frames"]), s["state"], s["action"],
+                                                  s["meta"], encoding, 95))
+                tw.close()
+            data = open(tmp, "rb").read()
+            index = codec.member_index(tmp, uri, len(data), hashlib.sha256(data).hexdigest())
+        storage.write_text(shard_index_of(uri), index)  # after the shard: the index names the shard's size
+        paths.append(uri)
     return paths
 
 
