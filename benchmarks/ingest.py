@@ -18,7 +18,7 @@ Measured per format, repeats interleaved (format order reversed on odd repeats),
 * raw: ``reader.read_unit`` over all units, and every frame they refer to fully decoded: ``frames``
   arrays are already decoded by the reader; ``videos`` refs are decoded with ``video.read_frames``
   over the clip's time range;
-* ingest: each unit's ``pipeline.stages.ingest.IngestWork`` committed with ``pipeline.engine.commit_unit``
+* ingest: each unit's ``pipeline.ingest.job.IngestWork`` committed with ``pipeline.engine.commit_unit``
   (old marker removed, parts + MP4s written, marker written last: what a Ray task does per unit) into a
   fresh store, in this process (no Ray: same cores, so the ratio is the pipeline's own cost);
   ratio = raw time / ingest time (= ingest frames/s / raw frames/s for the same frames);
@@ -43,7 +43,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 from pipeline import video  # noqa: E402  (after the sys.path line: run as a script from a checkout)
-from pipeline.engine import WorkUnit, commit_unit  # noqa: E402
+from pipeline.engine import RunContext, WorkUnit, commit_unit  # noqa: E402
 from pipeline.errors import BadInput  # noqa: E402
 from pipeline.fixtures.agibot import write_agibot  # noqa: E402
 from pipeline.fixtures.lerobot import write_lerobot_v3  # noqa: E402
@@ -51,9 +51,9 @@ from pipeline.fixtures.mcap_logs import write_mcap  # noqa: E402
 from pipeline.fixtures.rlds import write_rlds  # noqa: E402
 from pipeline.fixtures.video import write_egocentric_dataset  # noqa: E402
 from pipeline.ingest import reader_for  # noqa: E402
+from pipeline.ingest.job import IngestWork  # noqa: E402
 from pipeline.registry import load_registry  # noqa: E402
-from pipeline.stages import RunContext  # noqa: E402
-from pipeline.stages.ingest import IngestConfig, IngestStage, IngestWork  # noqa: E402
+from pipeline.stages.ingest import IngestConfig, IngestStage  # noqa: E402
 from pipeline.store import EpisodeStore, unit_id_for  # noqa: E402
 
 DATASETS = {"rlds": "demo_rlds", "agibot": "agibot_world_beta", "mcap": "mcap_robot",

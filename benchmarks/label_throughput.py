@@ -36,25 +36,36 @@ import time
 from pathlib import Path
 
 import numpy as np
+import psutil
+import pyarrow as pa
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO))   # run as a script from a checkout: the packages' imports follow
 
-REGISTRY = """
+from pipeline import schema, storage, video
+from pipeline.frames import read_episode_frames
+from pipeline.ingest.base import RawEpisode, VideoRef
+from pipeline.ingest.writer import EpisodeWriter
+from pipeline.labeling.decode import ROW_SCHEMA, iter_job_rows
+from pipeline.labeling.infer import IdmLabeler
+from pipeline.labeling.plan import decode_jobs, plan_dataset
+from pipeline.layout import StoreLayout
+from pipeline.quality import kept_segments
+from pipeline.registry import load_registry
+from pipeline.store import EpisodeStore
+from tests.pipeline.labeling.factory import frames, write_segments
+from villax_models.lam import LamConfig, LatentActionModel
+
+BENCH = "kind: robot, source_format: video_manifest, control_hz: 10, embodiment: bench, cameras: [image]"
+REGISTRY = f"""
 datasets:
-  - {dataset_id: bench1, index: 9901, kind: robot, source_format: video_manifest, control_hz: 10, embodiment: bench, cameras: [image]}
-  - {dataset_id: bench10, index: 9902, kind: robot, source_format: video_manifest, control_hz: 10, embodiment: bench, cameras: [image]}
+  - {{dataset_id: bench1, index: 9901, {BENCH}}}
+  - {{dataset_id: bench10, index: 9902, {BENCH}}}
 """
 
 
 def build(work: Path, episodes: int, steps: int, size: tuple[int, int], scale: int, preset: str) -> dict:
-    from pipeline import video
-    from pipeline.ingest.base import RawEpisode, VideoRef
-    from pipeline.ingest.writer import EpisodeWriter
-    from pipeline.registry import load_registry
-    from pipeline.store import EpisodeStore
-    from tests.pipeline.labeling.factory import frames, write_segments
-
     stamp = work / "stamp.json"
     key = dict(episodes=episodes, steps=steps, size=list(size), scale=scale, preset=preset, v=2)
     info = dict(root=str(work / "root"), registry=str(work / "registry.yaml"), ckpt=str(work / f"ckpt-{preset}"))
@@ -80,10 +91,6 @@ def build(work: Path, episodes: int, steps: int, size: tuple[int, int], scale: i
                                  reason="whole"))
         store.commit_unit(ds, f"{ds}-unit", w.episodes, w.steps, [], {"bench": True})
         write_segments(info["root"], ds, segs)
-    import torch
-
-    from villax_models.lam import LamConfig, LatentActionModel
-
     torch.manual_seed(0)
     LatentActionModel(LamConfig.preset(preset, use_proprio_fdm=False)).save_pretrained(info["ckpt"])
     stamp.write_text(json.dumps(key))
@@ -91,10 +98,6 @@ def build(work: Path, episodes: int, steps: int, size: tuple[int, int], scale: i
 
 
 def jobs_for(info: dict, ds: str, resolution: int, per_unit: int):
-    from pipeline.labeling.plan import decode_jobs, plan_dataset
-    from pipeline.quality import kept_segments
-    from pipeline.store import EpisodeStore
-
     eps = EpisodeStore(info["root"]).episodes(ds).to_pylist()
     segs = kept_segments(info["root"], ds).to_pylist()
     plan = plan_dataset(ds, segs, eps, 3, None, per_unit)
@@ -102,8 +105,6 @@ def jobs_for(info: dict, ds: str, resolution: int, per_unit: int):
 
 
 def bench_decode(jobs, d_t: int) -> tuple[float, int, list]:
-    from pipeline.labeling.decode import iter_job_rows
-
     t0, c0 = time.perf_counter(), time.process_time()
     rows, n = [], 0
     for j in jobs:
@@ -113,12 +114,8 @@ def bench_decode(jobs, d_t: int) -> tuple[float, int, list]:
     return time.perf_counter() - t0, time.process_time() - c0, n, rows
 
 
-def bench_model(ckpt: str, rows: list, chunks_per_batch: int, window_batch: int, threads: int) -> tuple[float, float, int]:
-    import pyarrow as pa
-
-    from pipeline.labeling.decode import ROW_SCHEMA
-    from pipeline.labeling.infer import IdmLabeler
-
+def bench_model(ckpt: str, rows: list, chunks_per_batch: int, window_batch: int,
+                threads: int) -> tuple[float, float, int]:
     lab = IdmLabeler(ckpt, window_batch=window_batch, num_threads=threads)
     tables = [pa.Table.from_pylist(rows[i:i + chunks_per_batch], schema=ROW_SCHEMA)
               for i in range(0, len(rows), chunks_per_batch)]
@@ -133,14 +130,6 @@ def bench_model(ckpt: str, rows: list, chunks_per_batch: int, window_batch: int,
 
 def bench_naive(info: dict, ds: str, out: Path) -> tuple[float, float, int]:
     """The loop a user writes from the official README."""
-    import torch
-
-    from pipeline import schema
-    from pipeline.frames import read_episode_frames
-    from pipeline.quality import kept_segments
-    from pipeline.store import EpisodeStore
-    from villax_models.lam import LatentActionModel
-
     t0, c0 = time.perf_counter(), time.process_time()
     model = LatentActionModel.from_pretrained(info["ckpt"])
     eps = {e["episode_id"]: e for e in EpisodeStore(info["root"]).episodes(ds).to_pylist()}
@@ -150,8 +139,9 @@ def bench_naive(info: dict, ds: str, out: Path) -> tuple[float, float, int]:
         video = read_episode_frames(eps[s["episode_id"]], idx)
         res = model.idm(torch.from_numpy(video), return_dict=True)
         for j, codes in enumerate(res["indices"][0].tolist()):
-            rows.append(dict(label_set="naive", dataset_id=ds, episode_id=s["episode_id"], segment_index=s["segment_index"],
-                             t=idx[j], t_next=idx[j + 1], stride=3, phase=0, codes=codes, checkpoint_hash="-", unit="-"))
+            rows.append(dict(label_set="naive", dataset_id=ds, episode_id=s["episode_id"],
+                             segment_index=s["segment_index"], t=idx[j], t_next=idx[j + 1], stride=3, phase=0,
+                             codes=codes, checkpoint_hash="-", unit="-"))
     schema.write(schema.table_from_rows(rows, "latent_label", str(out)), str(out), "latent_label")
     return time.perf_counter() - t0, time.process_time() - c0, len(rows)
 
@@ -159,8 +149,6 @@ def bench_naive(info: dict, ds: str, out: Path) -> tuple[float, float, int]:
 def tree_sample(pid: int, cpu: dict[int, float]) -> tuple[int, int]:
     """(summed PSS of the process tree, RSS of the root) in bytes; records each process's CPU seconds in
     ``cpu`` (last value seen). Processes that vanish are skipped."""
-    import psutil
-
     try:
         root = psutil.Process(pid)
         procs = [root] + root.children(recursive=True)
@@ -181,9 +169,6 @@ def tree_sample(pid: int, cpu: dict[int, float]) -> tuple[int, int]:
 
 
 def run_cli(info: dict, ds: str, label_set: str, extra: list[str]) -> dict:
-    from pipeline import storage
-    from pipeline.layout import StoreLayout
-
     storage.delete_tree(StoreLayout(info["root"]).label_set_dir(label_set))
     cmd = [sys.executable, "-m", "pipeline.cli", "label", "--checkpoint", info["ckpt"], "--root", info["root"],
            "--label-set", label_set, "--datasets", ds, "--registry", info["registry"], "--quiet", *extra]
@@ -211,7 +196,7 @@ def run_cli(info: dict, ds: str, label_set: str, extra: list[str]) -> dict:
                 result=res)
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--workdir", default="/tmp/villax-bench-label")
     ap.add_argument("--preset", default="tiny", choices=["tiny", "small"])
@@ -227,25 +212,11 @@ def main() -> None:
                          "the same number of decode workers")
     ap.add_argument("--threads2", action="store_true", help="also time model-only with 2 torch threads")
     ap.add_argument("--repeat", type=int, default=2, help="interleaved rounds of (b, a, d, c); best of each")
-    args = ap.parse_args()
-    h, w = (int(x) for x in args.size.split("x"))
+    return ap.parse_args()
 
-    import torch
 
-    torch.set_num_threads(1)
-    from villax_models.lam import LatentActionModel
-
-    info = build(Path(args.workdir), args.episodes, args.steps, (h, w), args.scale, args.preset)
-    cfg = LatentActionModel.from_pretrained(info["ckpt"]).config
-    print(f"# preset {args.preset} (res {cfg.resolution}, d_t {cfg.d_t}, depth {cfg.encoder_depth}, width "
-          f"{cfg.encoder_embed_dim}); video {h}x{w} @10 Hz, K=3, {args.steps} steps; bench1 {args.episodes} episodes, "
-          f"bench10 {args.episodes * args.scale}; {args.episodes_per_unit} episodes/unit; os.cpu_count() {os.cpu_count()}, load {os.getloadavg()[0]:.1f}",
-          flush=True)
-    _, jobs = jobs_for(info, "bench10", cfg.resolution, args.episodes_per_unit)
-    extra = ["--window-batch", str(args.window_batch), "--episodes-per-unit", str(args.episodes_per_unit)]
-    if args.decode_tasks:
-        extra += ["--decode-tasks", str(args.decode_tasks)]
-
+def run_rounds(args: argparse.Namespace, info: dict, d_t: int, jobs: list, extra: list[str]) -> dict[str, tuple]:
+    """Interleaved rounds of (b, a, d, c), the best of each (the machine is shared): name -> (wall, cpu, rows, kw)."""
     best: dict[str, tuple] = {}
 
     def keep(name: str, wall: float, cpu: float, n: int, **kw) -> None:
@@ -254,8 +225,8 @@ def main() -> None:
         print(f"  round {r + 1}: ({name}) {n:6d} rows {wall:7.2f}s wall = {n / wall:7.1f} frames/s, "
               f"{cpu:7.2f} CPU-s = {n / cpu:7.1f} frames/CPU-s", flush=True)
 
-    for r in range(args.repeat):  # interleaved rounds, best of each: the machine is shared
-        tb, cb, nb, rows = bench_decode(jobs, cfg.d_t)
+    for r in range(args.repeat):
+        tb, cb, nb, rows = bench_decode(jobs, d_t)
         keep("b", tb, cb, nb)
         ta, ca, na = bench_model(info["ckpt"], rows, args.chunks_per_batch, args.window_batch, 1)
         keep("a", ta, ca, na)
@@ -269,8 +240,11 @@ def main() -> None:
         c10 = run_cli(info, "bench10", "bench10", extra)
         keep("c", c10["wall"], c10["cpu"], c10["rows"], run=c10)
         assert nb == na == nd == c10["rows"], (nb, na, nd, c10["rows"])
-    c1 = run_cli(info, "bench1", "bench1", extra)
+    return best
 
+
+def report(args: argparse.Namespace, best: dict[str, tuple], c1: dict) -> None:
+    """The rates, the goals' ratios and peak memory, from the best round of each measurement."""
     def rate(k: str) -> float:
         return best[k][2] / best[k][0]
 
@@ -285,17 +259,17 @@ def main() -> None:
     print(f"\nbest of {args.repeat} rounds, frames = label rows ({best['c'][2]} per run):")
     print(f"(a) model-only     {a:8.1f} frames/s  ({cpu_rate('a'):7.1f} per CPU-s; 1 torch thread, actor batches)")
     print(f"(b) decode-only    {b:8.1f} frames/s  ({cpu_rate('b'):7.1f} per CPU-s)")
-    print(f"(c) villax label   {c:8.1f} frames/s  ({cpu_rate('c'):7.1f} per CPU-s of the whole process tree; process wall "
-          f"{c10['wall']:.1f}s incl. imports + Ray start)")
-    print(f"    stage run      {det['rows_per_s']:8.1f} frames/s  (Ray Data part, {det['run_s']:.1f}s; first output after "
-          f"{first:.1f}s)")
+    print(f"(c) villax label   {c:8.1f} frames/s  ({cpu_rate('c'):7.1f} per CPU-s of the whole process tree; "
+          f"process wall {c10['wall']:.1f}s incl. imports + Ray start)")
+    print(f"    stage run      {det['rows_per_s']:8.1f} frames/s  (Ray Data part, {det['run_s']:.1f}s; first output "
+          f"after {first:.1f}s)")
     print(f"    steady state   {steady:8.1f} frames/s  (after the first output)")
     print(f"(d) README loop    {d:8.1f} frames/s  ({cpu_rate('d'):7.1f} per CPU-s)")
     print(f"1/(1/a+1/b)        {bound:8.1f} frames/s  ({1 / (1 / cpu_rate('a') + 1 / cpu_rate('b')):7.1f} per CPU-s)")
     print(f"c / (1/(1/a+1/b)) = {c / bound:.2f}  (goal >= 0.9)   stage {det['rows_per_s'] / bound:.2f}, steady "
           f"{steady / bound:.2f}, per CPU-s {cpu_rate('c') * (1 / cpu_rate('a') + 1 / cpu_rate('b')):.2f}")
-    print(f"c / d             = {c / d:.2f}  (goal >= 2)     stage {det['rows_per_s'] / d:.2f}, steady {steady / d:.2f}, "
-          f"per CPU-s {cpu_rate('c') / cpu_rate('d'):.2f}")
+    print(f"c / d             = {c / d:.2f}  (goal >= 2)     stage {det['rows_per_s'] / d:.2f}, "
+          f"steady {steady / d:.2f}, per CPU-s {cpu_rate('c') / cpu_rate('d'):.2f}")
     mib = 1 << 20
     print(f"peak memory 10x / 1x = {c10['peak'] / mib:.0f} MiB / {c1['peak'] / mib:.0f} MiB = "
           f"{c10['peak'] / c1['peak']:.2f}  (goal <= 1.2; summed PSS of the villax label process tree)")
@@ -304,6 +278,24 @@ def main() -> None:
     if steady:
         fixed = c10["wall"] - best["c"][2] / steady
         print(f"fixed cost of one villax label process here: ~{fixed:.0f}s (process wall - rows / steady rate)")
+
+
+def main() -> None:
+    args = parse_args()
+    h, w = (int(x) for x in args.size.split("x"))
+    torch.set_num_threads(1)
+    info = build(Path(args.workdir), args.episodes, args.steps, (h, w), args.scale, args.preset)
+    cfg = LatentActionModel.from_pretrained(info["ckpt"]).config
+    print(f"# preset {args.preset} (res {cfg.resolution}, d_t {cfg.d_t}, depth {cfg.encoder_depth}, width "
+          f"{cfg.encoder_embed_dim}); video {h}x{w} @10 Hz, K=3, {args.steps} steps; bench1 {args.episodes} "
+          f"episodes, bench10 {args.episodes * args.scale}; {args.episodes_per_unit} episodes/unit; "
+          f"os.cpu_count() {os.cpu_count()}, load {os.getloadavg()[0]:.1f}", flush=True)
+    _, jobs = jobs_for(info, "bench10", cfg.resolution, args.episodes_per_unit)
+    extra = ["--window-batch", str(args.window_batch), "--episodes-per-unit", str(args.episodes_per_unit)]
+    if args.decode_tasks:
+        extra += ["--decode-tasks", str(args.decode_tasks)]
+    best = run_rounds(args, info, cfg.d_t, jobs, extra)
+    report(args, best, run_cli(info, "bench1", "bench1", extra))
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ Disk: ~6 bytes/row (int16 codes compress well, strings are dictionary-encoded): 
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import os
 import shutil
@@ -32,10 +33,26 @@ import tempfile
 import time
 from pathlib import Path
 
+import duckdb
 import numpy as np
+import pandas as pd
+import polars as pl
 import pyarrow as pa
+import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # run as a script from a checkout
+
+from pipeline import schema, storage
+from pipeline.act import ActConfig, ActDataset, MixtureSampler
+from pipeline.engine import Counts, UnitOutcome, WorkUnit, commit_unit
+from pipeline.fixtures.video import _texture
+from pipeline.frames import read_episode_frames
+from pipeline.labeling import labelset
+from pipeline.layout import StoreLayout
+from pipeline.query import connect, open_episodes, open_labels
+from pipeline.query.stats import code_stats
+from pipeline.store import EpisodeStore, unit_id_for
+from tests.pipeline.query import factory as F
 
 N_TOK, N_CODES, EP_LEN = 4, 32, 200
 LABEL_SET = "bench"
@@ -45,12 +62,6 @@ LABEL_SET = "bench"
 def generate(root: str, rows: int, datasets: int, chunk: int = 2_500_000, seed: int = 0) -> dict:
     """Write the label table (and a matching episodes table) under ``root``, each part committed by its
     unit's marker as the stages do; returns what was written."""
-    from pipeline import schema, storage
-    from pipeline.engine import Counts, UnitOutcome, WorkUnit, commit_unit
-    from pipeline.labeling import labelset
-    from pipeline.layout import StoreLayout
-    from pipeline.store import EpisodeStore, unit_id_for
-
     def commit(ledger, key: str, table_name: str, tbl: pa.Table, uri: str, schema_id: str, **kw) -> None:
         def work(_: WorkUnit) -> UnitOutcome:
             schema.write(tbl, uri, schema_id, **kw)
@@ -79,26 +90,31 @@ def generate(root: str, rows: int, datasets: int, chunk: int = 2_500_000, seed: 
             g = np.arange(a, a + m)
             codes = rng.choice(N_CODES, size=(m, N_TOK), p=p).astype(np.int16)
             t = (g % EP_LEN).astype(np.int64)
+            def constant(value: str, m: int = m) -> pa.Array:   # one dictionary-encoded value, m times
+                return pa.DictionaryArray.from_arrays(np.zeros(m, np.int8), pa.array([value])).cast(pa.string())
+
             tbl = pa.table({
-                "label_set": pa.DictionaryArray.from_arrays(np.zeros(m, np.int8), pa.array([LABEL_SET])).cast(pa.string()),
-                "dataset_id": pa.DictionaryArray.from_arrays(np.zeros(m, np.int8), pa.array([ds])).cast(pa.string()),
+                "label_set": constant(LABEL_SET),
+                "dataset_id": constant(ds),
                 "episode_id": pa.array(eids).take(pa.array(g // EP_LEN)),
                 "segment_index": pa.array(np.zeros(m, np.int32)),
                 "t": pa.array(t), "t_next": pa.array(t + 3), "stride": pa.array(np.full(m, 3, np.int32)),
                 "phase": pa.array((t % 3).astype(np.int32)),
                 "codes": pa.ListArray.from_arrays(pa.array(np.arange(0, m * N_TOK + 1, N_TOK, dtype=np.int32)),
                                                   pa.array(codes.ravel())),
-                "checkpoint_hash": pa.DictionaryArray.from_arrays(np.zeros(m, np.int8), pa.array(["bench"])).cast(pa.string()),
-                "unit": pa.DictionaryArray.from_arrays(np.zeros(m, np.int8), pa.array([f"{ds}/{k}"])).cast(pa.string()),
+                "checkpoint_hash": constant("bench"),
+                "unit": constant(f"{ds}/{k}"),
             })
             uri = StoreLayout(root).label_part(LABEL_SET, ds, unit_id_for(f"{ds}/{k}"))
             commit(labelset.ledger(root, LABEL_SET), f"{ds}/{k}", labelset.LABELS, tbl, uri, "latent_label",
                    use_dictionary=True)
         n = len(eids)
         ep = pa.table({
-            "dataset_id": pa.array([ds] * n), "episode_id": pa.array(eids), "dataset_index": pa.array(np.full(n, d, np.int32)),
+            "dataset_id": pa.array([ds] * n), "episode_id": pa.array(eids),
+            "dataset_index": pa.array(np.full(n, d, np.int32)),
             "kind": pa.array(["robot"] * n), "source_uri": pa.array([f"mem://{ds}/{e}" for e in eids]),
-            "source_key": pa.array(eids), "split": pa.array(["train"] * n), "num_steps": pa.array(np.full(n, EP_LEN + 3)),
+            "source_key": pa.array(eids), "split": pa.array(["train"] * n),
+            "num_steps": pa.array(np.full(n, EP_LEN + 3)),
             "control_hz": pa.array(np.full(n, 10.0)), "fps": pa.array(np.full(n, 10.0)),
             "language": pa.array([f"task {i % 997} of {ds}" for i in range(n)]),
             "cameras": pa.array([["image"]] * n), "has_state": pa.array([True] * n), "has_action": pa.array([True] * n),
@@ -132,8 +148,6 @@ def best_of(fn, repeat: int):
 
 
 def hist_duckdb(root: str):
-    from pipeline.query import connect
-
     con = connect(root)
 
     def run():
@@ -142,10 +156,6 @@ def hist_duckdb(root: str):
 
 
 def hist_polars(root: str):
-    import polars as pl
-
-    from pipeline.query import open_labels
-
     def run():
         lf = open_labels(root, LABEL_SET).select("dataset_id", "codes")
         return (lf.with_columns(pos=pl.int_ranges(0, pl.col("codes").list.len(), dtype=pl.UInt8))
@@ -158,8 +168,6 @@ def hist_stats_cold(root: str):
 
 
 def hist_stats(root: str, cache: bool = True):
-    from pipeline.query.stats import code_stats
-
     def run():
         st = code_stats(root, LABEL_SET, n_codes=N_CODES, with_pairs=False, cache=cache)
         return [(d, p, c, int(st.counts[d][p, c])) for d in st.datasets for p in range(st.n_tok)
@@ -169,8 +177,6 @@ def hist_stats(root: str, cache: bool = True):
 
 def hist_duckdb_counts(root: str):
     """DuckDB over the code_counts table (connect(code_counts=True)): per-part counts from the cache."""
-    from pipeline.query import connect
-
     def run():
         con = connect(root, code_counts=True)
         return con.sql("SELECT dataset_id, pos, code, sum(n) FROM code_counts GROUP BY ALL").fetchall()
@@ -178,10 +184,6 @@ def hist_duckdb_counts(root: str):
 
 
 def hist_pandas(root: str):
-    import glob
-
-    import pandas as pd
-
     files = sorted(glob.glob(f"{root}/labels/{LABEL_SET}/dataset_id=*/part-*.parquet"))
 
     def run():
@@ -197,16 +199,13 @@ def hist_pandas(root: str):
 
 def join_pattern(root: str) -> tuple[str, list[int]]:
     """The most frequent full code sequence of ds03 (so the result is non-empty and selective)."""
-    import duckdb
-
     g = f"{root}/labels/{LABEL_SET}/dataset_id=ds03/*.parquet"
-    row = duckdb.connect().sql(f"SELECT codes, count(*) n FROM read_parquet('{g}') GROUP BY ALL ORDER BY n DESC LIMIT 1").fetchall()[0]
+    sql = f"SELECT codes, count(*) n FROM read_parquet('{g}') GROUP BY ALL ORDER BY n DESC LIMIT 1"
+    row = duckdb.connect().sql(sql).fetchall()[0]
     return "ds03", [int(c) for c in row[0]]
 
 
 def join_duckdb(root: str, ds: str, pattern: list[int]):
-    from pipeline.query import connect
-
     con = connect(root)
     q = f"""SELECT l.episode_id, l.t, e.language FROM labels l JOIN episodes e USING (dataset_id, episode_id)
             WHERE l.dataset_id = '{ds}' AND l.codes = {pattern}::SMALLINT[]"""
@@ -217,10 +216,6 @@ def join_duckdb(root: str, ds: str, pattern: list[int]):
 
 
 def join_polars(root: str, ds: str, pattern: list[int]):
-    import polars as pl
-
-    from pipeline.query import open_episodes, open_labels
-
     def run():
         lab = open_labels(root, LABEL_SET, ds).filter(pl.col("codes") == pl.lit(pattern, dtype=pl.List(pl.Int16)))
         return (lab.join(open_episodes(root, ds).select("dataset_id", "episode_id", "language"),
@@ -229,10 +224,6 @@ def join_polars(root: str, ds: str, pattern: list[int]):
 
 
 def join_pandas(root: str, ds: str, pattern: list[int]):
-    import glob
-
-    import pandas as pd
-
     files = sorted(glob.glob(f"{root}/labels/{LABEL_SET}/dataset_id={ds}/part-*.parquet"))
     eps = f"{root}/episodes/{ds}/episodes"
 
@@ -249,9 +240,8 @@ def bench_queries(root: str, sections: list[str], repeat: int, skip_pandas: bool
     out = []
     if "hist" in sections:
         ref = None
-        import shutil as _sh
 
-        _sh.rmtree(os.path.join(root, "_cache"), ignore_errors=True)      # cold: count every part
+        shutil.rmtree(os.path.join(root, "_cache"), ignore_errors=True)      # cold: count every part
         for name, mk in (("duckdb", hist_duckdb), ("polars", hist_polars), ("code_stats_cold", hist_stats_cold),
                          ("code_stats_cached", hist_stats), ("duckdb_code_counts_cached", hist_duckdb_counts),
                          ("pandas", hist_pandas)):
@@ -293,13 +283,6 @@ def bench_reader(workdir: str, samples: int, size: int) -> list[dict]:
     v1, a mixture over the three. The decode limit decodes exactly the frames the reader decodes
     (pipeline.frames.read_episode_frames: primary, and wrist where present) for the same samples.
     """
-    import torch
-
-    from pipeline.fixtures.video import _texture
-    from pipeline.frames import read_episode_frames
-    from pipeline.act import ActConfig, ActDataset, MixtureSampler
-    from tests.pipeline.query import factory as F
-
     root = os.path.join(workdir, "reader-root")
     shutil.rmtree(root, ignore_errors=True)
     n = 150
@@ -350,7 +333,8 @@ def bench_reader(workdir: str, samples: int, size: int) -> list[dict]:
         t = time.perf_counter()
         got = sum(len(b["t"]) for b in it)
         s = time.perf_counter() - t
-        out.append(dict(section="reader", what=f"DataLoader, MixtureSampler, {workers} workers, batch 16 (after start-up)",
+        out.append(dict(section="reader",
+                        what=f"DataLoader, MixtureSampler, {workers} workers, batch 16 (after start-up)",
                         samples_per_s=round(got / s, 1)))
     return out
 

@@ -109,49 +109,50 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def child(mode: str, root: str, out: str, shard_samples: int, use_ray: bool, reps: int = 3) -> dict:
-    """One measurement in this (fresh) process."""
-    reg = load_registry()
-    spec = parse_spec(spec_text(shard_samples), "bench.yaml", reg)
-    base_rss = _rss_mb()
+class _Measure:
+    """The measurements one child process makes over the store at ``root``, building into ``out``."""
 
-    def split_shards() -> dict[str, SplitShards]:
+    def __init__(self, root: str, out: str, shard_samples: int, use_ray: bool):
+        self.reg = load_registry()
+        self.spec = parse_spec(spec_text(shard_samples), "bench.yaml", self.reg)
+        self.root, self.out = root, out
+        ctx = RunContext(workdir=out, quiet=True)
+        self.executors = (lambda cpus: ctx.tasks(num_cpus=cpus, local_source=root)) if use_ray else in_process
+
+    def split_shards(self) -> dict[str, SplitShards]:
         """The shards' samples as the build draws them (planned in memory, nothing written)."""
-        prepared = prepare_in_memory(spec, reg, root, out)
-        plan = plan_mixture(spec, reg, {k: p.inputs() for k, p in prepared.items()})
+        prepared = prepare_in_memory(self.spec, self.reg, self.root, self.out)
+        plan = plan_mixture(self.spec, self.reg, {k: p.inputs() for k, p in prepared.items()})
         episodes = {k: p.episodes for k, p in prepared.items() if p.episodes is not None}
         return {split: SplitShards(plan, split, episodes) for split in SPLITS}
 
-    def decode(smp) -> None:
+    def decode(self, smp) -> None:
         read_episode_frames(smp["episode"], frame_indices(smp["t0"], smp["clip_frames"], smp["stride"]),
-                            camera=smp["camera"], size=tuple(spec.image.size))
+                            camera=smp["camera"], size=tuple(self.spec.image.size))
 
-    def decode_pass() -> tuple[int, float, float]:
-        shards = split_shards()
+    def decode_pass(self) -> tuple[int, float, float]:
+        shards = self.split_shards()
         n, t0, c0 = 0, time.perf_counter(), time.process_time()
         for s in shards.values():
             for k in range(len(s)):
                 for smp in s.samples(k):
-                    decode(smp)
+                    self.decode(smp)
                     n += 1
         return n, time.perf_counter() - t0, time.process_time() - c0
 
-    res: dict = dict(mode=mode, base_rss_mb=base_rss)
-    ctx = RunContext(workdir=out, quiet=True)
-    executors = (lambda cpus: ctx.tasks(num_cpus=cpus, local_source=root)) if use_ray else in_process
-
-    def build_pass():
-        shutil.rmtree(out, ignore_errors=True)
+    def build_pass(self):
+        shutil.rmtree(self.out, ignore_errors=True)
         t0 = time.perf_counter()
-        rep = build_mixture(spec, reg, root, out, executors=executors, log=lambda m: None)
+        rep = build_mixture(self.spec, self.reg, self.root, self.out, executors=self.executors, log=lambda m: None)
         return rep, time.perf_counter() - t0
 
-    def paired(rounds: int = 3) -> list[float]:
+    def paired(self, rounds: int = 3) -> list[float]:
         """Per shard, decode-only then write_shard of the same samples, back to back: the ratio of
         the sums per round. Pairs cancel most of the load other users put on a shared machine."""
+        spec = self.spec
         image = dict(size=list(spec.image.size), encoding=spec.image.encoding, quality=spec.image.quality)
-        layout = MixtureLayout(out)
-        shards = split_shards()
+        layout = MixtureLayout(self.out)
+        shards = self.split_shards()
         ratios = []
         for _ in range(rounds):
             td = tb = 0.0
@@ -160,33 +161,44 @@ def child(mode: str, root: str, out: str, shard_samples: int, use_ray: bool, rep
                     samples = sm.samples(k)
                     t0 = time.perf_counter()
                     for smp in samples:
-                        decode(smp)
+                        self.decode(smp)
                     t1 = time.perf_counter()
-                    write_shard(layout.shard("paired"), layout.shard_index("paired"), samples, root=root, image=image,
-                                mixture="bench", split=split)
+                    write_shard(layout.shard("paired"), layout.shard_index("paired"), samples, root=self.root,
+                                image=image, mixture="bench", split=split)
                     td, tb = td + t1 - t0, tb + time.perf_counter() - t1
             ratios.append(td / tb)
         return ratios
 
-    if mode == "throughput":      # alternate decode / build passes on a shared machine; best of each
+    def throughput(self, reps: int) -> tuple[dict, object]:
+        """Decode and build passes alternated on a shared machine, the best of each; (figures, a build report)."""
         dec, builds = [], []
         for _ in range(reps):
-            dec.append(decode_pass())
-            builds.append(build_pass())
-        dec.append(decode_pass())
+            dec.append(self.decode_pass())
+            builds.append(self.build_pass())
+        dec.append(self.decode_pass())
         n = dec[0][0]
         rep = builds[0][0]
         assert all(d[0] == n for d in dec) and rep.samples_written == n, (dec, rep.samples_written)
         shard_s = [b[0].shard_wall_s for b in builds]
-        res.update(decode_s=[d[1] for d in dec], decode_clips_per_s=n / min(d[1] for d in dec), build_shard_s=shard_s)
+        res: dict = dict(decode_s=[d[1] for d in dec], decode_clips_per_s=n / min(d[1] for d in dec),
+                         build_shard_s=shard_s)
         res.update(clips=n, build_clips_per_s=n / min(shard_s), build_wall_s=min(b[1] for b in builds))
         res["ratio"] = res["build_clips_per_s"] / res["decode_clips_per_s"]
         res.update(decode_cpu_s=[d[2] for d in dec], build_cpu_s=[b[0].shard_cpu_s for b in builds])
         res["ratio_cpu"] = min(res["decode_cpu_s"]) / min(res["build_cpu_s"])
-        res["paired_ratios"] = paired()
+        res["paired_ratios"] = self.paired()
+        return res, rep
 
+
+def child(mode: str, root: str, out: str, shard_samples: int, use_ray: bool, reps: int = 3) -> dict:
+    """One measurement in this (fresh) process."""
+    m = _Measure(root, out, shard_samples, use_ray)
+    res: dict = dict(mode=mode, base_rss_mb=_rss_mb())
+    if mode == "throughput":
+        figures, rep = m.throughput(reps)
+        res.update(figures)
     else:
-        rep, wall = build_pass()
+        rep, wall = m.build_pass()
         res.update(build_wall_s=wall, clips=rep.samples_written,
                    build_clips_per_s=rep.samples_written / rep.shard_wall_s)
     res.update(shard_wall_s=rep.shard_wall_s, shards=len(rep.manifest["shards"]),

@@ -1,6 +1,10 @@
 """Errors with enough context to act on: which file, which field, what is wrong."""
 from __future__ import annotations
 
+from collections.abc import Callable
+
+from pydantic import ValidationError
+
 
 class VillaxError(Exception):
     """Base for errors the CLI reports as one line (no traceback) with a non-zero exit."""
@@ -36,11 +40,17 @@ class BadInput(VillaxError):
         super().__init__(f"{reason}: {message}")
 
 
-def config_error(exc, source: str, prefix: str = "") -> ConfigError:
+def config_error(exc: ValidationError, source: str, prefix: str = "", *,
+                 field: Callable[[tuple], str] | None = None, note: str = "") -> ConfigError:
     """The one mapping from a pydantic ``ValidationError`` to a ConfigError naming the file and the field.
 
     ``prefix`` is where the validated object sits inside ``source`` (``nodes.ingest.params``, ``reader``),
-    so the field reads as the user wrote it: ``<source>: field 'nodes.ingest.params.crf': ...``."""
+    so the field reads as the user wrote it: ``<source>: field 'nodes.ingest.params.crf': ...``. ``field``
+    spells the error's location another way (a CLI option, a dataset's name beside its list index);
+    ``note`` is appended to the problem. The first error is reported; pydantic's ``[key]`` location parts
+    (an invalid mapping key) and its "Value error, " prefix say nothing to the user and are dropped."""
     err = exc.errors()[0]
-    loc = ".".join(str(p) for p in err["loc"]) or "<root>"
-    return ConfigError(source, f"{prefix}.{loc}" if prefix else loc, err["msg"])
+    loc = tuple(p for p in err["loc"] if p != "[key]")
+    name = field(loc) if field is not None else ".".join(str(p) for p in loc)
+    return ConfigError(source, ".".join(p for p in (prefix, name) if p) or "<root>",
+                       err["msg"].removeprefix("Value error, ") + note)

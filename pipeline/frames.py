@@ -5,7 +5,8 @@ streams have one frame per step; human clips have one step per frame).
 """
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 

@@ -20,7 +20,7 @@ from pipeline import storage
 # name -> (template relative to the root, what it holds). Order = the order docs/store.md draws them.
 TEMPLATES: dict[str, tuple[str, str]] = {
     "episodes.table": ("episodes/<dataset>/<table>/part-<unit>.parquet",
-                       "tables episodes | steps | quarantine (schemas episode, step, quarantine), one part per ingest unit"),
+                       "tables episodes | steps | quarantine (schemas episode, step, quarantine), a part per unit"),
     "episodes.video": ("episodes/<dataset>/videos/<camera>/<episode>.mp4", "image streams encoded once (H.264)"),
     "episodes.media": ("episodes/<dataset>/media/<source_path>",
                        "byte copies of local source videos referenced in place, when the root is remote"),
@@ -46,7 +46,8 @@ TEMPLATES: dict[str, tuple[str, str]] = {
     "labels.part": ("labels/<label_set>/dataset_id=<dataset>/part-<unit>.parquet", "schema latent_label"),
     "labels.quarantine": ("labels/<label_set>/_quarantine/part-<unit>.parquet", "schema quarantine (stage label)"),
     "labels.units": ("labels/<label_set>/_units/<unit>.json", "label unit markers"),
-    "cache.query": ("_cache/query/<label_set>/<dataset>/<part>.npz", "code counts kept by villax query (safe to delete)"),
+    "cache.query": ("_cache/query/<label_set>/<dataset>/<part>.npz",
+                    "code counts kept by villax query (safe to delete)"),
 }
 
 # Under a workdir (the DAG runner's state, on the driver's disk or a URI).
@@ -212,10 +213,6 @@ class MixtureLayout:
     def shard(self, shard: str) -> str:
         return self._p("mixtures.shard", shard=shard)
 
-    def shard_rel(self, shard: str) -> str:
-        """The shard's path relative to the mixture folder (what the manifest records)."""
-        return self.shard(shard)[len(self.dir.rstrip("/")) + 1:]
-
     @property
     def shards_dir(self) -> str:
         return storage.parent(self.shard("x"))
@@ -281,3 +278,15 @@ def shard_index_of(shard_uri: str) -> str:
     if not name.endswith(suffix):
         raise ValueError(f"{shard_uri}: a shard's name ends in '{suffix}'")
     return storage.join(storage.parent(shard_uri), index_tail.replace("<shard>", name[: -len(suffix)]))
+
+
+def render() -> str:
+    """The layout as docs/store.md draws it (``python -m pipeline.layout`` prints it; a test compares)."""
+    def block(title: str, templates: dict[str, tuple[str, str]]) -> list[str]:
+        width = max(len(t) for t, _ in templates.values()) + 2
+        return [title, *(f"  {t:<{width}}{d}" for t, d in templates.values())]
+    return "\n".join(block("<root>/", TEMPLATES) + [""] + block("<workdir>/", RUN_TEMPLATES))
+
+
+if __name__ == "__main__":
+    print(render())

@@ -3,8 +3,11 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
+
+from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
+from rich.progress import Progress as RichProgress
 
 
 class Progress:
@@ -13,9 +16,7 @@ class Progress:
         self.done, self.items, self.t0 = 0, 0, time.monotonic()
         self._rich = None
         if not quiet and sys.stderr.isatty():
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress as RP, TextColumn, TimeRemainingColumn
-
-            self._rich = RP(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+            self._rich = RichProgress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                             TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), transient=False)
             self._rich.start()
             self._task = self._rich.add_task(description, total=total, rate="")

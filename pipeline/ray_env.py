@@ -4,6 +4,8 @@ from __future__ import annotations
 import logging
 import os
 
+import ray
+
 # Storage settings the driver was given travel with the job, so tasks on every node reach the same
 # object store (docs/cluster.md: on a real cluster prefer instance roles to keys in the environment).
 FORWARDED_ENV = ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY",
@@ -17,20 +19,21 @@ def job_env() -> dict[str, str]:
 
 
 def ensure_ray(address: str | None = None) -> None:
-    """Join ``address`` if given, else start an embedded local cluster (once per process).
+    """Join ``address`` (or the cluster ``RAY_ADDRESS`` names, as inside ``ray job submit``), else start
+    an embedded local cluster (once per process).
 
     The local cluster advertises at least 4 CPUs even on a 2-core machine: Ray Data actor pools that
-    take whole CPUs would otherwise starve the read tasks and deadlock (docs/decisions.md).
+    take whole CPUs would otherwise starve the read tasks and deadlock (docs/decisions.md). It is
+    started with ``address="local"`` so that a cluster some ``ray start`` left on this machine is
+    never joined by accident.
     """
-    import ray
-
     if ray.is_initialized():
         return
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
     kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=True, logging_level=logging.WARNING,
                   runtime_env={"env_vars": job_env()})
-    if address:
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address and address != "local":
         ray.init(address=address, **kwargs)
     else:
-        # address="local": always a new embedded cluster, never whatever `ray start` left on this machine
         ray.init(address="local", num_cpus=max(4, 2 * (os.cpu_count() or 1)), **kwargs)

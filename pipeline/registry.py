@@ -35,7 +35,8 @@ class DatasetSpec(BaseModel):
     source_format: SourceFormat
     control_hz: float = Field(gt=0, description="control rate (robot) or nominal frame rate (human)")
     embodiment: str
-    stride: int | None = Field(default=None, ge=1, description="latent-action frame stride K; None: derived from control_hz")
+    stride: int | None = Field(default=None, ge=1,
+                               description="latent-action frame stride K; None: derived from control_hz")
     cameras: list[str] = Field(default_factory=list, description="canonical camera names, primary first")
     requires_language: bool = False
     description: str = ""
@@ -50,7 +51,9 @@ class DatasetSpec(BaseModel):
 
     @property
     def frame_stride(self) -> int:
-        return self.stride if self.stride is not None else max(1, int(math.floor(self.control_hz * LATENT_INTERVAL_S + 0.5)))
+        if self.stride is not None:
+            return self.stride
+        return max(1, int(math.floor(self.control_hz * LATENT_INTERVAL_S + 0.5)))
 
     @property
     def primary_camera(self) -> str | None:
@@ -71,9 +74,6 @@ class Registry:
 
     def __contains__(self, dataset_id: str) -> bool:
         return dataset_id in self.datasets
-
-    def by_index(self) -> dict[int, DatasetSpec]:
-        return {d.index: d for d in self.datasets.values()}
 
 
 def _load_file(path: str, text: str) -> list[DatasetSpec]:
@@ -108,7 +108,8 @@ def load_registry(extra: list[str | Path] | None = None) -> Registry:
             if spec.dataset_id in datasets:
                 raise ConfigError(path, f"{spec.dataset_id}.dataset_id", "defined twice")
             if spec.index in owner:
-                raise ConfigError(path, f"{spec.dataset_id}.index", f"index {spec.index} is already used by '{owner[spec.index]}'")
+                raise ConfigError(path, f"{spec.dataset_id}.index",
+                                  f"index {spec.index} is already used by '{owner[spec.index]}'")
             datasets[spec.dataset_id] = spec
             owner[spec.index] = spec.dataset_id
     return Registry(datasets)

@@ -13,15 +13,15 @@ import sys
 import time
 import traceback
 import uuid
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 from pipeline import schema, storage
-from pipeline.dag import Dag, fingerprint
-from pipeline.engine import UnitLedger, UnitOutcome, WorkUnit, commit_unit
+from pipeline.dag import Dag, Node, fingerprint
+from pipeline.engine import RunContext, StageResult, UnitLedger, UnitOutcome, WorkUnit, commit_unit
 from pipeline.errors import VillaxError
 from pipeline.layout import RunLayout
-from pipeline.stages import STAGES, RunContext, StageResult
+from pipeline.stages import STAGES
 
 
 def node_ledger(workdir: str, dag: str) -> UnitLedger:
@@ -34,7 +34,8 @@ def _row(run_id: str, dag: Dag, node: str, status: str, fp: str, started: str, w
     return dict(run_id=run_id, dag=dag.name, node=node, stage=dag.nodes[node].stage, status=status, fingerprint=fp,
                 started_at=started, wall_s=wall, count_in=r.count_in, count_out=r.count_out,
                 count_dropped=r.count_dropped, count_quarantined=r.count_quarantined, throughput=r.throughput,
-                throughput_unit=r.throughput_unit, error=error, details_json=json.dumps(r.details, sort_keys=True, default=str))
+                throughput_unit=r.throughput_unit, error=error,
+                details_json=json.dumps(r.details, sort_keys=True, default=str))
 
 
 def run_dag(dag: Dag, ctx: RunContext, force: set[str] = frozenset(), until: str | None = None,
@@ -45,7 +46,7 @@ def run_dag(dag: Dag, ctx: RunContext, force: set[str] = frozenset(), until: str
         if n not in dag.nodes:
             raise VillaxError(f"{dag.path}: no node '{n}' (nodes: {', '.join(dag.nodes)})")
     selected = set(dag.nodes) if until is None else dag.ancestors(until) | {until}
-    run_id = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ") + "-" + uuid.uuid4().hex[:6]
+    run_id = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + uuid.uuid4().hex[:6]
     fps: dict[str, str] = {}
     rows: list[dict[str, Any]] = []
     failed: set[str] = set()
@@ -56,7 +57,7 @@ def run_dag(dag: Dag, ctx: RunContext, force: set[str] = frozenset(), until: str
         node = dag.nodes[nid]
         fp = fingerprint(node, [fps[i] for i in node.inputs])
         fps[nid] = fp
-        started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        started = datetime.now(UTC).isoformat(timespec="seconds")
         if any(i in failed for i in node.inputs):
             failed.add(nid)
             rows.append(_row(run_id, dag, nid, "not_run", fp, started, 0.0, None, "an input failed"))
@@ -69,14 +70,8 @@ def run_dag(dag: Dag, ctx: RunContext, force: set[str] = frozenset(), until: str
             continue
         log(f"[run ] {nid} ({node.stage})")
         t0 = time.monotonic()
-        box: dict[str, StageResult] = {}
-
-        def work(_: WorkUnit, node=node) -> UnitOutcome:
-            box["result"] = STAGES[node.stage]().run(node.config, ctx)
-            return UnitOutcome(details=box["result"].to_dict())
         try:
-            commit_unit(ledger, work, unit)
-            result = box["result"]
+            result = _run_node(ledger, unit, node, ctx)
         except Exception as exc:  # recorded, not raised: the run record must say what failed and why
             wall = time.monotonic() - t0
             failed.add(nid)
@@ -93,6 +88,18 @@ def run_dag(dag: Dag, ctx: RunContext, force: set[str] = frozenset(), until: str
         rows.append(_row(run_id, dag, nid, "completed", fp, started, wall, result))
     write_run_record(ctx.workdir, run_id, rows)
     return rows
+
+
+def _run_node(ledger: UnitLedger, unit: WorkUnit, node: Node, ctx: RunContext) -> StageResult:
+    """Run the node's stage as the ledger's unit: its marker, holding the result, is written after the stage
+    returned, so a node killed half-way is run again."""
+    box: dict[str, StageResult] = {}
+
+    def work(_: WorkUnit) -> UnitOutcome:
+        box["result"] = STAGES[node.stage]().run(node.config, ctx)
+        return UnitOutcome(details=box["result"].to_dict())
+    commit_unit(ledger, work, unit)
+    return box["result"]
 
 
 def write_run_record(workdir: str, run_id: str, rows: list[dict[str, Any]]) -> str:

@@ -9,10 +9,11 @@ nulls); a newer minor or another major is refused with a message naming the file
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from importlib import resources
-from typing import Any, Iterable
+from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -75,7 +76,7 @@ class VersionedSchema:
         return {b"villax.schema": self.id.encode(), b"villax.schema_version": self.version.encode()}
 
 
-@lru_cache(maxsize=None)
+@cache
 def load(schema_id: str) -> VersionedSchema:
     path = f"schemas/{schema_id}.json"
     try:
@@ -121,7 +122,8 @@ def validate(table: pa.Table, schema_id: str, source: str, columns: Iterable[str
             try:
                 col = col.cast(field.type, safe=True)
             except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
-                raise SchemaError(source, field.name, f"type {col.type} where schema '{schema_id}' wants {field.type} ({exc})") from None
+                raise SchemaError(source, field.name,
+                                  f"type {col.type} where schema '{schema_id}' wants {field.type} ({exc})") from None
         if not field.nullable and col.null_count:
             raise SchemaError(source, field.name, f"{col.null_count} null value(s) in a non-nullable column")
         cols.append(col)

@@ -17,10 +17,10 @@ import time
 import uuid
 from pathlib import Path
 
-import pyarrow.compute as pc
 import pytest
 
 from pipeline import schema, storage
+from pipeline.labeling.labelset import label_files
 from pipeline.layout import MixtureLayout, StoreLayout
 from pipeline.store import EpisodeStore
 from tests.quickstart_run import DAG, VILLAX, quickstart_env
@@ -40,19 +40,19 @@ def cluster(s3_server):
     c.shutdown()
 
 
-def _run_on_cluster(address: str, workdir: Path, root: str, sample: Path, **popen) -> subprocess.Popen:
-    cmd = [*VILLAX, "dag", "run", DAG, "--workdir", str(workdir), "--address", address, "--param", f"root={root}",
+def _run_on_cluster(address: str, workdir: Path, root: str, sample: Path, via_env: bool = False) -> subprocess.Popen:
+    """``villax dag run`` joining the cluster with ``--address`` or, as inside ``ray job submit``, through
+    the ``RAY_ADDRESS`` variable."""
+    env = dict(quickstart_env()["env"], **({"RAY_ADDRESS": address} if via_env else {}))
+    join = [] if via_env else ["--address", address]
+    cmd = [*VILLAX, "dag", "run", DAG, "--workdir", str(workdir), *join, "--param", f"root={root}",
            "--param", f"sample={sample}", *quickstart_env()["params"]]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=quickstart_env()["env"], **popen)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
 
 
 def label_rows(root: str) -> list[tuple]:
-    layout = StoreLayout(root)
-    files = [f for ds in storage.list_dirs(layout.label_set_dir("quickstart")) if ds.startswith("dataset_id=")
-             for f in storage.list_files(storage.join(layout.label_set_dir("quickstart"), ds), ".parquet")]
     rows = []
-    for f in files:
+    for f in label_files(root, "quickstart"):
         t = schema.read(f, "latent_label", columns=list(LABEL_KEYS))
         rows.extend(zip(*(t[k].to_pylist() for k in LABEL_KEYS)))
     return sorted(rows)
@@ -93,7 +93,7 @@ def test_quickstart_on_s3_and_three_nodes_equals_local(cluster, quickstart_local
 def test_losing_a_worker_node_half_way_then_rerun_equals_local(cluster, quickstart_local, tmp_path):
     c, workers = cluster
     root = f"s3://villax-test/nodeloss-{uuid.uuid4().hex[:8]}/store"
-    proc = _run_on_cluster(c.address, tmp_path / "w", root, quickstart_local / "sample")
+    proc = _run_on_cluster(c.address, tmp_path / "w", root, quickstart_local / "sample", via_env=True)
     removed = threading.Event()
 
     def remove_when_quality_runs() -> None:   # half-way: ingest done, quality's units in flight
@@ -110,8 +110,9 @@ def test_losing_a_worker_node_half_way_then_rerun_equals_local(cluster, quicksta
     rc, out = _finish(proc)
     watcher.join()
     assert removed.is_set(), "the run ended before a node could be removed"
+    print(f"run with a node removed half-way: exit {rc}" + ("" if rc == 0 else f"\n{out[-1500:]}"))
     if rc != 0:   # Ray may not retry everything a lost node held; the rerun must then finish the job
-        rc, out = _finish(_run_on_cluster(c.address, tmp_path / "w", root, quickstart_local / "sample"))
+        rc, out = _finish(_run_on_cluster(c.address, tmp_path / "w", root, quickstart_local / "sample", via_env=True))
     assert rc == 0, out[-4000:]
     assert label_rows(root) == label_rows(str(quickstart_local / "root"))
     assert shard_digests(root) == shard_digests(str(quickstart_local / "root"))

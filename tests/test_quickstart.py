@@ -5,25 +5,25 @@ Runs the real CLI in subprocesses (its own Ray each), so this is the slowest tes
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pyarrow.compute as pc
 import pytest
 
-from pipeline import schema, storage
+from pipeline import schema
 from pipeline.store import EpisodeStore
-
 from tests.quickstart_run import DAG, LAM_STEPS, VILLAX, run_quickstart
 
 _run = run_quickstart
 
 
 def _status(workdir):
-    out = subprocess.run([*VILLAX, "dag", "status", "--workdir", str(workdir), "--json"], capture_output=True, text=True, check=True)
+    out = subprocess.run([*VILLAX, "dag", "status", "--workdir", str(workdir), "--json"], capture_output=True,
+                         text=True, check=True)
     return json.loads(out.stdout)
 
 
@@ -35,8 +35,9 @@ def _outputs(workdir):
     """Everything the DAG produces that must not depend on whether it was interrupted."""
     root = Path(workdir) / "root"
     # Work-unit ids hash source paths, which name the workdir: compare the label rows, not unit names.
-    labels = sorted(json.dumps({k: v for k, v in row.items() if k != "unit"}, sort_keys=True)
-                    for p in (root / "labels").rglob("part-*.parquet") for row in schema.read(str(p), "latent_label").to_pylist())
+    parts = (root / "labels").rglob("part-*.parquet")
+    rows = [row for p in parts for row in schema.read(str(p), "latent_label").to_pylist()]
+    labels = sorted(json.dumps({k: v for k, v in row.items() if k != "unit"}, sort_keys=True) for row in rows)
     manifest = json.loads((root / "mixtures" / "quickstart" / "manifest.json").read_text())
     store = EpisodeStore(str(root))
     out = dict(
@@ -55,7 +56,8 @@ def finished(quickstart_local):
 
 def test_quickstart_runs_every_stage(finished):
     st = _status(finished)
-    assert [n["node"] for n in st["nodes"]] == ["sample", "ingest_rlds", "ingest_ego", "quality", "mixture", "train_lam", "label"]
+    nodes = ["sample", "ingest_rlds", "ingest_ego", "quality", "mixture", "train_lam", "label"]
+    assert [n["node"] for n in st["nodes"]] == nodes
     assert all(n["status"] == "completed" for n in st["nodes"])
     label = st["nodes"][-1]
     assert label["count_out"] > 0 and label["count_in"] == label["count_out"] + label["count_quarantined"]
@@ -93,8 +95,6 @@ def test_sigkill_half_way_then_rerun_equals_uninterrupted(finished, tmp_path):
     w = tmp_path / "killed"
     # Same inputs as the uninterrupted run: the generated sample is copied, not regenerated, because
     # x264 output for the sample MP4s is not byte-reproducible across processes (docs/decisions.md).
-    import shutil
-
     shutil.copytree(Path(finished) / "sample", w / "sample")
     cmd = [*VILLAX, "dag", "run", DAG, "--workdir", str(w), "--param", f"lam_steps={LAM_STEPS}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -102,7 +102,9 @@ def test_sigkill_half_way_then_rerun_equals_uninterrupted(finished, tmp_path):
     deadline = time.monotonic() + 600
     try:  # kill the whole process group (driver + Ray) once training has written a checkpoint
         while time.monotonic() < deadline and proc.poll() is None:
-            if ckpt.is_dir() and any(d.name.startswith("step-") and not d.name.endswith(".tmp") for d in ckpt.iterdir()):
+            written = ckpt.is_dir() and any(d.name.startswith("step-") and not d.name.endswith(".tmp")
+                                            for d in ckpt.iterdir())
+            if written:
                 break
             time.sleep(0.2)
         assert proc.poll() is None, "the run finished before it could be killed"

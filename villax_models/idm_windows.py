@@ -1,4 +1,4 @@
-"""The release's IDM windowing rule (spec section 7.2) as plain data, with no torch import, so that
+"""The villa-X release's IDM windowing rule as plain data, with no torch import, so that
 planning (the labelling driver, decode tasks) and the model (``villax_models.lam.windows``) share
 one definition. The rule itself is documented in ``villax_models.lam.windows``.
 """

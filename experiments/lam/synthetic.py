@@ -95,7 +95,7 @@ class Scene:
     distractor: bool = True
 
     @classmethod
-    def random(cls, size: int, rng: np.random.Generator, objects: int = 2, distractor: bool = True) -> "Scene":
+    def random(cls, size: int, rng: np.random.Generator, objects: int = 2, distractor: bool = True) -> Scene:
         yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / size
         c0, c1 = rng.uniform(40, 140, 3), rng.uniform(40, 140, 3)
         t = (xx * rng.uniform(-1, 1) + yy * rng.uniform(-1, 1))[..., None]

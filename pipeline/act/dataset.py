@@ -37,8 +37,9 @@ from __future__ import annotations
 
 import os
 from collections import OrderedDict
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
-from typing import Any, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
@@ -99,7 +100,7 @@ class ActDataset(Dataset):
     # ------------------------------------------------------------------ constructors
     @classmethod
     def pretrain(cls, root: str, mixture: str, label_set: str | None = None, *, split: str = "train",
-                 config: ActConfig = ActConfig(), wrist_cameras: dict[str, str] | None = None) -> "ActDataset":
+                 config: ActConfig = ActConfig(), wrist_cameras: dict[str, str] | None = None) -> ActDataset:
         """Over a built mixture: its datasets, weights (``share``), split, fractions, cameras and stats."""
         m, entries, spec = mixture_datasets(root, mixture)
         img = m.get("image") or {}
@@ -115,7 +116,7 @@ class ActDataset(Dataset):
     @classmethod
     def finetune(cls, root: str, dataset_id: str, label_set: str | None = None, *, split: str = "train",
                  seed: int = 0, val_ratio: float = 0.05, segments: str = "quality", config: ActConfig | None = None,
-                 stats: dict[str, Any] | None = None, wrist_camera: str | None = None) -> "ActDataset":
+                 stats: dict[str, Any] | None = None, wrist_camera: str | None = None) -> ActDataset:
         """One dataset, normalised with its own statistics (computed over its train-split kept steps)."""
         config = config or ActConfig(image_size=None)
         reg = load_registry().get(dataset_id)

@@ -13,5 +13,6 @@ from pipeline.engine.ledger import UnitLedger, counts_of
 from pipeline.engine.run import UnitFailed, UnitRun, commit_unit, run_units
 from pipeline.engine.units import Counts, ReconcileError, UnitOutcome, WorkUnit
 
-__all__ = ["RunContext", "StageResult", "WorkUnit", "UnitOutcome", "Counts", "ReconcileError", "UnitLedger", "counts_of", "run_units", "UnitRun",
-           "UnitFailed", "commit_unit", "InProcess", "RayTasks", "describe_error", "driver_node_id"]
+__all__ = ["RunContext", "StageResult", "WorkUnit", "UnitOutcome", "Counts", "ReconcileError", "UnitLedger",
+           "counts_of", "run_units", "UnitRun", "UnitFailed", "commit_unit", "InProcess", "RayTasks", "describe_error",
+           "driver_node_id"]

@@ -33,7 +33,7 @@ class StageResult:
                     throughput_unit=self.throughput_unit, details=self.details)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "StageResult":
+    def from_dict(cls, d: dict[str, Any]) -> StageResult:
         return cls(**d)
 
 

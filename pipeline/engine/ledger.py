@@ -16,9 +16,10 @@ without a marker, which the next run redoes, overwriting its own files: no dupli
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
-from datetime import datetime, timezone
-from typing import Any, Iterable
+from datetime import UTC, datetime
+from typing import Any
 
 from pipeline import storage
 from pipeline.engine.units import Counts, UnitOutcome, WorkUnit
@@ -91,10 +92,11 @@ class UnitLedger:
                  for table, uris in sorted(outcome.files.items())}
         missing = [f["path"] for fs in files.values() for f in fs if sizes and f["size"] is None]
         if missing:
-            raise AssertionError(f"{self.units_dir}: unit {unit.key}: files not written before the marker: {missing[:3]}")
+            raise AssertionError(f"{self.units_dir}: unit {unit.key}: files not written before the marker: "
+                                 f"{missing[:3]}")
         marker = dict(marker_version=MARKER_VERSION, unit_id=unit.id, key=unit.key, fingerprint=unit.fingerprint,
                       counts=outcome.counts.to_dict(), items=outcome.items, files=files, details=outcome.details,
-                      committed_at=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+                      committed_at=datetime.now(UTC).isoformat(timespec="seconds"))
         storage.write_text(self.marker_uri(unit.id), json.dumps(marker, sort_keys=True, default=str))
         return marker
 

@@ -14,9 +14,10 @@ them); content problems never raise, they are counted as dropped or quarantined 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
-from typing import Any, Callable
+from typing import Any
 
 from pipeline.engine.executors import Executor, InProcess
 from pipeline.engine.ledger import UnitLedger

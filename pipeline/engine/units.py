@@ -36,13 +36,13 @@ class Counts:
     dropped: int = 0
     quarantined: int = 0
 
-    def check(self, where: str) -> "Counts":
+    def check(self, where: str) -> Counts:
         if self.read != self.written + self.dropped + self.quarantined:
             raise ReconcileError(f"{where}: counts do not reconcile: read {self.read} != written {self.written} + "
                                  f"dropped {self.dropped} + quarantined {self.quarantined}")
         return self
 
-    def __add__(self, other: "Counts") -> "Counts":
+    def __add__(self, other: Counts) -> Counts:
         return Counts(self.read + other.read, self.written + other.written, self.dropped + other.dropped,
                       self.quarantined + other.quarantined)
 
@@ -50,7 +50,7 @@ class Counts:
         return dict(read=self.read, written=self.written, dropped=self.dropped, quarantined=self.quarantined)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Counts":
+    def from_dict(cls, d: dict[str, Any]) -> Counts:
         return cls(int(d.get("read", 0)), int(d.get("written", 0)), int(d.get("dropped", 0)),
                    int(d.get("quarantined", 0)))
 

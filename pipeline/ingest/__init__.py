@@ -7,7 +7,9 @@ import inspect
 from pipeline.errors import ConfigError
 from pipeline.registry import DatasetSpec
 
-# source_format -> module holding the reader class (the class whose ``format`` attribute matches).
+# source_format -> module holding the reader class (the class whose ``format`` attribute matches). Loaded on
+# first use, by name: the readers import tensorflow-datasets, h5py and mcap, 0.31 s together (measured), which
+# every process that imports the stage registry (`villax --help` included) would pay for formats it never reads.
 READER_MODULES = {
     "rlds": "pipeline.ingest.rlds",
     "agibot": "pipeline.ingest.agibot",

@@ -42,8 +42,9 @@ import io
 import json
 import os
 import re
+from collections.abc import Iterator
 from functools import lru_cache
-from typing import Any, ClassVar, Iterator, Literal
+from typing import Any, ClassVar, Literal
 
 import h5py
 import numpy as np
@@ -304,7 +305,7 @@ class AgibotReader:
             if len(ts) != n:
                 raise BadInput("length_mismatch", f"{path}: '{self.opts.timestamp_key}' has {len(ts)} rows, "
                                f"state has {n}", path, key)
-        for name, raws in (("state", raw_state), ("action", raw_action)):
+        for raws in (raw_state, raw_action):
             for k, arr in raws.items():
                 if arr.dtype.kind == "f" and not np.isfinite(arr).all():
                     i = int(np.argwhere(~np.isfinite(arr.reshape(n, -1)))[0][0])

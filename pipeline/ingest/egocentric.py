@@ -36,8 +36,9 @@ import functools
 import os
 import posixpath
 import urllib.parse
+from collections.abc import Callable, Iterator
 from dataclasses import replace
-from typing import Any, Callable, ClassVar, Iterator
+from typing import Any, ClassVar
 
 import numpy as np
 import pyarrow.fs as pafs

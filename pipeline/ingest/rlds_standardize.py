@@ -51,7 +51,7 @@ class GripperOptions(BaseModel):
     open_above: float = 0.95
 
     @model_validator(mode="after")
-    def _check(self) -> "GripperOptions":
+    def _check(self) -> GripperOptions:
         if self.open_value == self.closed_value:
             raise ValueError("open_value and closed_value must differ")
         if not self.closed_below < self.open_above:
@@ -76,7 +76,7 @@ class Part(BaseModel):
     size: int | None = Field(default=None, ge=1, description="width of a const part")
 
     @model_validator(mode="after")
-    def _check(self) -> "Part":
+    def _check(self) -> Part:
         if (self.key is None) == (self.const is None):
             raise ValueError("a part needs exactly one of 'key' or 'const'")
         if self.const is not None and (self.size is None or self.slice or self.convert or self.decode or self.gripper):
@@ -109,7 +109,7 @@ class RldsOptions(BaseModel):
     drop_zero_action_steps: bool = False
 
     @model_validator(mode="after")
-    def _check(self) -> "RldsOptions":
+    def _check(self) -> RldsOptions:
         if not _LANGUAGE.match(self.language):
             raise ValueError(f"language '{self.language}' is not one of step:PATH, observation:KEY, "
                              "observation_codepoints:KEY, episode:PATH, none")

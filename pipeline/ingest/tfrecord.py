@@ -1,13 +1,13 @@
 """TFRecord framing, read and checked without TensorFlow: length, masked CRC32C of the length, data,
-masked CRC32C of the data, per record (``iter_tfrecord``). CRC32C uses a C implementation when one is
-installed (``google_crc32c`` or ``crc32c``), else a numpy one vectorised over 256-byte chunks.
+masked CRC32C of the data, per record (``iter_tfrecord``). CRC32C is computed with numpy, vectorised
+over 256-byte chunks (the pinned environment has no C CRC32C package).
 """
 from __future__ import annotations
 
 import os
 import struct
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -64,7 +64,7 @@ def _apply_shift(reg: np.ndarray, tabs: np.ndarray) -> np.ndarray:
     return tabs[0][reg & 0xFF] ^ tabs[1][(reg >> 8) & 0xFF] ^ tabs[2][(reg >> 16) & 0xFF] ^ tabs[3][reg >> 24]
 
 
-def _crc32c_numpy(data: bytes) -> int:
+def crc32c(data: bytes) -> int:
     """CRC32C vectorised over 256-byte chunks, combined by GF(2) shifts (no per-byte Python loop)."""
     n = len(data)
     if n < 4096:
@@ -85,23 +85,6 @@ def _crc32c_numpy(data: bytes) -> int:
         reg = _apply_shift(reg[0::2], _shift_tables(span)) ^ reg[1::2]
         span *= 2
     return int(reg[0]) ^ 0xFFFFFFFF
-
-
-def _pick_crc32c():
-    # Imported here, not at the top: optional accelerators that the pinned environment does not install.
-    try:
-        import google_crc32c  # type: ignore
-        return lambda b: int(google_crc32c.value(bytes(b)))
-    except ImportError:
-        pass
-    try:
-        import crc32c as _c  # type: ignore
-        return lambda b: int(_c.crc32c(bytes(b)))
-    except ImportError:
-        return _crc32c_numpy
-
-
-crc32c = _pick_crc32c()
 
 
 def masked_crc32c(data: bytes) -> int:

@@ -12,8 +12,8 @@ Modules, in the order the job uses them: ``checkpoint`` (load a folder or URI; w
 ``manifest`` (label-set identity and counts), ``plan`` (units, frame sequences, eligibility, the agreement
 sample), ``decode`` (CPU decode tasks, window plans), ``infer`` (``IdmActor`` / ``IdmLabeler``), ``writer``
 (a unit's parts through the engine's marker-last commit), ``labelset`` (the set's ledger, its readers,
-pruning), ``job`` (the Ray Data pipeline), ``cli``. This package is light to import: torch, Ray and the
-model load with ``job``.
+pruning), ``job`` (the Ray Data pipeline). This package is light to import: torch, Ray and the model load
+with ``job``. Stage: ``pipeline.stages.label``; command: ``pipeline.cli.label``.
 """
 from pipeline.labeling.labelset import label_files, quarantine_files
 from pipeline.labeling.manifest import expand_codes

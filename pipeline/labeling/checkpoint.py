@@ -21,9 +21,10 @@ import hashlib
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import ray
 
@@ -101,7 +102,7 @@ class CheckpointSource:
     files: Any = None   # ray.ObjectRef | None
 
     @classmethod
-    def for_actors(cls, ckpt: LoadedCheckpoint) -> "CheckpointSource":
+    def for_actors(cls, ckpt: LoadedCheckpoint) -> CheckpointSource:
         if storage.is_remote(ckpt.uri):
             return cls(ckpt.uri, ckpt.hash)
         d = resolve_dir(ckpt.uri)

@@ -102,7 +102,7 @@ class IdmLabeler:
             w = r["windows"]
             wins = [tuple(w[k:k + 4]) for k in range(0, len(w), 4)]
             pieces = []
-            for start, length, keep, first in wins:
+            for start, length, keep, _first_transition in wins:
                 items.append((x, start, length))
                 pieces.append((len(items) - 1, keep, length - 1 - keep))
             jobs.append((r_i, "main", pieces))

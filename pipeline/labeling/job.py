@@ -23,7 +23,7 @@ import pickle
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 import pyarrow.compute as pc
@@ -32,8 +32,7 @@ from ray.data import ActorPoolStrategy, DataContext, TaskPoolStrategy
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from pipeline import quality, storage
-from pipeline.engine import UnitFailed, driver_node_id
-from pipeline.engine.context import RunContext, StageResult
+from pipeline.engine import RunContext, StageResult, UnitFailed, driver_node_id
 from pipeline.errors import ConfigError, VillaxError
 from pipeline.labeling import checkpoint, labelset, manifest
 from pipeline.labeling.decode import DecodeStorageError, decode_batch
@@ -354,7 +353,7 @@ def _update_manifest(cfg: Any, man: dict[str, Any], work: LabelWork, result: Sta
     if "agreement" in result.details:
         current["agreement"] = result.details["agreement"]
     current["columns"] = dict(code_vectors=cfg.store_vectors, tokens=cfg.store_tokens)  # of the latest run
-    current["updated_at"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    current["updated_at"] = datetime.now(UTC).isoformat(timespec="seconds")
     current["last_run"] = dict(rows=result.details["rows_this_run"], run_s=result.details["run_s"],
                                rows_per_s=result.details["rows_per_s"], device=result.details["device"])
     manifest.write(cfg.root, cfg.label_set, current)

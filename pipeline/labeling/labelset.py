@@ -15,7 +15,8 @@ overwrites it.
 """
 from __future__ import annotations
 
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 from pipeline import storage
 from pipeline.engine import UnitLedger

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import subprocess
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -91,7 +91,7 @@ def identity(label_set: str, ckpt: LoadedCheckpoint, mode: str, store_vectors: b
         schema=dict(id="latent_label", version=schema.load("latent_label").version),
         columns=dict(code_vectors=store_vectors, tokens=store_tokens),
         code_version=code_info(),
-        created_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        created_at=datetime.now(UTC).isoformat(timespec="seconds"),
         datasets={}, agreement=None,
     )
 

@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import hashlib
 from collections import Counter
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Literal, Sequence
+from typing import Any, Literal
 
 from pipeline.engine import WorkUnit
 from pipeline.fingerprint import fingerprint, stable_id

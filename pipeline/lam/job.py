@@ -20,7 +20,7 @@ import time
 from typing import Any
 
 from pipeline import storage
-from pipeline.engine.context import StageResult
+from pipeline.engine import StageResult
 from pipeline.errors import ConfigError
 from pipeline.layout import MixtureLayout, StoreLayout
 from pipeline.mixture.codec import ShardIndex

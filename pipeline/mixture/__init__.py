@@ -11,9 +11,9 @@
     manifest.py  manifest.json (schema mixture_manifest), the mixture's commit; train_inputs for training
     build.py     the build: the engine's units per dataset and per shard, reuse of unchanged work
     reader.py    plain webdataset + torch DataLoader over local or object-store shards
-    cli.py       ``villax mixture validate | show | diff | set-weight | add | remove | build``
 
-Layout of a built mixture: :mod:`pipeline.mixture.build`. Stage: ``pipeline.stages.mixture``.
+Layout of a built mixture: :mod:`pipeline.mixture.build`. Stage: ``pipeline.stages.mixture``; commands
+(``villax mixture validate | show | diff | set-weight | add | remove | build``): ``pipeline.cli.mixture``.
 """
 from pipeline.mixture.build import BuildReport, build_mixture
 from pipeline.mixture.manifest import read_manifest, shard_urls, train_inputs

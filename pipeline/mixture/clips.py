@@ -91,7 +91,7 @@ def load_segments(root: str, dataset_id: str, episodes: pa.Table, source: str = 
         return SegmentSource(None, f"{exc}; run the quality stage (or set `segments: whole_episodes` in the spec)")
 
 
-def _hash_update(h: "hashlib._Hash", arr: pa.ChunkedArray | pa.Array) -> None:
+def _hash_update(h: hashlib._Hash, arr: pa.ChunkedArray | pa.Array) -> None:
     if isinstance(arr, pa.ChunkedArray):
         arr = arr.combine_chunks()
     if pa.types.is_string(arr.type) or pa.types.is_large_string(arr.type):

@@ -40,7 +40,8 @@ as (x - mean) / max(std, 1e-6) before padding.
 from __future__ import annotations
 
 import json
-from typing import Any, Iterable, Iterator
+from collections.abc import Iterable, Iterator
+from typing import Any
 
 import numpy as np
 import torch
@@ -64,7 +65,7 @@ class SampleDecoder:
         self.stats = stats or {}
 
     @classmethod
-    def from_manifest(cls, mixture_dir: str, normalise: bool = False) -> "SampleDecoder":
+    def from_manifest(cls, mixture_dir: str, normalise: bool = False) -> SampleDecoder:
         layout = MixtureLayout(mixture_folder(mixture_dir))
         m = read_manifest(layout.dir)
         stats = json.loads(storage.read_text(layout.resolve(m["stats_path"])))["datasets"] if normalise else None

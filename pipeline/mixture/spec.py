@@ -34,7 +34,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, config_error
 
 BUILTIN_PREFIX = "builtin:"
 
@@ -65,7 +65,7 @@ class SplitSpec(BaseModel):
     val: float = Field(default=0.05, ge=0, le=1)
 
     @model_validator(mode="after")
-    def _sums_to_one(self) -> "SplitSpec":
+    def _sums_to_one(self) -> SplitSpec:
         if abs(self.train + self.val - 1.0) > 1e-9:
             raise ValueError(f"train + val must be 1 (got {self.train} + {self.val})")
         if self.train == 0:
@@ -178,9 +178,7 @@ def parse_spec(text: str, path: str = "<spec>", registry=None) -> MixtureSpec:
     try:
         spec = MixtureSpec.model_validate(doc)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        msg = err["msg"].removeprefix("Value error, ")
-        raise ConfigError(path, _loc(doc, err["loc"]), msg) from None
+        raise config_error(exc, path, field=lambda loc: _loc(doc, loc)) from None
     seen: dict[str, int] = {}
     for i, e in enumerate(spec.datasets):
         if e.dataset_id in seen:

@@ -14,8 +14,9 @@ O(dims x BINS), independent of the number of steps.
 """
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -52,7 +53,7 @@ class Moments:
         other = Moments(self.dim, len(x), x.mean(0), ((x - x.mean(0)) ** 2).sum(0), x.min(0), x.max(0))
         self.merge(other)
 
-    def merge(self, o: "Moments") -> None:
+    def merge(self, o: Moments) -> None:
         if o.count == 0:
             return
         n = self.count + o.count

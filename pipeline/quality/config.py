@@ -20,7 +20,7 @@ Validated at load: unknown keys and bad values raise :class:`ConfigError` naming
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -28,7 +28,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, config_error
 from pipeline.fingerprint import fingerprint
 from pipeline.quality.metrics import METRICS_VERSION
 
@@ -146,7 +146,7 @@ class Thresholds(_Strict):
     min_kept_fraction: float = Field(0.0, ge=0, le=1, description="drop when less of the episode is kept")
 
     @model_validator(mode="after")
-    def _ranges(self) -> "Thresholds":
+    def _ranges(self) -> Thresholds:
         for lo, hi in (("min_duration_s", "max_duration_s"), ("aspect_min", "aspect_max")):
             a, b = getattr(self, lo), getattr(self, hi)
             if a is not None and b is not None and a > b:
@@ -184,11 +184,6 @@ class Resolved:
         return {"analysis": self.analysis.model_dump(), "thresholds": self.thresholds.model_dump()}
 
 
-def _err_field(err: dict) -> str:
-    loc = [str(p) for p in err["loc"] if str(p) != "[key]"]
-    return ".".join(loc) if loc else "<root>"
-
-
 class QualityConfig:
     """The packaged defaults plus an optional user file; ``resolve(dataset_id, kind)`` gives one dataset's settings."""
 
@@ -221,14 +216,16 @@ class QualityConfig:
             try:
                 out[name] = model.model_validate(merged[name])
             except ValidationError as exc:
-                err = exc.errors()[0]
-                key = str(err["loc"][0]) if err["loc"] else None
-                path, fld = origin.get((name, key), (self.paths[-1], f"{name}.{_err_field(err)}"))
-                raise ConfigError(path, fld, f"{err['msg']} (dataset '{dataset_id}')") from None
+                # a bad value is reported where it was written (file and section), when one file wrote it
+                loc = exc.errors()[0]["loc"]
+                written = origin.get((name, str(loc[0]))) if loc else None
+                path, where = written or (self.paths[-1], name)
+                raise config_error(exc, path, where, field=(lambda _: "") if written else None,
+                                   note=f" (dataset '{dataset_id}')") from None
         return Resolved(dataset_id, kind, out["analysis"], out["thresholds"])
 
 
-@lru_cache(maxsize=None)
+@cache
 def _field_adapter(model: type[BaseModel], name: str) -> TypeAdapter:
     info = model.model_fields[name]
     return TypeAdapter(Annotated[info.annotation, info])
@@ -246,8 +243,7 @@ def _parse(path: str, text: str) -> QualityFile:
     try:
         f = QualityFile.model_validate(doc)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        raise ConfigError(path, _err_field(err), err["msg"]) from None
+        raise config_error(exc, path) from None
     # every section on its own: unknown keys and bad values are reported where they are written
     for where, sec in [("defaults", f.defaults), *[(f"kinds.{k}", s) for k, s in f.kinds.items()],
                        *[(f"datasets.{d}", s) for d, s in f.datasets.items()]]:
@@ -263,7 +259,7 @@ def _parse(path: str, text: str) -> QualityFile:
                 try:
                     _field_adapter(model, k).validate_python(v)
                 except ValidationError as exc:
-                    raise ConfigError(path, f"{where}.{name}.{k}", exc.errors()[0]["msg"]) from None
+                    raise config_error(exc, path, f"{where}.{name}.{k}") from None
     return f
 
 

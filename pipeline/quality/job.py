@@ -1,4 +1,4 @@
-"""One dataset through the quality stage: plan, measure, context, decide, record.
+"""The quality stage's work: each dataset through plan, measure, context, decide, record.
 
 Both passes go through the work-unit engine (:func:`pipeline.engine.run_units`) with their own
 ledger: measure markers under ``StoreLayout.measure_units``, decide markers under
@@ -9,16 +9,19 @@ dataset whose record matches is skipped as a whole, and a rerun first takes the 
 """
 from __future__ import annotations
 
+from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, replace
-from datetime import datetime, timezone
-from typing import Any, Callable
+from datetime import UTC, datetime
+from typing import Any
 
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline import storage
-from pipeline.engine import UnitLedger, UnitRun, WorkUnit, run_units
+from pipeline.engine import StageResult, UnitLedger, UnitRun, WorkUnit, run_units
 from pipeline.engine.executors import Executor
+from pipeline.errors import ConfigError
 from pipeline.layout import StoreLayout, unit_id_of
 from pipeline.quality import results
 from pipeline.quality.config import QualityConfig, Resolved
@@ -35,7 +38,7 @@ from pipeline.quality.plan import (
     unit_ipc,
 )
 from pipeline.quality.scan import MeasureWork
-from pipeline.registry import DatasetSpec
+from pipeline.registry import DatasetSpec, Registry
 from pipeline.store import EpisodeStore, unit_id_for
 
 # (local_source) -> where units run: Ray tasks, pinned to the driver's node when they read local files
@@ -159,7 +162,7 @@ def record_of(plan: QualityPlan, qcfg: QualityConfig, decided: UnitRun, ctx: Dat
                 total_steps=int(pc.sum(plan.episodes["num_steps"]).as_py() or 0),
                 decisions=_add(markers, "decisions"), reasons=_add(markers, "reasons"),
                 removed_steps=_add(markers, "removed_steps"), duplicates=len(ctx.duplicates),
-                blur_median=ctx.blur_median, finished_at=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+                blur_median=ctx.blur_median, finished_at=datetime.now(UTC).isoformat(timespec="seconds"))
 
 
 def run_dataset(root: str, spec: DatasetSpec, qcfg: QualityConfig, executor_for: ExecutorFor, *,
@@ -185,3 +188,40 @@ def run_dataset(root: str, spec: DatasetSpec, qcfg: QualityConfig, executor_for:
                 dropped=record["dropped"], decisions=record["decisions"], reasons=record["reasons"],
                 frames_measured=measured.items_run, measure_s=measured.elapsed_s,
                 measure_errors=sum(measured.markers[u]["details"]["errors"] for u in measured.ran))
+
+
+def select_datasets(root: str, requested: list[str] | None, qcfg: QualityConfig, registry: Registry) -> list[str]:
+    """The datasets to run (``None``: every dataset in the store), after checking the quality YAML and the
+    request against the registry and the store."""
+    for d in sorted(qcfg.dataset_ids()):
+        if d not in registry:
+            raise ConfigError(qcfg.paths[-1], f"datasets.{d}", "not a dataset of the registry")
+    present = EpisodeStore(root).datasets()
+    wanted = requested if requested is not None else present
+    for d in wanted:
+        if d not in present:
+            raise ConfigError(root, "datasets", f"no dataset '{d}' in the episode store "
+                              f"(has: {', '.join(present) or 'none'})")
+    return list(wanted)
+
+
+def run_quality(root: str, requested: list[str] | None, qcfg: QualityConfig, registry: Registry,
+                executor_for: ExecutorFor, *, episodes_per_unit: int, remeasure: bool = False,
+                quiet: bool = False) -> StageResult:
+    """The quality stage over the requested datasets: each through both passes, the counts summed."""
+    datasets = select_datasets(root, requested, qcfg, registry)
+    per = {ds: run_dataset(root, registry.get(ds), qcfg, executor_for, episodes_per_unit=episodes_per_unit,
+                           remeasure=remeasure, quiet=quiet) for ds in datasets}
+    frames = sum(r.get("frames_measured", 0) for r in per.values())
+    measure_s = sum(r.get("measure_s", 0.0) for r in per.values())
+    reasons, decisions = Counter(), Counter()
+    for r in per.values():
+        reasons.update(r["reasons"])
+        decisions.update(r["decisions"])
+    layout = StoreLayout(root)
+    return StageResult(count_in=sum(r["episodes"] for r in per.values()),
+                       count_out=sum(r["kept"] for r in per.values()),
+                       count_dropped=sum(r["dropped"] for r in per.values()),
+                       throughput=frames / measure_s if measure_s else None, throughput_unit="frames/s",
+                       details=dict(reasons=dict(reasons), decisions=dict(decisions), datasets=per,
+                                    outputs={ds: layout.quality_dir(ds) for ds in datasets}))

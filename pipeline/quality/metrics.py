@@ -24,7 +24,8 @@ streaming per-episode scorer that applies these functions to decoded frames is
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -68,8 +69,8 @@ def to_luma(frame_rgb: np.ndarray) -> np.ndarray:
 
 def laplacian_variance(gray: np.ndarray) -> float:
     """Variance of the 3x3 Laplacian: the classic focus measure (Pech-Pacheco et al. 2000)."""
-    _, sd = cv2.meanStdDev(cv2.Laplacian(gray, cv2.CV_16S))
-    return float(sd[0, 0]) ** 2
+    sd = float(cv2.meanStdDev(cv2.Laplacian(gray, cv2.CV_16S))[1][0, 0])
+    return sd * sd
 
 
 def luma_stats(gray: np.ndarray, dark_level: int, bright_level: int) -> tuple[float, float, float, float]:

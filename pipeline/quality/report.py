@@ -13,7 +13,7 @@ import html
 import io
 import json
 from collections import Counter
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
@@ -352,7 +352,7 @@ def render_report(root: str, out: str, datasets: list[str] | None = None, exampl
         raise VillaxError(f"{root}: no completed quality run to report on (run villax quality first)")
     images = _Images(png_dir)
     sections = [_dataset_section(root, ds, examples, images) for ds in datasets]
-    now = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    now = datetime.now(UTC).isoformat(timespec="seconds")
     page = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>villax quality report</title>
 <style>{_STYLE}</style></head><body>

@@ -11,8 +11,8 @@ from the video); :func:`pipeline.quality.decide.decide_episode` cuts what remain
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

@@ -4,8 +4,8 @@ frames in one pass, holding only the previous frame (whatever the episode length
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -17,6 +17,8 @@ from pipeline.quality.metrics import (
     analysis_size,
     downscale,
     hash_positions,
+    laplacian_variance,
+    luma_stats,
     phash,
 )
 
@@ -79,16 +81,12 @@ class FrameScorer:
             frame_rgb = downscale(frame_rgb, (h, w))
         gray = cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2GRAY)
         v = self._vals
-        if i % a.blur_every == 0:
-            sd = cv2.meanStdDev(cv2.Laplacian(gray, cv2.CV_16S))[1][0, 0]
-            v["blur"].append(float(sd) * float(sd))
-        else:
-            v["blur"].append(math.nan)
-        mean, sd = cv2.meanStdDev(gray)
-        v["luma_mean"].append(float(mean[0, 0]))
-        v["luma_std"].append(float(sd[0, 0]))
-        v["dark_px"].append(np.count_nonzero(gray < a.dark_level) / self._npx)
-        v["bright_px"].append(np.count_nonzero(gray > a.bright_level) / self._npx)
+        v["blur"].append(laplacian_variance(gray) if i % a.blur_every == 0 else math.nan)
+        mean, sd, dark, bright = luma_stats(gray, a.dark_level, a.bright_level)
+        v["luma_mean"].append(mean)
+        v["luma_std"].append(sd)
+        v["dark_px"].append(dark)
+        v["bright_px"].append(bright)
         prev = self._prev_gray
         if prev is not None:
             absd = cv2.absdiff(gray, prev)

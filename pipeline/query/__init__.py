@@ -5,15 +5,30 @@
 
 Modules: ``sources`` (the committed part files, from the units' markers, as pyarrow datasets),
 ``manifests`` (the JSON side tables), ``views`` (DuckDB views, polars LazyFrames), ``stats`` (code
-statistics), ``report`` (the label QA report), ``label_probe`` (probing label sets against robot
-actions), ``cli`` (``villax query``) and ``labels_cli`` (``villax labels``). Worked examples: docs/query.md.
+statistics), ``report`` (the label QA report) and ``label_probe`` (probing label sets against robot
+actions). The commands (``villax query``, ``villax labels``) are in :mod:`pipeline.cli`. Worked examples:
+docs/query.md.
 """
 from pipeline.query.manifests import codebook, label_manifest, list_label_sets, list_mixtures
 from pipeline.query.sources import TABLES, Snapshot
-from pipeline.query.views import (collect, connect, open_codebook, open_episodes, open_label_codes, open_labels,
-                                  open_mixture_stats, open_mixtures, open_quality, open_segments, open_steps, run_sql,
-                                  sql, to_arrow)
+from pipeline.query.views import (
+    collect,
+    connect,
+    open_codebook,
+    open_episodes,
+    open_label_codes,
+    open_labels,
+    open_mixture_stats,
+    open_mixtures,
+    open_quality,
+    open_segments,
+    open_steps,
+    run_query,
+    run_sql,
+    sql,
+    to_arrow,
+)
 
 __all__ = ["TABLES", "Snapshot", "codebook", "collect", "connect", "label_manifest", "list_label_sets",
            "list_mixtures", "open_codebook", "open_episodes", "open_label_codes", "open_labels", "open_mixture_stats",
-           "open_mixtures", "open_quality", "open_segments", "open_steps", "run_sql", "sql", "to_arrow"]
+           "open_mixtures", "open_quality", "open_segments", "open_steps", "run_query", "run_sql", "sql", "to_arrow"]

@@ -42,6 +42,7 @@ import polars as pl
 import pyarrow as pa
 
 from pipeline import storage
+from pipeline.errors import VillaxError
 from pipeline.query.manifests import label_sets_table, mixture_tables
 from pipeline.query.sources import TABLES, Snapshot, store_root
 from pipeline.query.stats import code_counts_table
@@ -105,6 +106,21 @@ def sql(root: str | os.PathLike, query: str, **connect_kw: Any) -> pa.Table:
     con = connect(root, **connect_kw)
     try:
         return run_sql(con, query, store_root(root))
+    finally:
+        con.close()
+
+
+def run_query(root: str, sql: str, threads: int | None = None) -> pa.Table:
+    """The result of ``sql`` over ``root`` as an Arrow table; DuckDB errors become VillaxError (storage
+    failures StorageError)."""
+    con = connect(root, threads=threads)
+    try:
+        return run_sql(con, sql, root)
+    except duckdb.Error as exc:
+        names = con.sql("SELECT view_name FROM duckdb_views() WHERE NOT internal").fetchall()
+        views = ", ".join(sorted(r[0] for r in names if not r[0].startswith("_")))
+        first = str(exc).splitlines()[0]
+        raise VillaxError(f"query failed: {type(exc).__name__}: {first} (views over {root}: {views})") from None
     finally:
         con.close()
 

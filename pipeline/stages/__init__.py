@@ -1,8 +1,7 @@
-"""The stage registry. Importing this package registers every built-in stage."""
-from pipeline.stages.base import STAGES, RunContext, Stage, StageConfig, StageResult, register  # noqa: F401
-from pipeline.stages import ingest  # noqa: F401,E402
-from pipeline.stages import sample  # noqa: F401,E402
-from pipeline.stages import lam_train  # noqa: F401,E402
-from pipeline.stages import mixture  # noqa: F401,E402
-from pipeline.stages import quality  # noqa: F401,E402
-from pipeline.stages import label  # noqa: F401,E402
+"""The stage registry: one module per stage (a typed config and a thin ``run``); importing this package
+registers every built-in stage in :data:`STAGES`. What a stage is given and gives back (``RunContext``,
+``StageResult``) lives in :mod:`pipeline.engine`."""
+from pipeline.stages import ingest, label, lam_train, mixture, quality, sample
+from pipeline.stages.base import STAGES, Stage, StageConfig, register
+
+__all__ = ["STAGES", "Stage", "StageConfig", "register", "ingest", "label", "lam_train", "mixture", "quality", "sample"]

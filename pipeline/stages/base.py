@@ -10,7 +10,7 @@ from typing import ClassVar
 
 from pydantic import BaseModel, ConfigDict
 
-from pipeline.engine.context import RunContext, StageResult  # noqa: F401  (re-exported: what a stage takes and gives)
+from pipeline.engine import RunContext, StageResult
 
 
 class StageConfig(BaseModel):

@@ -15,7 +15,8 @@ from typing import Literal
 
 from pydantic import Field
 
-from pipeline.stages.base import RunContext, Stage, StageConfig, StageResult, register
+from pipeline.engine import RunContext, StageResult
+from pipeline.stages.base import Stage, StageConfig, register
 
 
 class LabelConfig(StageConfig):
@@ -60,7 +61,8 @@ class LabelStage(Stage):
 
     def run(self, config: LabelConfig, ctx: RunContext) -> StageResult:
         # Imported here, not at the top: the job loads torch, the model and Ray Data (~3 s measured), which
-        # every `villax` command would pay, since importing pipeline.stages registers this stage.
+        # every `villax` command (--help included) would pay, since importing pipeline.stages registers
+        # this stage.
         from pipeline.labeling.job import run_label
 
         return run_label(config, ctx)

@@ -3,7 +3,7 @@
 The config is every training setting of :class:`villax_models.lam.train_config.TrainConfig` (declared
 there once, with its description) plus where the mixture is and where the run goes; ``out`` may be
 a local folder or a URI (``s3://...``). The work is in ``pipeline/lam/job.py``. ``villax lam train``
-is generated from the same fields.
+is generated from the same fields (:mod:`pipeline.cli.lam`).
 
     villax lam train --root demo-workdir/root --mixture quickstart --preset tiny --out runs/lam-tiny
     villax lam train --root s3://bucket/store --mixture villax_pretrain --preset paper \\
@@ -13,11 +13,10 @@ Rerunning the same command after an interruption resumes from the newest checkpo
 """
 from __future__ import annotations
 
-import typer
 from pydantic import Field
 
-from pipeline.cli_options import config_command
-from pipeline.stages.base import RunContext, Stage, StageConfig, StageResult, register
+from pipeline.engine import RunContext, StageResult
+from pipeline.stages.base import Stage, StageConfig, register
 from villax_models.lam.train_config import TrainConfig
 
 
@@ -38,24 +37,11 @@ class LamTrainStage(Stage):
     Config = LamTrainConfig
 
     def run(self, config: LamTrainConfig, ctx: RunContext) -> StageResult:
-        # Imported here: the training job imports torch and Ray Train, which cost ~1.6 s and ~180 MB in
-        # every process that imports the stage registry (measured), most of which never train.
+        # Imported here: the training job imports torch and Ray Train, which cost ~1.6 s and ~180 MB
+        # (measured) in every process that imports the stage registry (`villax --help` included), most of
+        # which never train.
         from pipeline.lam.job import run_training
 
         return run_training(config.train_settings(), root=config.root, mixture=config.mixture, out=config.out,
                             ray_address=ctx.ray_address)
 
-
-lam_app = typer.Typer(help="Latent action model commands.", no_args_is_help=True, add_completion=False,
-                      rich_markup_mode=None)
-
-
-@lam_app.callback()
-def _group() -> None:
-    """Latent action model commands (a group even with one command, so `villax lam train` is stable)."""
-
-
-lam_app.command("train")(config_command(
-    LamTrainConfig, LamTrainStage().run, name="lam train",
-    summary="Train (or resume) the LAM on a built mixture's train shards with Ray Train; prints the result as JSON.",
-    example="villax lam train --root demo-workdir/root --mixture quickstart --preset tiny --out runs/lam-tiny"))

@@ -1,10 +1,9 @@
 """``mixture``: a mixture spec + the episode store (+ kept segments) -> WebDataset shards, stats, manifest.
 
-``villax mixture build`` is this stage (options from :class:`MixtureConfig`), added to the mixture
-sub-commands of :mod:`pipeline.mixture.cli`. Work units through the one engine, as Ray tasks: one per
-dataset (clip index and statistics, 0.5 CPU) and one per shard (1 CPU), pinned to the driver's node
-only when the store root is a local folder on a multi-node cluster. Reuse and outputs:
-:mod:`pipeline.mixture.build`.
+``villax mixture build`` is this stage (options from :class:`MixtureConfig`: :mod:`pipeline.cli.mixture`).
+Work units through the one engine, as Ray tasks: one per dataset (clip index and statistics, 0.5 CPU)
+and one per shard (1 CPU), pinned to the driver's node only when the store root is a local folder on a
+multi-node cluster. The work, its reuse and outputs: :mod:`pipeline.mixture.build`.
 
 Bad input (a dataset not ingested, without kept segments, episodes shorter than a clip, a video that
 does not decode) never stops the build: it is listed in ``details.notes`` and in the manifest's
@@ -18,16 +17,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import typer
 from pydantic import Field, model_validator
 
-from pipeline.cli_options import config_command
+from pipeline.engine import RunContext, StageResult
 from pipeline.errors import ConfigError
 from pipeline.fingerprint import bytes_digest
 from pipeline.mixture.build import build_mixture
-from pipeline.mixture.cli import mixture_app
 from pipeline.mixture.spec import load_spec, resolve_path
-from pipeline.stages.base import RunContext, Stage, StageConfig, StageResult, register
+from pipeline.stages.base import Stage, StageConfig, register
 
 
 class MixtureConfig(StageConfig):
@@ -70,18 +67,3 @@ class MixtureStage(Stage):
                                        if rep.samples_written and rep.shard_wall_s else None),
                            throughput_unit="clips/s", details=d)
 
-
-def _report(result: StageResult) -> None:
-    d = result.details
-    typer.echo(f"mixture {d['mixture']}: {d['samples']['train']} train / {d['samples']['val']} val samples; "
-               f"shards written {len(d['shards']['written'])}, reused {len(d['shards']['reused'])}; "
-               f"clip indices built {d['clip_index']['built']}, reused {d['clip_index']['reused']}")
-    for n in d["notes"]:
-        typer.echo(f"note: {n}")
-    typer.echo(f"manifest: {d['manifest']}")
-
-
-mixture_app.command("build")(config_command(
-    MixtureConfig, lambda config, ctx: MixtureStage().run(config, ctx), name="mixture build", report=_report,
-    summary="Build the shards, statistics and manifest (the `mixture` stage).",
-    example="villax mixture build --spec my_mix.yaml --root /data/store"))

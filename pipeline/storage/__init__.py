@@ -9,10 +9,36 @@ Infrastructure failures surface as :class:`StorageError` after retries, never as
 """
 from pipeline.storage.cache import local_copy, local_tree
 from pipeline.storage.errors import StorageError, is_infrastructure
-from pipeline.storage.fs import (atomic_local_path, atomic_output, basename, call, copy_tree, delete, delete_tree,
-                                 exists, filesystem, info, is_remote, is_temporary, join, list_dirs, list_files,
-                                 list_sizes, makedirs, open_input_file, parent, read_bytes, read_range, read_text,
-                                 size, tmp_name, upload, write_bytes, write_text, write_with)
+from pipeline.storage.fs import (
+    atomic_local_path,
+    atomic_output,
+    basename,
+    call,
+    copy_tree,
+    delete,
+    delete_tree,
+    exists,
+    filesystem,
+    info,
+    is_remote,
+    is_temporary,
+    join,
+    list_dirs,
+    list_files,
+    list_sizes,
+    makedirs,
+    open_input_file,
+    parent,
+    read_bytes,
+    read_range,
+    read_text,
+    size,
+    tmp_name,
+    upload,
+    write_bytes,
+    write_text,
+    write_with,
+)
 
 __all__ = ["StorageError", "is_infrastructure", "call", "is_remote", "filesystem", "join", "parent", "basename",
            "info", "exists", "size", "list_files", "list_sizes", "list_dirs", "read_bytes", "read_text",

@@ -17,7 +17,7 @@ import fcntl
 import hashlib
 import os
 import tempfile
-from typing import Iterator
+from collections.abc import Iterator
 
 import pyarrow.fs as pafs
 

@@ -20,19 +20,19 @@ Through this module, best of 5 interleaved runs [load 3]; "store" = encode_mp4 o
 and all frames, 4 alternating runs [load 8-12]: 3000-frame store file PyAV 1.7-5.1 s vs decord
 3.2-10.7 s; 640x480 PyAV 1.1-1.8 s vs decord 3.7-7.7 s. So a full sequential decode goes to PyAV with
 ``thread_type="AUTO"`` (faster raw and far less hurt by a busy machine; ``read_frames`` of all frames
-is bound by writing the big output array, ``iter_frames`` avoids it). Chosen ``indices`` go to decord,
-the design card's choice: it seeks to the keyframe before each wanted frame, so indices spread over a
+is bound by writing the big output array, ``iter_frames`` avoids it). Chosen ``indices`` go to decord:
+it seeks to the keyframe before each wanted frame, so indices spread over a
 long video cost ~one GOP each (6x faster than decoding through, last row); inside one short window
 PyAV is as fast or faster (decord indexes the whole file on open), a loss small enough to keep the
 rule simple. Whatever decord cannot open or decode (AV1 in this decord build, a frame count that
-disagrees with the packet index, decord not installed) falls back to PyAV, and the other way round;
+disagrees with the packet index) falls back to PyAV, and the other way round;
 ``DecodedFrames.decoder`` names the one that served and ``fallback_reason`` says why.
 """
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Iterator, Sequence
 
 import av  # noqa: F401  (before decord, always: see _decord())
 import cv2
@@ -141,11 +141,10 @@ class _DecoderFailed(Exception):
 def _decord():
     """decord, imported on first use. Not at the top of the file, on purpose: decord bundles its own FFmpeg
     libraries, and when they load before PyAV's, PyAV's libvpx-vp9 encoder fails to open (avcodec_open2
-    returns EINVAL; measured with this environment's wheels). Importing it after PyAV avoids the clash."""
-    try:
-        import decord
-    except ImportError as exc:   # no wheel for this platform: PyAV serves every read
-        raise _DecoderFailed(f"decord is not installed ({exc})") from None
+    returns EINVAL; measured with this environment's wheels). Importing it after PyAV avoids the clash,
+    and processes that only encode never load the second FFmpeg."""
+    import decord
+
     return decord
 
 
@@ -260,7 +259,7 @@ def _read_pyav(src: _Src, want, start_s, end_s, size) -> DecodedFrames:
         capacity = len(wanted)
     buf, times, got, fps, n = _Buffer(capacity), [], [], 0.0, 0
     if last != -1:
-        for i, t, frame, fps in _decode_clip(src, start_s, end_s):
+        for i, t, frame, fps in _decode_clip(src, start_s, end_s):  # noqa: B007  (the last fps is returned)
             n = i + 1
             if wanted is None or i in wanted:
                 buf.add(_resize(frame.to_ndarray(format="rgb24"), size))
@@ -308,7 +307,7 @@ class FrameStream:
         if n == 0:
             raise _empty_clip(self.uri, start_s, end_s)
 
-    def __iter__(self) -> "FrameStream":
+    def __iter__(self) -> FrameStream:
         return self
 
     def __next__(self) -> tuple[int, np.ndarray]:
@@ -317,7 +316,7 @@ class FrameStream:
     def close(self) -> None:
         self._gen.close()
 
-    def __enter__(self) -> "FrameStream":
+    def __enter__(self) -> FrameStream:
         return self
 
     def __exit__(self, *exc) -> None:

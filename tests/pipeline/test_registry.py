@@ -5,8 +5,10 @@ from pipeline.registry import load_registry
 
 PAPER_TABLE = ["fractal20220817_data", "agibot_world_beta", "kuka", "bridge", "taco_play", "jaco_play",
                "berkeley_autolab_ur5", "language_table", "stanford_hydra_dataset_converted_externally_to_rlds",
-               "nyu_franka_play_dataset_converted_externally_to_rlds", "furniture_bench_dataset_converted_externally_to_rlds",
-               "austin_sailor_dataset_converted_externally_to_rlds", "austin_sirius_dataset_converted_externally_to_rlds",
+               "nyu_franka_play_dataset_converted_externally_to_rlds",
+               "furniture_bench_dataset_converted_externally_to_rlds",
+               "austin_sailor_dataset_converted_externally_to_rlds",
+               "austin_sirius_dataset_converted_externally_to_rlds",
                "bc_z", "dlr_edan_shared_control_converted_externally_to_rlds", "cmu_stretch", "fmb", "dobbe", "droid",
                "ego4d", "egopat3d", "egtea_gaze_plus", "epic_kitchens_100", "ho_cap", "hoi4d", "holoassist", "rh20t",
                "something_something_v2"]
@@ -29,13 +31,15 @@ def test_control_hz_and_derived_stride(dataset, hz, k):
 
 def test_user_registry_adds_datasets_and_errors_name_file_and_field(tmp_path):
     f = tmp_path / "mine.yaml"
-    f.write_text("datasets:\n  - {dataset_id: my_arm, index: 5000, kind: robot, source_format: mcap, control_hz: 20, embodiment: x, stride: 4}\n")
+    arm = "dataset_id: my_arm, kind: robot, source_format: mcap, embodiment: x"
+    f.write_text(f"datasets:\n  - {{{arm}, index: 5000, control_hz: 20, stride: 4}}\n")
     reg = load_registry([f])
     assert reg.get("my_arm").frame_stride == 4
-    f.write_text("datasets:\n  - {dataset_id: my_arm, index: 0, kind: robot, source_format: mcap, control_hz: 20, embodiment: x}\n")
-    with pytest.raises(ConfigError, match=r"mine.yaml: field 'my_arm.index': index 0 is already used by 'fractal20220817_data'"):
+    f.write_text(f"datasets:\n  - {{{arm}, index: 0, control_hz: 20}}\n")
+    with pytest.raises(ConfigError,
+                       match=r"mine.yaml: field 'my_arm.index': index 0 is already used by 'fractal20220817_data'"):
         load_registry([f])
-    f.write_text("datasets:\n  - {dataset_id: my_arm, index: 5001, kind: robot, source_format: mcap, control_hz: -1, embodiment: x}\n")
+    f.write_text(f"datasets:\n  - {{{arm}, index: 5001, control_hz: -1}}\n")
     with pytest.raises(ConfigError, match=r"datasets\[0\] \(my_arm\).control_hz"):
         load_registry([f])
     f.write_text("datasets: [\n")

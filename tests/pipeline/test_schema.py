@@ -7,7 +7,8 @@ import pytest
 from pipeline import schema
 from pipeline.errors import SchemaError
 
-ALL = ["episode", "step", "quarantine", "quality", "segment", "shard_sample", "latent_label", "mixture_manifest", "run_record"]
+ALL = ["episode", "step", "quarantine", "quality", "segment", "shard_sample", "latent_label", "mixture_manifest",
+       "run_record"]
 
 
 @pytest.mark.parametrize("sid", ALL)
@@ -51,7 +52,8 @@ def test_errors_name_source_column_and_problem(tmp_path):
     with pytest.raises(SchemaError, match="column 'timestamp': missing"):
         schema.validate(t, "step", "f.parquet")
     t = schema.table_from_rows(_step_rows(), "step", "src")
-    t = t.set_column(t.schema.get_field_index("dataset_id"), pa.field("dataset_id", pa.string()), pa.array([None, "d", "d"]))
+    t = t.set_column(t.schema.get_field_index("dataset_id"), pa.field("dataset_id", pa.string()),
+                     pa.array([None, "d", "d"]))
     with pytest.raises(SchemaError, match="1 null value"):
         schema.validate(t, "step", "f.parquet")
 
@@ -62,7 +64,8 @@ def test_reader_accepts_older_minor_and_refuses_newer(tmp_path, monkeypatch):
     pq.write_table(t.replace_schema_metadata({b"villax.schema": b"step", b"villax.schema_version": b"1.0"}), uri)
     # Pretend the code moved on to 1.1 with an added nullable column: the 1.0 file still reads.
     base = schema.load("step")
-    newer = schema.VersionedSchema("step", "1.1", base.arrow.append(pa.field("speed", pa.float32(), nullable=True)), {"speed": "1.1"})
+    speed = pa.field("speed", pa.float32(), nullable=True)
+    newer = schema.VersionedSchema("step", "1.1", base.arrow.append(speed), {"speed": "1.1"})
     monkeypatch.setattr(schema, "load", lambda sid: newer if sid == "step" else base)
     got = schema.read(uri, "step")
     assert got.column("speed").null_count == 3

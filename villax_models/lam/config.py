@@ -84,7 +84,7 @@ class LamConfig(BaseModel):
     loss_weight_vq: float = 1.0
 
     @model_validator(mode="after")
-    def _derive_and_check(self) -> "LamConfig":
+    def _derive_and_check(self) -> LamConfig:
         def need(ok: bool, field: str, why: str) -> None:
             if not ok:
                 raise ValueError(f"LamConfig.{field}: {why}")
@@ -122,7 +122,7 @@ class LamConfig(BaseModel):
         return (self.d_t - 1) * self.max_stride + 1
 
     @classmethod
-    def preset(cls, name: str, **overrides: Any) -> "LamConfig":
+    def preset(cls, name: str, **overrides: Any) -> LamConfig:
         """`LamConfig.preset("tiny" | "small" | "paper", **overrides)`."""
         if name not in PRESETS:
             raise ValueError(f"unknown LamConfig preset {name!r}; choose from {sorted(PRESETS)}")

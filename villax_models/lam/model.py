@@ -55,7 +55,7 @@ class LatentActionModel(nn.Module):
         return self.proprio_fdm is not None
 
     @classmethod
-    def from_pretrained(cls, path: str | os.PathLike, strict: bool = True) -> "LatentActionModel":
+    def from_pretrained(cls, path: str | os.PathLike, strict: bool = True) -> LatentActionModel:
         """Load `path` (holding model_config.json) or `path/lam/`; strict; raises CheckpointError.
 
         ``strict`` exists for call compatibility with the release's signature; only True is accepted

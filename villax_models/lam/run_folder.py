@@ -59,7 +59,7 @@ class RunFolder:
     path: str
 
     @classmethod
-    def at(cls, out: str, filesystem: pafs.FileSystem | None = None) -> "RunFolder":
+    def at(cls, out: str, filesystem: pafs.FileSystem | None = None) -> RunFolder:
         if is_remote(out):
             fs = filesystem or pafs.FileSystem.from_uri(out)[0]
             return cls(out.rstrip("/"), fs, out.split("://", 1)[1].rstrip("/"))
@@ -77,7 +77,7 @@ class RunFolder:
     def uri_of(self, *parts: str) -> str:
         return posixpath.join(self.uri, *parts) if parts else self.uri
 
-    def split(self) -> tuple["RunFolder", str]:
+    def split(self) -> tuple[RunFolder, str]:
         """(the parent folder, this folder's name)."""
         return (RunFolder(posixpath.dirname(self.uri), self.fs, posixpath.dirname(self.path)),
                 posixpath.basename(self.path))

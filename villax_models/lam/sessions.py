@@ -7,7 +7,8 @@ import contextlib
 import os
 import shutil
 import tempfile
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 import ray.train
 import ray.train.torch

@@ -17,7 +17,7 @@ All windows of one plan have the same length L = min(T, d_t).
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 

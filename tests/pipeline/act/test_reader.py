@@ -51,8 +51,10 @@ def _norm(x, st):
     return (x - np.asarray(st["mean"], np.float32)) / np.maximum(np.asarray(st["std"], np.float32), 1e-6)
 
 
-def check_sample(s: dict, env: dict, cfg: ActConfig = ActConfig(), stats: dict | None = None, dims=(4, 3)) -> None:
-    """Every element of one sample against the factory's tables."""
+def check_sample(s: dict, env: dict, cfg: ActConfig | None = None, stats: dict | None = None, dims=(4, 3)) -> None:
+    """Every element of one sample against the factory's tables (``cfg``: the reader's settings, default ones
+    if None)."""
+    cfg = cfg or ActConfig()
     w, reg = env["world"], REG
     ds = s["dataset_id"]
     spec, r = w.specs[ds], reg.get(ds)

@@ -6,8 +6,17 @@ import json
 import pytest
 
 from pipeline import storage
-from pipeline.engine import (Counts, InProcess, RayTasks, ReconcileError, UnitFailed, UnitLedger, UnitOutcome,
-                             WorkUnit, run_units)
+from pipeline.engine import (
+    Counts,
+    InProcess,
+    RayTasks,
+    ReconcileError,
+    UnitFailed,
+    UnitLedger,
+    UnitOutcome,
+    WorkUnit,
+    run_units,
+)
 from pipeline.fingerprint import fingerprint, stable_id
 
 

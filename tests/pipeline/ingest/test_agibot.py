@@ -5,9 +5,12 @@ import json
 import os
 import pickle
 
+import h5py
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
+from pipeline import video
 from pipeline.errors import BadInput, ConfigError
 from pipeline.fixtures import agibot as fx
 from pipeline.ingest.agibot import AgibotReader, quat_xyzw_to_euler, timestamps_to_seconds
@@ -84,8 +87,6 @@ def test_fill_from_state_at_non_indexed_frames(dataset):
 
 
 def test_empty_end_index_falls_back_to_joint_index(tmp_path):
-    import h5py
-
     truth = fx.write_agibot(tmp_path, episodes={327: [9]}, cameras=("head_color",), num_steps=10)
     raw = truth["327/9"].raw
     idx = np.arange(0, 10, 2)
@@ -102,8 +103,6 @@ def test_empty_end_index_falls_back_to_joint_index(tmp_path):
 
 
 def test_video_frames_decode_to_fixture(dataset):
-    from pipeline import video
-
     root, truth = dataset
     ep = _read_one(AgibotReader(_spec()), f"{root}#352/700001")
     dec = video.read_frames(ep.videos["head_color"].uri)
@@ -113,8 +112,6 @@ def test_video_frames_decode_to_fixture(dataset):
 
 
 def test_misspelled_label_info_and_quaternion_layout(tmp_path):
-    from scipy.spatial.transform import Rotation
-
     truth = fx.write_agibot(tmp_path, episodes={410: [1]}, cameras=("head_color",), misspell_label=True)
     t = truth["410/1"]
     reader = AgibotReader(_spec({"state": ["state/end/position", {"key": "state/end/orientation", "kind": "quat_xyzw"},

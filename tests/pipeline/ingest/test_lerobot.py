@@ -3,10 +3,12 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 
 import numpy as np
 import pytest
 
+from pipeline import video
 from pipeline.errors import BadInput, ConfigError
 from pipeline.fixtures import lerobot as fx
 from pipeline.ingest.lerobot import LerobotReader
@@ -55,8 +57,6 @@ def test_round_trip(dataset):
 
 @pytest.mark.parametrize("dataset", ["v3.0"], indirect=True)
 def test_v3_clips_decode_to_their_episode(dataset):
-    from pipeline import video
-
     root, truth, version = dataset
     reader = LerobotReader(_spec())
     t = truth[1]                                  # second episode of file-000: from_timestamp > 0
@@ -85,8 +85,6 @@ def test_image_features_become_frames(tmp_path):
 
 
 def test_reader_pickles(dataset):
-    import pickle
-
     root, truth, _ = dataset
     reader = LerobotReader(_spec())
     reader.list_units(str(root))                    # fills the metadata cache

@@ -15,17 +15,20 @@ import struct
 import subprocess
 import sys
 import textwrap
+import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from pipeline.errors import BadInput, ConfigError
-from pipeline.fixtures.rlds import corrupt_tfrecord, fixture_episodes, record_offsets, write_rlds
+from pipeline.fixtures.rlds import corrupt_tfrecord, record_offsets, write_rlds
+from pipeline.fixtures.rlds_episodes import fixture_episodes
 from pipeline.ingest.base import RawEpisode
 from pipeline.ingest.rlds import RldsReader
 from pipeline.ingest.rlds_standardize import decode_zlib_float32
-from pipeline.ingest.tfrecord import _crc32c_numpy, _crc_reg_py, crc32c, masked_crc32c
+from pipeline.ingest.tfrecord import _crc_reg_py, crc32c, masked_crc32c
 from pipeline.registry import DatasetSpec, load_registry
 
 REAL_BRIDGE = Path(__file__).resolve().parents[3].parent / "shared/data/rlds/bridge_dataset/1.0.0"
@@ -69,15 +72,8 @@ def stack(steps, *path):
 
 
 def euler(q):
-    """Quaternion x, y, z, w -> roll, pitch, yaw: scipy when installed, else via the rotation matrix."""
-    try:
-        from scipy.spatial.transform import Rotation
-    except ImportError:
-        x, y, z, w = (np.asarray(q) / np.linalg.norm(q, axis=1, keepdims=True)).T
-        r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
-        r10, r00 = 2 * (x * y + w * z), 1 - 2 * (y * y + z * z)
-        return np.stack([np.arctan2(r21, r22), -np.arcsin(r20), np.arctan2(r10, r00)], axis=1)
-    return Rotation.from_quat(q).as_euler("xyz")          # extrinsic xyz = roll, pitch, yaw
+    """Quaternion x, y, z, w -> roll, pitch, yaw (scipy: extrinsic xyz)."""
+    return Rotation.from_quat(q).as_euler("xyz")
 
 
 def rel2abs(cmd):
@@ -260,7 +256,7 @@ def _records(path):
 
 
 _HIDE_TF = {
-    # what the brief asks: TensorFlow blocked through sys.modules (tfds/etils would misread this entry as
+    # reading RLDS needs no TensorFlow: TensorFlow blocked through sys.modules (tfds/etils would misread this entry as
     # "TF loaded"; the reader sets it aside while tfds builds its feature objects)
     "sys_modules_none": 'sys.modules["tensorflow"] = None',
     # TF installed but unimportable (as in a venv without it): an import hook that fails every tensorflow import
@@ -454,7 +450,7 @@ def test_crc32c():
     rng = np.random.default_rng(0)
     for n in (0, 1, 5, 4095, 4096, 70001):
         data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
-        assert _crc32c_numpy(data) == _crc_reg_py(data, 0xFFFFFFFF) ^ 0xFFFFFFFF
+        assert crc32c(data) == _crc_reg_py(data, 0xFFFFFFFF) ^ 0xFFFFFFFF
     # the masked CRC of a real TFRecord header matches the stored one
     shard = next(REAL_BRIDGE.glob("*.tfrecord*"), None)
     if shard is not None:
@@ -463,8 +459,6 @@ def test_crc32c():
 
 
 def test_zlib_float32_decode():
-    import zlib
-
     raw = np.array([zlib.compress(np.arange(7, dtype=np.float32).tobytes())] * 2, dtype=object)
     np.testing.assert_array_equal(decode_zlib_float32(raw, 2), np.tile(np.arange(7, dtype=np.float32), (2, 1)))
     floats = np.ones((2, 7), np.float32)

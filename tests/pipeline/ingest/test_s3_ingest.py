@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from pipeline import storage
+from pipeline.engine import RunContext
 from pipeline.errors import BadInput
 from pipeline.fixtures.agibot import write_agibot
 from pipeline.fixtures.lerobot import write_lerobot_v3, write_lerobot_v21
@@ -23,7 +24,6 @@ from pipeline.fixtures.video import damage_file, write_egocentric_dataset
 from pipeline.frames import read_episode_frames
 from pipeline.ingest import reader_for
 from pipeline.registry import load_registry
-from pipeline.stages import RunContext
 from pipeline.stages.ingest import IngestConfig, IngestStage
 from pipeline.store import EpisodeStore
 from tests.pipeline.ingest.s3util import episode_rows, step_rows, upload_tree

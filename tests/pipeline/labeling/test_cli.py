@@ -1,4 +1,5 @@
-"""``villax label`` command-line behaviour that needs no Ray: option parsing and the bad-checkpoint error."""
+"""``villax label`` command-line behaviour that needs no Ray: options generated from LabelConfig, their
+parsing, and the bad-checkpoint error."""
 from __future__ import annotations
 
 import json
@@ -8,19 +9,33 @@ import sys
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 
+from pipeline.cli import app as villax
+from pipeline.cli.options import build_config
 from pipeline.errors import ConfigError
-from pipeline.labeling.cli import parse_phases
+from pipeline.stages.label import LabelConfig
 
 REPO = Path(__file__).resolve().parents[3]
 
 
-def test_parse_phases():
-    assert parse_phases(None) is None and parse_phases([]) is None
-    assert parse_phases(["0,2", "1"]) == [0, 1, 2]
-    assert parse_phases(["all"]) == "all"
-    with pytest.raises(ConfigError):
-        parse_phases(["one"])
+def _label_config(**options) -> LabelConfig:
+    return build_config(LabelConfig, dict(checkpoint="c", root="r", label_set="s", **options), "villax label")
+
+
+def test_every_field_is_an_option_and_phases_parse():
+    help_text = CliRunner().invoke(villax, ["label", "--help"], terminal_width=200).output
+    for name in LabelConfig.model_fields:
+        assert "--" + name.replace("_", "-") in help_text, name
+    assert _label_config().phases is None
+    assert _label_config(phases=["0,2", "1"]).phases == [0, 2, 1]      # the plan sorts and de-duplicates
+    assert _label_config(phases=["2"]).phases == [2]
+    assert _label_config(phases=["all"]).phases == "all"
+    assert _label_config(datasets=["a,b", "c"]).datasets == ["a", "b", "c"]
+    with pytest.raises(ConfigError, match="villax label: field '--phases'"):
+        _label_config(phases=["one"])
+    with pytest.raises(ConfigError, match="villax label: field '--mode'"):
+        _label_config(mode="slow")
 
 
 def test_checkpoint_that_does_not_load_is_one_error_line(tmp_path):

@@ -22,7 +22,7 @@ def ckpt(tmp_path_factory):
 
 def _label(labeler, seqs, full, mode, max_chunk_frames=256, check=False):
     rows = []
-    for s, f in zip(seqs, full):
+    for s, f in zip(seqs, full, strict=True):
         small = np.stack([resize_frame(x, labeler.cfg.resolution) for x in f])
         rows += rows_from_frames("d", f"u{s.episode_id}", s, small, mode, labeler.cfg.d_t, max_chunk_frames, check)
     out = labeler.label(pa.Table.from_pylist(rows, schema=ROW_SCHEMA)).to_pylist()
@@ -51,7 +51,7 @@ def test_exact_equals_idm_on_full_resolution_frames(ckpt):
     full = [make_frames(20 + i, s.n_frames, 40, 52) for i, s in enumerate(seqs)]
     for max_chunk in (256, 5):  # whole sequences, and chunks of 5 frames (windows split across rows)
         got = _label(labeler, seqs, full, "exact", max_chunk_frames=max_chunk)
-        for s, f, (t, codes, vec, tok, parts) in zip(seqs, full, got):
+        for s, f, (t, codes, vec, tok, parts) in zip(seqs, full, got, strict=True):
             ref = model.idm(torch.from_numpy(f), return_dict=True)
             assert t.tolist() == list(s.frames)[:-1]
             assert np.array_equal(codes, ref["indices"][0].numpy())
@@ -67,7 +67,7 @@ def test_fast_mode_agreement_is_reported(ckpt):
     full = [make_frames(40 + i, s.n_frames, 32, 32) for i, s in enumerate(seqs)]
     got = _label(labeler, seqs, full, "fast", check=True)
     d_t = labeler.cfg.d_t
-    for s, f, (t, codes, _, _, parts) in zip(seqs, full, got):
+    for s, f, (t, codes, _, _, parts) in zip(seqs, full, got, strict=True):
         ref = labeler.model.idm(torch.from_numpy(f), return_dict=True)["indices"][0].numpy()
         assert t.tolist() == list(range(s.n_frames - 1))
         # the first d_t - 1 transitions use the same window in both modes

@@ -24,10 +24,10 @@ import ray
 import torch
 
 from pipeline import schema, storage
+from pipeline.engine import RunContext
 from pipeline.labeling import label_files, quarantine_files
 from pipeline.labeling.writer import COMMIT_DELAY_ENV
 from pipeline.layout import StoreLayout
-from pipeline.stages import RunContext
 from pipeline.stages.label import LabelConfig, LabelStage
 from tests.pipeline.labeling.factory import build_store, tiny_checkpoint
 

@@ -16,13 +16,12 @@ import pyarrow as pa
 import pytest
 
 from pipeline import schema, storage
-from pipeline.engine import UnitFailed
+from pipeline.engine import RunContext, UnitFailed
 from pipeline.errors import VillaxError
 from pipeline.labeling import checkpoint, job, label_files, manifest, quarantine_files
 from pipeline.labeling.checkpoint import checkpoint_hash
 from pipeline.labeling.labelset import ledger
 from pipeline.labeling.writer import COMMIT_DELAY_ENV
-from pipeline.stages import RunContext
 from pipeline.stages.label import LabelConfig, LabelStage
 from tests.pipeline.labeling.factory import build_store, tiny_checkpoint
 

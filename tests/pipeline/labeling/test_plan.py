@@ -56,7 +56,7 @@ def test_plan_units_deterministic_and_short_segments_not_eligible():
     # another fingerprint input (e.g. another checkpoint) changes fingerprints, never unit ids
     p3 = plan_dataset("d", segs, eps, stride=3, phases=[0, 2], episodes_per_unit=2, fingerprint_extra={"x": 1})
     assert [u.unit_id for u in p3.units] == [u.unit_id for u in p1.units]
-    assert all(a.fingerprint != b.fingerprint for a, b in zip(p1.units, p3.units))
+    assert all(a.fingerprint != b.fingerprint for a, b in zip(p1.units, p3.units, strict=True))
 
 
 def test_missing_episode_is_planned_for_quarantine():

@@ -10,11 +10,12 @@ import torch
 from typer.testing import CliRunner
 
 from pipeline import storage
-from pipeline.errors import ConfigError
+from pipeline.cli.lam import app as lam_app
+from pipeline.engine import RunContext
 from pipeline.lam.job import training_data
 from pipeline.layout import StoreLayout
-from pipeline.stages import STAGES, RunContext
-from pipeline.stages.lam_train import LamTrainConfig, lam_app
+from pipeline.stages import STAGES
+from pipeline.stages.lam_train import LamTrainConfig
 from tests.villax_models.lam.training_checks import same_weights, strip_timing, tb_scalars
 from villax_models.lam.run_folder import STATE_FILE
 from villax_models.lam.train import checkpoint_step, latest_checkpoint, read_metrics, train_local
@@ -61,7 +62,7 @@ def test_cli_trains_on_a_real_mixture_like_the_in_process_loop(tmp_path_factory,
                                       RunContext(workdir=str(tmp_path)))
     assert again.details["checkpoint"] == os.path.join(out, "final") and again.details["resumed_from_step"] == 24
     bad = CliRunner().invoke(lam_app, ["train", "--mixture", "nope", "--root", root, "--out", str(tmp_path / "x")])
-    assert bad.exit_code == 1 and isinstance(bad.exception, ConfigError) and "not built" in str(bad.exception)
+    assert bad.exit_code == 1 and "not built" in bad.output and bad.output.startswith("error: ")
 
 
 def test_object_store_run_resumes_exactly_from_the_store(tmp_path, s3_root):

@@ -10,11 +10,11 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from pipeline.cli.mixture import app as mixture_app
 from pipeline.errors import ConfigError
 from pipeline.layout import MixtureLayout, StoreLayout
 from pipeline.mixture import edit
 from pipeline.mixture.build import build_mixture
-from pipeline.mixture.cli import mixture_app
 from pipeline.mixture.draws import episode_selected, split_of
 from pipeline.mixture.reader import mixture_dataset
 from pipeline.mixture.spec import load_spec

@@ -1,7 +1,7 @@
 import yaml
 from typer.testing import CliRunner
 
-from pipeline.mixture.cli import mixture_app
+from pipeline.cli.mixture import app as mixture_app
 from pipeline.mixture.spec import load_spec
 from pipeline.registry import load_registry
 

@@ -7,8 +7,8 @@ import re
 
 from PIL import Image
 
+from pipeline.engine import RunContext
 from pipeline.quality.report import render_report
-from pipeline.stages import RunContext
 from pipeline.stages.quality import QualityStage, QualityStageConfig
 from tests.pipeline.quality.helpers import build_store
 

@@ -17,14 +17,12 @@ import pytest
 from typer.testing import CliRunner
 
 from pipeline import storage
+from pipeline.cli import app as villax
 from pipeline.engine import WorkUnit
 from pipeline.labeling import labelset
 from pipeline.layout import StoreLayout
-from pipeline.query import connect, open_labels
-from pipeline.query.cli import app as query_app
-from pipeline.query.cli import run_query
+from pipeline.query import connect, open_labels, run_query
 from pipeline.query.label_probe import load_probe_data
-from pipeline.query.labels_cli import labels_app
 from pipeline.query.stats import code_stats
 from pipeline.query.views import run_sql
 from pipeline.storage import StorageError
@@ -77,8 +75,8 @@ def test_s3_query_downloads_nothing(doc_root, doc_root_s3, tmp_path):
     dead = "http://127.0.0.1:9"
     env = {**os.environ, "HOME": str(tmp_path), "NO_PROXY": "127.0.0.1,localhost", "no_proxy": "127.0.0.1,localhost",
            **{k: dead for k in ("HTTP_PROXY", "HTTPS_PROXY", "ALL_PROXY", "http_proxy", "https_proxy", "all_proxy")}}
-    res = subprocess.run([sys.executable, "-m", "pipeline.query.cli", "--root", doc_root_s3, "--format", "json", sql],
-                         env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
+    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "query", "--root", doc_root_s3, "--format", "json",
+                          sql], env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout) == run_query(doc_root, sql).to_pylist()
     con = connect(doc_root_s3)
@@ -184,8 +182,7 @@ def test_shell_examples(where, tmp_path, request):
                 assert argv[0] == "villax", line
                 if where == "s3" and argv[1:3] == ["labels", "probe"]:
                     continue
-                sub = {"query": query_app, "labels": labels_app}[argv[1]]
-                res = runner.invoke(sub, argv[2:])
+                res = runner.invoke(villax, argv[1:])
                 assert res.exit_code == 0, f"{line}\n{res.output}\n{res.exception!r}"
                 if argv[1:3] == ["labels", "probe"]:          # the comparison prints side by side
                     assert "lam-v3 (vectors)" in res.output and "lam-v2 (vectors)" in res.output

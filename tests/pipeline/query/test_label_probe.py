@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 
 from pipeline.errors import VillaxError
-from pipeline.query.label_probe import (ProbeConfig, format_comparison, load_probe_data, run_probe, split_by_episode,
-                                        train_probe, transition_actions)
+from pipeline.query.label_probe import (
+    ProbeConfig,
+    format_comparison,
+    load_probe_data,
+    run_probe,
+    split_by_episode,
+    train_probe,
+    transition_actions,
+)
 from tests.pipeline.query import factory as F
 
 N_EP, EP_LEN, DA = 16, 40, 3
@@ -101,7 +108,7 @@ def test_probe_beats_baseline_only_with_informative_latents(probe_root):
     codes = run_probe(root, "codes", "bridge", ProbeConfig(steps=400, hidden=64, seed=0, features="onehot"))
     assert good.n_val > 0 and good.episodes_val >= 1 and good.n_train + good.n_val == N_EP * (EP_LEN - probe_root["K"])
     # tokens encode the whole action: far below the baseline on every dimension
-    assert all(g < 0.5 * b for g, b in zip(good.l1, good.baseline_l1)), (good.l1, good.baseline_l1)
+    assert all(g < 0.5 * b for g, b in zip(good.l1, good.baseline_l1, strict=True)), (good.l1, good.baseline_l1)
     # codes quantise dims 0 and 1 (bin width 1/8: L1 <= ~1/16 + fit), dim 2 is not encoded
     assert codes.l1[0] < 0.5 * codes.baseline_l1[0] and codes.l1[1] < 0.5 * codes.baseline_l1[1]
     assert codes.l1[2] > 0.8 * codes.baseline_l1[2]

@@ -11,7 +11,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from pipeline.query.labels_cli import labels_app
+from pipeline.cli.labels import app as labels_app
 from pipeline.query.report import build_report
 from pipeline.query.report_page import episode_frames as _frames
 from tests.pipeline.query import factory as F

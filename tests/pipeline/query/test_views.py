@@ -14,15 +14,24 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
+from pipeline.cli import app as villax
 from pipeline.engine import Counts, UnitOutcome, WorkUnit, commit_unit
 from pipeline.errors import VillaxError
 from pipeline.labeling import labelset
-from pipeline.query import (connect, list_label_sets, open_episodes, open_label_codes, open_labels, open_quality,
-                            open_segments, open_steps, sql)
-from pipeline.query.cli import app, run_query
+from pipeline.query import (
+    connect,
+    list_label_sets,
+    open_episodes,
+    open_label_codes,
+    open_labels,
+    open_quality,
+    open_segments,
+    open_steps,
+    run_query,
+    sql,
+)
 from pipeline.query.stats import code_stats, perplexity, usage
 from tests.pipeline.query import factory as F
-
 
 # The tiny set by hand: bridge pos0 {1: 2, 4: 1}, pos1 {2: 2, 3: 1}; demo_ego pos0 {1: 1, 0: 1}, pos1 {2: 1, 0: 1}
 TINY_HIST = {("bridge", 0, 1): 2, ("bridge", 0, 4): 1, ("bridge", 1, 2): 2, ("bridge", 1, 3): 1,
@@ -141,18 +150,18 @@ def test_query_cli_formats(world):
     runner = CliRunner()
     q = ("SELECT dataset_id, count(*) AS n, list(t ORDER BY t) AS ts FROM labels WHERE label_set = 'tiny' "
          "GROUP BY ALL ORDER BY 1")
-    res = runner.invoke(app, ["--root", world["root"], "--format", "json", q])
+    res = runner.invoke(villax, ["query", "--root", world["root"], "--format", "json", q])
     assert res.exit_code == 0, res.output
     assert json.loads(res.output) == [{"dataset_id": "bridge", "n": 3, "ts": [0, 1, 5]},
                                       {"dataset_id": "demo_ego", "n": 2, "ts": [0, 4]}]
-    res = runner.invoke(app, ["--root", world["root"], "--format", "csv", q])
+    res = runner.invoke(villax, ["query", "--root", world["root"], "--format", "csv", q])
     assert list(csv.reader(io.StringIO(res.output))) == [["dataset_id", "n", "ts"], ["bridge", "3", "[0, 1, 5]"],
                                                         ["demo_ego", "2", "[0, 4]"]]
-    res = runner.invoke(app, ["--root", world["root"], q])
+    res = runner.invoke(villax, ["query", "--root", world["root"], q])
     assert res.exit_code == 0 and "bridge" in res.output and "2 row(s)" in res.output
     with pytest.raises(VillaxError, match="query failed.*views over"):
         run_query(world["root"], "SELECT * FROM no_such_view")
-    res = runner.invoke(app, ["--root", world["root"], "--format", "xml", q])
+    res = runner.invoke(villax, ["query", "--root", world["root"], "--format", "xml", q])
     assert res.exit_code != 0
 
 

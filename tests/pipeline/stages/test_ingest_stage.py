@@ -6,14 +6,13 @@ import numpy as np
 import pytest
 
 from pipeline import storage
-from pipeline.engine import UnitFailed
+from pipeline.engine import RunContext, UnitFailed
 from pipeline.errors import ConfigError
 from pipeline.fixtures.rlds import corrupt_tfrecord, record_offsets, write_rlds
 from pipeline.frames import read_episode_frames
+from pipeline.ingest import job as ingest_job
 from pipeline.ingest.rlds import RldsReader
 from pipeline.registry import load_registry
-from pipeline.stages import RunContext
-from pipeline.stages import ingest as ingest_stage
 from pipeline.stages.ingest import IngestConfig, IngestStage
 from pipeline.stages.sample import SampleConfig, SampleStage
 from pipeline.store import EpisodeStore
@@ -105,7 +104,7 @@ def test_an_outage_fails_the_unit_loudly_and_a_rerun_completes(demo_source, s3_s
         if not paused:
             paused.append(unit.key)
             s3_server.pause()
-    monkeypatch.setattr(ingest_stage, "_warn_unexpected", outage_after_first_unit)
+    monkeypatch.setattr(ingest_job, "warn_unexpected", outage_after_first_unit)
     try:
         with pytest.raises(UnitFailed) as ei:
             run(root)

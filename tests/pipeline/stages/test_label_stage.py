@@ -10,13 +10,13 @@ import pytest
 import torch
 
 from pipeline import schema, storage, video
+from pipeline.engine import RunContext
 from pipeline.errors import VillaxError
 from pipeline.frames import video_ref
 from pipeline.labeling import label_files, manifest, quarantine_files
 from pipeline.labeling.checkpoint import checkpoint_hash
 from pipeline.labeling.manifest import LabelSetMismatch
 from pipeline.layout import StoreLayout
-from pipeline.stages import RunContext
 from pipeline.stages.label import LabelConfig, LabelStage
 from pipeline.store import EpisodeStore
 from tests.pipeline.labeling.factory import build_store, tiny_checkpoint

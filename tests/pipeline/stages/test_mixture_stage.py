@@ -3,11 +3,12 @@ import json
 from pathlib import Path
 
 from pipeline.dag import load_dag
+from pipeline.engine import RunContext
 from pipeline.layout import MixtureLayout, StoreLayout
 from pipeline.mixture import edit
 from pipeline.registry import load_registry
 from pipeline.runner import last_run, run_dag
-from pipeline.stages import STAGES, RunContext
+from pipeline.stages import STAGES
 from tests.pipeline.mixture.factory import Ds, make_store, whole_segments, write_spec
 
 

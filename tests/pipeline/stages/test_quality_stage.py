@@ -13,14 +13,15 @@ import pytest
 from typer.testing import CliRunner
 
 from pipeline import storage
-from pipeline.engine import UnitFailed
+from pipeline.cli.quality import app as quality_app
+from pipeline.engine import RunContext, UnitFailed
 from pipeline.errors import ConfigError, VillaxError
 from pipeline.layout import StoreLayout
 from pipeline.quality import done_record, kept_segments, quality_table, results
 from pipeline.quality.report import render_report
 from pipeline.quality.scan import read_measure
-from pipeline.stages import STAGES, RunContext
-from pipeline.stages.quality import QualityStageConfig, quality_app
+from pipeline.stages import STAGES
+from pipeline.stages.quality import QualityStageConfig
 from tests.pipeline.quality.helpers import CUT, N_HUMAN, N_ROBOT, STATIC, build_store
 
 DATASETS = ("q_human", "q_robot")

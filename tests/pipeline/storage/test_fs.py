@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import errno
 import os
+import subprocess
+import threading
 
 import pytest
 
@@ -101,8 +103,6 @@ def test_outage_is_retried_then_fails_loudly(s3_root, monkeypatch):
 
 
 def test_a_short_outage_is_ridden_out(s3_server, s3_root, monkeypatch):
-    import threading
-
     monkeypatch.setenv("VILLAX_STORAGE_RETRIES", "8")
     monkeypatch.setenv("VILLAX_STORAGE_BACKOFF_S", "0.2")
     monkeypatch.setenv("VILLAX_S3_REQUEST_TIMEOUT_S", "1")
@@ -132,8 +132,6 @@ def test_infrastructure_classification(exc, infra):
 @pytest.fixture()
 def read_only_dir(tmp_path):
     """A folder nobody can write to: a read-only tmpfs when running as root (root ignores modes), else mode 0500."""
-    import subprocess
-
     ro = tmp_path / "ro"
     ro.mkdir()
     if os.geteuid() != 0:

@@ -57,7 +57,7 @@ def test_layout_and_round_trip(tmp_path):
 
     loaded = LatentActionModel.from_pretrained(path)
     assert loaded.config == model.config and loaded.has_proprio_fdm and not loaded.training
-    for (k, a), b in zip(model.state_dict().items(), loaded.state_dict().values()):
+    for (k, a), b in zip(model.state_dict().items(), loaded.state_dict().values(), strict=True):
         assert torch.equal(a, b), k
     video = make_video(1, 6, 32, 32, 3)
     assert torch.equal(model.idm(video), loaded.idm(video))

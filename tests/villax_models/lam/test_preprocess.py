@@ -6,6 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from villax_models.lam import LamConfig
 from villax_models.lam.preprocess import (
     IMAGENET_MEAN,
     IMAGENET_STD,
@@ -130,8 +131,6 @@ def test_hue_jitter_rotates_colour_and_keeps_luma():
 
 
 def test_paper_presets_use_the_papers_colour_augmentation():
-    from villax_models.lam import LamConfig
-
     assert LamConfig.preset("paper").color_jitter > 0 and LamConfig.preset("paper").hue_jitter > 0
     assert LamConfig.preset("tiny").color_jitter == 0  # tests and the synthetic world: colour identifies a robot
     with pytest.raises(ValueError, match="hue_jitter"):

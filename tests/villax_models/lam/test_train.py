@@ -82,7 +82,8 @@ def test_interrupted_runs_resume_to_exactly_the_uninterrupted_result(world, tmp_
         assert strip_timing(read_metrics(str(out))) == strip_timing(rows)
         a = torch.load(tmp_path / "ref" / "step-000008" / STATE_FILE, weights_only=True)
         b = torch.load(out / "step-000008" / STATE_FILE, weights_only=True)
-        for (ka, va), (kb, vb) in zip(a["optimizer"]["state"].items(), b["optimizer"]["state"].items()):
+        for (ka, va), (kb, vb) in zip(a["optimizer"]["state"].items(), b["optimizer"]["state"].items(),
+                                          strict=True):
             assert ka == kb and all(torch.equal(va[k], vb[k]) for k in va)
         # the weights at the crash step, computed uninterrupted and after the resume, are identical
         before = load_file(out / "_fault" / f"step-{crash}-from-0-rank-0.safetensors")

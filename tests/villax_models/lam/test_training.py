@@ -82,7 +82,7 @@ def test_padding_beyond_stride_and_no_proprio_samples_do_not_matter():
     junk["stride"][2] = 0
     loss, grads = _proprio_grads(model, junk)
     assert torch.equal(loss, base_loss)
-    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(grads, base_grads))
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(grads, base_grads, strict=True))
     assert all(torch.isfinite(g).all() for g in grads)
     real = {k: v.clone() for k, v in batch.items()}
     real["states"][0, 1, 0] += 1.0  # a real target of sample 0 (transition 0, step 1)

@@ -6,7 +6,6 @@
 
 ``--format table`` prints at most ``--max-rows`` rows (and says how many there were); csv and json
 print every row. json is one array of objects (lists and structs as JSON arrays/objects).
-:func:`query_command` is the ``villax query`` command (pipeline/cli.py); ``app`` runs it standalone.
 """
 from __future__ import annotations
 
@@ -15,34 +14,17 @@ import json
 import math
 import os
 import sys
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
-import duckdb
-import pyarrow as pa
 import typer
 from rich.console import Console
 from rich.table import Table
 
 from pipeline import storage
 from pipeline.errors import VillaxError
-from pipeline.query.views import connect, run_sql
+from pipeline.query import run_query
 
-FORMATS = ("table", "csv", "json")
-
-
-def run_query(root: str, sql: str, threads: int | None = None) -> pa.Table:
-    """The result of ``sql`` over ``root`` as an Arrow table; DuckDB errors become VillaxError (storage
-    failures StorageError)."""
-    con = connect(root, threads=threads)
-    try:
-        return run_sql(con, sql, root)
-    except duckdb.Error as exc:
-        names = con.sql("SELECT view_name FROM duckdb_views() WHERE NOT internal").fetchall()
-        views = ", ".join(sorted(r[0] for r in names if not r[0].startswith("_")))
-        first = str(exc).splitlines()[0]
-        raise VillaxError(f"query failed: {type(exc).__name__}: {first} (views over {root}: {views})") from None
-    finally:
-        con.close()
+Format = Literal["table", "csv", "json"]
 
 
 def _jsonable(v: Any) -> Any:
@@ -95,15 +77,15 @@ def write_result(table, fmt: str, out=None, max_rows: int = 100) -> None:
         more = f" (showing {max_rows}; use --format csv/json for all)" if len(rows) > max_rows else ""
         console.print(f"{len(rows)} row(s){more}")
     else:
-        raise VillaxError(f"--format '{fmt}': choose one of {', '.join(FORMATS)}")
+        raise VillaxError(f"--format '{fmt}': choose one of table, csv, json")
 
 
-def query_command(
+def command(
     root: Annotated[str, typer.Option("--root", help="store root (local path or URI, e.g. s3://bucket/store)")],
     sql: Annotated[str, typer.Argument(help="one SQL statement over the views: labels, label_codes, episodes, "
                                             "steps, quality, segments, mixtures, mixture_shards, mixture_stats, "
                                             "label_sets, codebook")],
-    format: Annotated[str, typer.Option("--format", "-f", help="table | csv | json")] = "table",
+    format: Annotated[Format, typer.Option("--format", "-f", help="output format")] = "table",
     max_rows: Annotated[int, typer.Option("--max-rows", help="rows printed by --format table")] = 100,
     threads: Annotated[int, typer.Option("--threads", help="DuckDB threads (0: all cores)")] = 0,
 ) -> None:
@@ -111,22 +93,7 @@ def query_command(
 
     Example: villax query --root /data/store "SELECT dataset_id, pos, code, count(*) n FROM label_codes GROUP BY ALL"
     """
-    if format not in FORMATS:
-        raise VillaxError(f"--format '{format}': choose one of {', '.join(FORMATS)}")
     if not storage.is_remote(root) and not os.path.isdir(root):
         raise VillaxError(f"--root {root}: no such folder")
     write_result(run_query(root, sql, threads or None), format, max_rows=max_rows)
 
-
-app = typer.Typer(add_completion=False, rich_markup_mode=None, help="SQL over a store root.")
-app.command("query")(query_command)
-
-
-def main() -> None:
-    from pipeline.cli import run  # pipeline.cli mounts this module: a top-level import would be a cycle
-
-    run(app)
-
-
-if __name__ == "__main__":
-    main()

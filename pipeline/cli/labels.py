@@ -1,4 +1,4 @@
-"""``villax labels``: label QA (``report``) and probing (``probe``); ``labels_app`` is mounted by pipeline/cli.py.
+"""``villax labels``: label QA (``report``) and probing (``probe``) of the label sets under a root.
 
     villax labels report --root /data/store --label-set lam-v3 --out report.html
     villax labels probe --root /data/store --label-set lam-v3 --dataset bridge --compare lam-v3-nopp
@@ -7,16 +7,16 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
 from pipeline import storage
+from pipeline.cli.options import command_group
 from pipeline.errors import VillaxError
 from pipeline.query.manifests import list_label_sets
 
-labels_app = typer.Typer(help="Label QA: an HTML report, and probing latent actions against robot actions.",
-                         no_args_is_help=True, add_completion=False, rich_markup_mode=None)
+app = command_group("Label QA: an HTML report, and probing latent actions against robot actions.")
 
 
 def _check_set(root: str, label_set: str) -> None:
@@ -27,12 +27,12 @@ def _check_set(root: str, label_set: str) -> None:
         raise VillaxError(f"{root}/labels: no label set '{label_set}' (have: {', '.join(sets) or 'none'})")
 
 
-@labels_app.command("report")
+@app.command("report")
 def report(root: Annotated[str, typer.Option("--root", help="store root")],
            label_set: Annotated[str, typer.Option("--label-set", help="labels/<set> under the root")],
            out: Annotated[str, typer.Option("--out", help="HTML file to write")] = "label_report.html",
-           checkpoint: Annotated[Optional[str], typer.Option("--checkpoint", help="LAM checkpoint for the FDM section "
-                                                             "(default: the one the label manifest names)")] = None,
+           checkpoint: Annotated[str | None, typer.Option("--checkpoint", help="LAM checkpoint for the FDM section "
+                                                           "(default: the one the label manifest names)")] = None,
            pairs: Annotated[int, typer.Option("--pairs", help="shared latent actions to show")] = 6,
            fdm_samples: Annotated[int, typer.Option("--fdm-samples", help="FDM reconstructions to show")] = 6,
            seed: Annotated[int, typer.Option("--seed")] = 0) -> None:
@@ -41,8 +41,8 @@ def report(root: Annotated[str, typer.Option("--root", help="store root")],
 
     Example: villax labels report --root /data/store --label-set lam-v3 --out report.html
     """
-    # Imported here: matplotlib and torch (for the FDM section) cost ~2 s (measured, -X importtime), which
-    # every `villax` command would pay when it mounts this module.
+    # Imported here: matplotlib and torch (for the FDM section) cost ~2.3 s (measured), which every `villax`
+    # command (--help included) would pay otherwise, since `villax` imports every command module.
     from pipeline.query.report import build_report
 
     _check_set(root, label_set)
@@ -53,25 +53,25 @@ def report(root: Annotated[str, typer.Option("--root", help="store root")],
                f"FDM: {s['fdm']['status']}")
 
 
-@labels_app.command("probe")
+@app.command("probe")
 def probe(root: Annotated[str, typer.Option("--root", help="store root")],
           label_set: Annotated[str, typer.Option("--label-set")],
           dataset: Annotated[str, typer.Option("--dataset", help="robot dataset to probe (needs actions)")],
-          compare: Annotated[Optional[list[str]], typer.Option("--compare",
-                                                               help="other label set(s), side by side")] = None,
+          compare: Annotated[list[str] | None,
+                             typer.Option("--compare", help="other label set(s), side by side")] = None,
           target: Annotated[str, typer.Option("--target", help="mean | sum | first of the K native actions")] = "mean",
           features: Annotated[str, typer.Option("--features", help="auto | tokens | vectors | onehot")] = "auto",
           steps: Annotated[int, typer.Option("--steps", help="training steps")] = 1500,
           val_fraction: Annotated[float, typer.Option("--val-fraction")] = 0.2,
           seed: Annotated[int, typer.Option("--seed")] = 0,
-          json_out: Annotated[Optional[str], typer.Option("--json",
-                                                          help="also write the results as JSON here")] = None) -> None:
+          json_out: Annotated[str | None, typer.Option("--json", help="also write the results as JSON here")] = None,
+          ) -> None:
     """Probe latent actions: a 3-layer MLP from latents to the robot action over each transition; validation
     L1 per dimension and the histogram of each sample's max L1 over dimensions, vs the mean-action baseline.
 
     Example: villax labels probe --root /data/store --label-set lam-v3 --dataset bridge --compare lam-v3-nopp
     """
-    # Imported here: torch costs ~2 s (measured, -X importtime) on every `villax` command otherwise.
+    # Imported here: torch costs ~1.9 s (measured) on every `villax` command (--help included) otherwise.
     from pipeline.query.label_probe import ProbeConfig, format_comparison, run_probe
 
     sets = [label_set, *(compare or [])]
@@ -91,12 +91,3 @@ def probe(root: Annotated[str, typer.Option("--root", help="store root")],
     if json_out:
         storage.write_text(json_out, json.dumps([r.to_dict() for r in results], indent=1))
 
-
-def main() -> None:
-    from pipeline.cli import run  # pipeline.cli mounts this module: a top-level import would be a cycle
-
-    run(labels_app)
-
-
-if __name__ == "__main__":
-    main()

@@ -4,11 +4,11 @@ from __future__ import annotations
 import json
 from typing import Any
 
+from rich.console import Console
+from rich.table import Table
+
 
 def print_summary(workdir: str, rows: list[dict[str, Any]], wall_s: float) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
     console = Console()
     t = Table(title=f"villax demo: {len(rows)} nodes in {wall_s:.0f} s (workdir {workdir})")
     for col in ("node", "status", "in", "out", "dropped", "quarantined", "wall s", "output"):
@@ -21,4 +21,5 @@ def print_summary(workdir: str, rows: list[dict[str, Any]], wall_s: float) -> No
                   str(r["count_quarantined"]), f"{r['wall_s']:.1f}", str(out))
     console.print(t)
     console.print(f"run record: villax dag status --workdir {workdir} --json")
-    console.print(f"query the labels: villax query --root {workdir}/root \"SELECT dataset_id, count(*) FROM labels GROUP BY 1\"")
+    console.print(f"query the labels: villax query --root {workdir}/root "
+                  "\"SELECT dataset_id, count(*) FROM labels GROUP BY 1\"")

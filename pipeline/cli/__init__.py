@@ -1,0 +1,32 @@
+"""villax: robot logs and human video -> latent-action training data. Each verb maps to a stage.
+
+\b
+Examples:
+    villax demo --workdir ./demo-workdir
+    villax dag run dags/quickstart.yaml --workdir W
+    villax dag status --workdir W --json
+    villax ingest --dataset bridge_dataset --source /data/bridge_dataset/1.0.0 --root /data/store
+"""
+from __future__ import annotations
+
+import os
+
+from pipeline.cli import dag, ingest, label, labels, lam, mixture, quality, query
+from pipeline.cli.options import command_group
+
+app = command_group(__doc__)
+app.add_typer(dag.app, name="dag")
+app.command("demo")(dag.demo)
+app.command("ingest")(ingest.command)
+app.add_typer(quality.app, name="quality")
+app.add_typer(mixture.app, name="mixture")
+app.add_typer(lam.app, name="lam")
+app.command("label")(label.command)
+app.command("query")(query.command)
+app.add_typer(labels.app, name="labels")
+
+
+def main() -> None:
+    """The ``villax`` entry point: usage errors as click shows them (exit 2), a VillaxError as one line (exit 1)."""
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")  # TensorFlow (the demo's sample writer) is noisy on import
+    app()

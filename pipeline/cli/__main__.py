@@ -1,0 +1,4 @@
+"""``python -m pipeline.cli``: the ``villax`` command."""
+from pipeline.cli import main
+
+main()
