@@ -19,6 +19,7 @@ come from the requests per unit the storage benchmark counts.
 Every number printed is a model: a rate x a size x a price. Where a default is an assumption rather
 than a measurement, its flag's help says so.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,18 +36,38 @@ def model(a: argparse.Namespace) -> list[tuple[str, float, float, str]]:
     windows = frames / a.stride * (1.0 if a.mode == "exact" else 1.0 / (a.d_t - 1))
     gpu_flops = a.gpu_peak_tflops * 1e12 * a.gpu_utilisation
     return [
-        ("ingest (robot frames re-encoded)", PAPER["robot_frames"] / a.ingest_fps / 3600, 0,
-         f"{PAPER['robot_frames']:.3g} frames / {a.ingest_fps:g} frames/s/core"),
-        ("ingest (human clips referenced)", PAPER["human_clips"] / a.probe_clips_per_s / 3600, 0,
-         f"{PAPER['human_clips']:.3g} clips / {a.probe_clips_per_s:g} clips/s/core"),
-        ("quality (every frame measured)", frames / a.quality_fps / 3600, 0,
-         f"{frames:.3g} frames / {a.quality_fps:g} frames/s/core"),
-        ("mixture shards", clips / a.shard_clips_per_s / 3600, 0,
-         f"{clips:.3g} clips / {a.shard_clips_per_s:g} clips/s/core"),
+        (
+            "ingest (robot frames re-encoded)",
+            PAPER["robot_frames"] / a.ingest_fps / 3600,
+            0,
+            f"{PAPER['robot_frames']:.3g} frames / {a.ingest_fps:g} frames/s/core",
+        ),
+        (
+            "ingest (human clips referenced)",
+            PAPER["human_clips"] / a.probe_clips_per_s / 3600,
+            0,
+            f"{PAPER['human_clips']:.3g} clips / {a.probe_clips_per_s:g} clips/s/core",
+        ),
+        (
+            "quality (every frame measured)",
+            frames / a.quality_fps / 3600,
+            0,
+            f"{frames:.3g} frames / {a.quality_fps:g} frames/s/core",
+        ),
+        (
+            "mixture shards",
+            clips / a.shard_clips_per_s / 3600,
+            0,
+            f"{clips:.3g} clips / {a.shard_clips_per_s:g} clips/s/core",
+        ),
         ("LAM training (paper's figure)", 0, PAPER["lam_gpu_hours"], "4 days x 128 A100, quoted"),
-        (f"labeling ({a.mode} mode)", 0, windows * a.idm_gflop_per_window * 1e9 / gpu_flops / 3600,
-         f"{windows:.3g} windows x {a.idm_gflop_per_window:g} GFLOP / ({a.gpu_peak_tflops:g} TFLOP/s x "
-         f"{a.gpu_utilisation:.0%})"),
+        (
+            f"labeling ({a.mode} mode)",
+            0,
+            windows * a.idm_gflop_per_window * 1e9 / gpu_flops / 3600,
+            f"{windows:.3g} windows x {a.idm_gflop_per_window:g} GFLOP / ({a.gpu_peak_tflops:g} TFLOP/s x "
+            f"{a.gpu_utilisation:.0%})",
+        ),
     ]
 
 
@@ -54,7 +75,7 @@ def requests(a: argparse.Namespace) -> tuple[float, float]:
     """(object-store requests, bytes stored) of the whole run, roughly."""
     robot_units = PAPER["robot_episodes"] / a.episodes_per_ingest_unit
     human_units = PAPER["human_clips"] / a.clips_per_source_video
-    units = (robot_units + human_units) * (1 + 2 + 1)   # ingest, two quality passes, labels (per unit)
+    units = (robot_units + human_units) * (1 + 2 + 1)  # ingest, two quality passes, labels (per unit)
     shards = PAPER["robot_frames"] / (a.stride * (a.d_t - 1)) / a.shard_samples
     n = units * a.requests_per_unit + shards * a.requests_per_unit
     stored = PAPER["robot_frames"] * a.bytes_per_encoded_frame
@@ -99,8 +120,10 @@ def main() -> None:
         print(f"{what:34s} {cpu_h:11,.0f} {gpu_h:9,.0f} {usd:10,.0f}  {how}")
     n, stored = requests(a)
     req_usd, store_usd = n / 1000 * a.per_1000_requests, stored / 1e9 * a.gb_month
-    print(f"{'object-store requests':34s} {n:11,.3g} {'':9s} {req_usd:10,.0f}  all stages, "
-          f"{a.requests_per_unit:g} per unit")
+    print(
+        f"{'object-store requests':34s} {n:11,.3g} {'':9s} {req_usd:10,.0f}  all stages, "
+        f"{a.requests_per_unit:g} per unit"
+    )
     print(f"{'stored episode videos, per month':34s} {stored / 1e12:10,.1f}T {'':9s} {store_usd:10,.0f}")
     print(f"{'total':34s} {'':11s} {'':9s} {total + req_usd + store_usd:10,.0f}")
 

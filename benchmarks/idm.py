@@ -16,6 +16,7 @@ FLOPs/cycle from /proc/cpuinfo (AVX-512: 64, AVX2+FMA: 32 fp32 FLOPs/cycle/core,
 assumed; clock = the max MHz the kernel reports, else the current one) — an upper bound, not a
 measured number; for known GPUs the datasheet dense peaks. The "% peak" column shows the gap.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,11 +34,20 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from villax_models.lam import LamConfig, LatentActionModel  # noqa: E402
 
-DEFAULT_BATCHES = {"cpu": {"tiny": [1, 16, 64], "small": [1, 16, 64], "paper": [1, 2]},
-                   "cuda": {"tiny": [1, 64, 512], "small": [1, 64, 256], "paper": [1, 8, 32, 64]}}
+DEFAULT_BATCHES = {
+    "cpu": {"tiny": [1, 16, 64], "small": [1, 16, 64], "paper": [1, 2]},
+    "cuda": {"tiny": [1, 64, 512], "small": [1, 64, 256], "paper": [1, 8, 32, 64]},
+}
 # Dense datasheet peaks, TFLOP/s: (fp32 non-tensor, tf32 tensor, bf16 tensor).
-GPU_PEAKS = {"H100 SXM": (67, 495, 989), "H100 PCIe": (51, 378, 756), "H100": (67, 495, 989),
-             "H200": (67, 495, 989), "A100": (19.5, 156, 312), "L4": (30, 60, 121), "A10": (31, 62, 125)}
+GPU_PEAKS = {
+    "H100 SXM": (67, 495, 989),
+    "H100 PCIe": (51, 378, 756),
+    "H100": (67, 495, 989),
+    "H200": (67, 495, 989),
+    "A100": (19.5, 156, 312),
+    "L4": (30, 60, 121),
+    "A10": (31, 62, 125),
+}
 
 
 def cpu_peak_gflops(threads: int) -> tuple[float | None, str]:
@@ -82,8 +92,13 @@ def cpu_bf16() -> bool:
         return False
 
 
-def bench(model: LatentActionModel, batch: int, device: torch.device, bf16: bool, min_time: float,
-          ) -> tuple[float, int]:
+def bench(
+    model: LatentActionModel,
+    batch: int,
+    device: torch.device,
+    bf16: bool,
+    min_time: float,
+) -> tuple[float, int]:
     cfg = model.config
     x = torch.randn(batch, cfg.d_t, 3, cfg.resolution, cfg.resolution, device=device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
@@ -127,8 +142,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
         precisions = [False, True] if args.cpu_bf16 and cpu_bf16() else [False]
         peak_fp32, hw = cpu_peak_gflops(torch.get_num_threads())
     print(f"# device: {hw}; torch {torch.__version__}")
-    print("| config | params (IDM) | res x d_t | batch | precision | GFLOP/window | windows/s | frames/s | "
-          "GFLOP/s | peak GFLOP/s | % peak |")
+    print(
+        "| config | params (IDM) | res x d_t | batch | precision | GFLOP/window | windows/s | frames/s | "
+        "GFLOP/s | peak GFLOP/s | % peak |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for name in args.configs.split(","):
@@ -138,8 +155,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
         n_idm = sum(p.numel() for n, p in model.named_parameters() if n.startswith(("encoder.", "vq.")))
         x1 = torch.randn(1, cfg.d_t, 3, cfg.resolution, cfg.resolution, device=device)
         flops = window_flops(model, x1)
-        batches = ([int(b) for b in args.batch_sizes.split(",")] if args.batch_sizes
-                   else DEFAULT_BATCHES[device.type][name])
+        batches = (
+            [int(b) for b in args.batch_sizes.split(",")] if args.batch_sizes else DEFAULT_BATCHES[device.type][name]
+        )
         for bf16 in precisions:
             if device.type == "cuda":
                 t = gpu_peak_tflops(hw, bf16)
@@ -149,16 +167,30 @@ def main(argv: list[str] | None = None) -> list[dict]:
             for b in batches:
                 wps, n = bench(model, b, device, bf16, args.min_time)
                 achieved = flops * wps / 1e9
-                row = dict(config=name, params_idm=n_idm, resolution=cfg.resolution, d_t=cfg.d_t, batch=b,
-                           precision="bf16" if bf16 else "fp32", gflop_per_window=flops / 1e9, windows_per_s=wps,
-                           frames_per_s=wps * cfg.d_t, gflops=achieved, peak_gflops=peak, passes=n,
-                           device=hw, threads=torch.get_num_threads() if device.type == "cpu" else None)
+                row = dict(
+                    config=name,
+                    params_idm=n_idm,
+                    resolution=cfg.resolution,
+                    d_t=cfg.d_t,
+                    batch=b,
+                    precision="bf16" if bf16 else "fp32",
+                    gflop_per_window=flops / 1e9,
+                    windows_per_s=wps,
+                    frames_per_s=wps * cfg.d_t,
+                    gflops=achieved,
+                    peak_gflops=peak,
+                    passes=n,
+                    device=hw,
+                    threads=torch.get_num_threads() if device.type == "cpu" else None,
+                )
                 rows.append(row)
                 pk = f"{peak:.0f}" if peak else "?"
                 pct = f"{100 * achieved / peak:.1f}" if peak else "?"
-                print(f"| {name} | {n_idm / 1e6:.2f}M | {cfg.resolution} x {cfg.d_t} | {b} | {row['precision']} | "
-                      f"{flops / 1e9:.3f} | {wps:.2f} | {wps * cfg.d_t:.1f} | {achieved:.1f} | {pk} | {pct} |",
-                      flush=True)
+                print(
+                    f"| {name} | {n_idm / 1e6:.2f}M | {cfg.resolution} x {cfg.d_t} | {b} | {row['precision']} | "
+                    f"{flops / 1e9:.3f} | {wps:.2f} | {wps * cfg.d_t:.1f} | {achieved:.1f} | {pk} | {pct} |",
+                    flush=True,
+                )
         del model
     if args.json:
         with open(args.json, "w") as f:

@@ -29,6 +29,7 @@ Measured per format, repeats interleaved (format order reversed on odd repeats),
 
 Frames = camera-frames (steps x cameras), as the ingest markers count them.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -56,31 +57,59 @@ from pipeline.registry import load_registry  # noqa: E402
 from pipeline.stages.ingest import IngestConfig, IngestStage  # noqa: E402
 from pipeline.store import EpisodeStore, unit_id_for  # noqa: E402
 
-DATASETS = {"rlds": "demo_rlds", "agibot": "agibot_world_beta", "mcap": "mcap_robot",
-            "lerobot": "lerobot_dataset", "video_manifest": "demo_ego"}
+DATASETS = {
+    "rlds": "demo_rlds",
+    "agibot": "agibot_world_beta",
+    "mcap": "mcap_robot",
+    "lerobot": "lerobot_dataset",
+    "video_manifest": "demo_ego",
+}
 ENCODING = ("rlds", "mcap")
-VARIANTS = [("veryfast", 18), ("ultrafast", 18), ("veryfast", 28), ("ultrafast", 28)]   # (preset, crf)
+VARIANTS = [("veryfast", 18), ("ultrafast", 18), ("veryfast", 28), ("ultrafast", 28)]  # (preset, crf)
 
 
 def make_fixtures(base: str, size: int, scale: float = 1.0) -> dict[str, str]:
     """The benchmark's sources; ``scale`` < 1 shrinks episode and video lengths (smoke runs)."""
+
     def n(x: float) -> int:
         return max(2, int(round(x * scale)))
 
     src = {}
-    src["rlds"] = str(write_rlds("demo_rlds", os.path.join(base, "rlds"), num_episodes=16, steps_per_episode=n(50),
-                                 image_size=size, seed=1, episodes_per_shard=4))
+    src["rlds"] = str(
+        write_rlds(
+            "demo_rlds",
+            os.path.join(base, "rlds"),
+            num_episodes=16,
+            steps_per_episode=n(50),
+            image_size=size,
+            seed=1,
+            episodes_per_shard=4,
+        )
+    )
     src["agibot"] = os.path.join(base, "agibot")
     write_agibot(src["agibot"], seed=2, episodes={327: [648640 + i for i in range(6)]}, num_steps=n(100), size=size)
     src["mcap"] = os.path.join(base, "mcap")
     for i in range(6):
-        write_mcap(os.path.join(src["mcap"], f"run{i}.mcap"), seed=10 + i, duration_s=max(1.0, 10.0 * scale),
-                   camera_hz=10.0, wrist_hz=None, size=size)
+        write_mcap(
+            os.path.join(src["mcap"], f"run{i}.mcap"),
+            seed=10 + i,
+            duration_s=max(1.0, 10.0 * scale),
+            camera_hz=10.0,
+            wrist_hz=None,
+            size=size,
+        )
     src["lerobot"] = os.path.join(base, "lerobot")
     write_lerobot_v3(src["lerobot"], seed=4, lengths=(n(100),) * 8, size=size)
     src["video_manifest"] = os.path.join(base, "ego")
-    write_egocentric_dataset(src["video_manifest"], "video_manifest", num_videos=4, clips_per_video=5, seed=5,
-                             size=(size, size), seconds=max(8.0, 20.0 * scale))
+    write_egocentric_dataset(
+        src["video_manifest"],
+        "video_manifest",
+        num_videos=4,
+        clips_per_video=5,
+        seed=5,
+        size=(size, size),
+        seconds=max(8.0, 20.0 * scale),
+    )
     return src
 
 
@@ -147,22 +176,24 @@ def main() -> None:
     try:
         t0 = time.perf_counter()
         sources = make_fixtures(base, args.size, args.scale)
-        print(f"fixtures written in {time.perf_counter() - t0:.1f}s under {base} ({args.size}x{args.size} frames)",
-              flush=True)
+        print(
+            f"fixtures written in {time.perf_counter() - t0:.1f}s under {base} ({args.size}x{args.size} frames)",
+            flush=True,
+        )
         specs = {f: reg.get(DATASETS[f]) for f in formats}
         units = {f: reader_for(specs[f], f).list_units(sources[f]) for f in formats}
         clips: dict[str, list] = {f: [] for f in formats if f in ENCODING}
-        for f in clips:                                   # warm-up + the decoded frames for enc-only
+        for f in clips:  # warm-up + the decoded frames for enc-only
             raw_pass(specs[f], f, units[f], keep=clips[f])
         times: dict[tuple, list[float]] = {}
         counts: dict[tuple, tuple[int, int]] = {}
         n = 0
         for rep in range(args.repeats):
-            for f in (formats if rep % 2 == 0 else formats[::-1]):
+            for f in formats if rep % 2 == 0 else formats[::-1]:
                 dt, e, fr = raw_pass(specs[f], f, units[f])
                 times.setdefault((f, "raw"), []).append(dt)
                 counts[(f, "raw")] = (e, fr)
-                for preset, crf in (VARIANTS if f in ENCODING else VARIANTS[:1]):
+                for preset, crf in VARIANTS if f in ENCODING else VARIANTS[:1]:
                     n += 1
                     root = os.path.join(base, f"store{n}")
                     dt, e, fr = ingest_pass(specs[f], f, units[f], root, preset, crf)
@@ -178,23 +209,29 @@ def main() -> None:
             print(f"repeat {rep + 1}/{args.repeats} done", flush=True)
 
         med = {k: statistics.median(v) for k, v in times.items()}
-        hdr = (f"{'format':<15}{'row':<22}{'units':>6}{'episodes':>9}{'frames':>8}{'raw eps/s':>10}{'raw fr/s':>10}"
-               f"{'ing eps/s':>10}{'ing fr/s':>10}{'ratio':>7}{'enc share':>10}")
+        hdr = (
+            f"{'format':<15}{'row':<22}{'units':>6}{'episodes':>9}{'frames':>8}{'raw eps/s':>10}{'raw fr/s':>10}"
+            f"{'ing eps/s':>10}{'ing fr/s':>10}{'ratio':>7}{'enc share':>10}"
+        )
         print()
-        print(f"ingest vs raw read+decode, {args.size}x{args.size}, median of {args.repeats} interleaved repeats, "
-              f"in-process (no Ray), {os.cpu_count()} CPUs")
+        print(
+            f"ingest vs raw read+decode, {args.size}x{args.size}, median of {args.repeats} interleaved repeats, "
+            f"in-process (no Ray), {os.cpu_count()} CPUs"
+        )
         print(hdr)
         print("-" * len(hdr))
         for f in formats:
             e, fr = counts[(f, "raw")]
             traw = med[(f, "raw")]
-            for preset, crf in (VARIANTS if f in ENCODING else VARIANTS[:1]):
+            for preset, crf in VARIANTS if f in ENCODING else VARIANTS[:1]:
                 ie, ifr = counts[(f, "ingest", preset, crf)]
                 ting = med[(f, "ingest", preset, crf)]
                 share = f"{med[(f, 'enc', preset, crf)] / ting:>9.0%}" if f in ENCODING else f"{'-':>9}"
                 label = f"ingest {preset} crf{crf}" if f in ENCODING else "ingest (VideoRef)"
-                print(f"{f:<15}{label:<22}{len(units[f]):>6}{ie:>9}{ifr:>8}{e / traw:>10.1f}{fr / traw:>10.0f}"
-                      f"{ie / ting:>10.1f}{ifr / ting:>10.0f}{traw / ting:>7.2f} {share}")
+                print(
+                    f"{f:<15}{label:<22}{len(units[f]):>6}{ie:>9}{ifr:>8}{e / traw:>10.1f}{fr / traw:>10.0f}"
+                    f"{ie / ting:>10.1f}{ifr / ting:>10.0f}{traw / ting:>7.2f} {share}"
+                )
         print("ratio = raw time / ingest time (goal >= 0.5); enc share = encode_mp4 of the same frames / ingest time")
 
         if args.ray:
@@ -203,8 +240,10 @@ def main() -> None:
                 root = os.path.join(base, f"ray_{f}")
                 dt, e, thr = ray_pass(DATASETS[f], sources[f], root)
                 fr = counts[(f, "raw")][1]
-                print(f"{f:<15} episodes {e:>4}  wall {dt:6.2f}s  {e / dt:7.1f} eps/s  {fr / dt:7.0f} frames/s  "
-                      f"(stage-reported {thr or 0:.0f} frames/s)  ratio {med[(f, 'raw')] / dt:.2f}")
+                print(
+                    f"{f:<15} episodes {e:>4}  wall {dt:6.2f}s  {e / dt:7.1f} eps/s  {fr / dt:7.0f} frames/s  "
+                    f"(stage-reported {thr or 0:.0f} frames/s)  ratio {med[(f, 'raw')] / dt:.2f}"
+                )
     finally:
         shutil.rmtree(base, ignore_errors=True)
 

@@ -23,6 +23,7 @@ Peak memory: the summed PSS of the ``villax label`` process tree (driver, raylet
 shared memory counted once), sampled every 0.2 s, for ``bench10`` vs ``bench1``; the driver's own peak RSS
 is printed too. Goals (2-core CPU): c / (1/(1/a + 1/b)) >= 0.9, c / d >= 2, peak(10x) / peak(1x) <= 1.2.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,7 +42,7 @@ import pyarrow as pa
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))   # run as a script from a checkout: the packages' imports follow
+sys.path.insert(0, str(REPO))  # run as a script from a checkout: the packages' imports follow
 
 from pipeline import schema, storage, video
 from pipeline.frames import read_episode_frames
@@ -85,10 +86,19 @@ def build(work: Path, episodes: int, steps: int, size: tuple[int, int], scale: i
         segs = []
         for c in range(copies):
             for i in range(episodes):
-                eid = w.add(RawEpisode(ds, f"e{i}.mp4#{c}", str(src / f"e{i}.mp4"), timestamps=np.arange(steps) / 10.0,
-                                       fps=10.0, videos={"image": VideoRef(str(src / f"e{i}.mp4"), 0.0, None)}))
-                segs.append(dict(dataset_id=ds, episode_id=eid, segment_index=0, start_step=0, end_step=steps,
-                                 reason="whole"))
+                eid = w.add(
+                    RawEpisode(
+                        ds,
+                        f"e{i}.mp4#{c}",
+                        str(src / f"e{i}.mp4"),
+                        timestamps=np.arange(steps) / 10.0,
+                        fps=10.0,
+                        videos={"image": VideoRef(str(src / f"e{i}.mp4"), 0.0, None)},
+                    )
+                )
+                segs.append(
+                    dict(dataset_id=ds, episode_id=eid, segment_index=0, start_step=0, end_step=steps, reason="whole")
+                )
         store.commit_unit(ds, f"{ds}-unit", w.episodes, w.steps, [], {"bench": True})
         write_segments(info["root"], ds, segs)
     torch.manual_seed(0)
@@ -114,11 +124,14 @@ def bench_decode(jobs, d_t: int) -> tuple[float, int, list]:
     return time.perf_counter() - t0, time.process_time() - c0, n, rows
 
 
-def bench_model(ckpt: str, rows: list, chunks_per_batch: int, window_batch: int,
-                threads: int) -> tuple[float, float, int]:
+def bench_model(
+    ckpt: str, rows: list, chunks_per_batch: int, window_batch: int, threads: int
+) -> tuple[float, float, int]:
     lab = IdmLabeler(ckpt, window_batch=window_batch, num_threads=threads)
-    tables = [pa.Table.from_pylist(rows[i:i + chunks_per_batch], schema=ROW_SCHEMA)
-              for i in range(0, len(rows), chunks_per_batch)]
+    tables = [
+        pa.Table.from_pylist(rows[i : i + chunks_per_batch], schema=ROW_SCHEMA)
+        for i in range(0, len(rows), chunks_per_batch)
+    ]
     lab.label(tables[0])  # warm-up (allocator, first-call overheads), not timed
     t0, c0 = time.perf_counter(), time.process_time()
     n = 0
@@ -139,9 +152,21 @@ def bench_naive(info: dict, ds: str, out: Path) -> tuple[float, float, int]:
         video = read_episode_frames(eps[s["episode_id"]], idx)
         res = model.idm(torch.from_numpy(video), return_dict=True)
         for j, codes in enumerate(res["indices"][0].tolist()):
-            rows.append(dict(label_set="naive", dataset_id=ds, episode_id=s["episode_id"],
-                             segment_index=s["segment_index"], t=idx[j], t_next=idx[j + 1], stride=3, phase=0,
-                             codes=codes, checkpoint_hash="-", unit="-"))
+            rows.append(
+                dict(
+                    label_set="naive",
+                    dataset_id=ds,
+                    episode_id=s["episode_id"],
+                    segment_index=s["segment_index"],
+                    t=idx[j],
+                    t_next=idx[j + 1],
+                    stride=3,
+                    phase=0,
+                    codes=codes,
+                    checkpoint_hash="-",
+                    unit="-",
+                )
+            )
     schema.write(schema.table_from_rows(rows, "latent_label", str(out)), str(out), "latent_label")
     return time.perf_counter() - t0, time.process_time() - c0, len(rows)
 
@@ -170,8 +195,24 @@ def tree_sample(pid: int, cpu: dict[int, float]) -> tuple[int, int]:
 
 def run_cli(info: dict, ds: str, label_set: str, extra: list[str]) -> dict:
     storage.delete_tree(StoreLayout(info["root"]).label_set_dir(label_set))
-    cmd = [sys.executable, "-m", "pipeline.cli", "label", "--checkpoint", info["ckpt"], "--root", info["root"],
-           "--label-set", label_set, "--datasets", ds, "--registry", info["registry"], "--quiet", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline.cli",
+        "label",
+        "--checkpoint",
+        info["ckpt"],
+        "--root",
+        info["root"],
+        "--label-set",
+        label_set,
+        "--datasets",
+        ds,
+        "--registry",
+        info["registry"],
+        "--quiet",
+        *extra,
+    ]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -192,8 +233,9 @@ def run_cli(info: dict, ds: str, label_set: str, extra: list[str]) -> dict:
     if proc.returncode != 0:
         raise SystemExit(f"villax label failed ({proc.returncode}):\n{err[-3000:]}")
     res = json.loads(out)
-    return dict(wall=wall, cpu=sum(cpu.values()), rows=res["count_out"], peak=peak[0], peak_driver=peak_driver[0],
-                result=res)
+    return dict(
+        wall=wall, cpu=sum(cpu.values()), rows=res["count_out"], peak=peak[0], peak_driver=peak_driver[0], result=res
+    )
 
 
 def parse_args() -> argparse.Namespace:
@@ -207,9 +249,13 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--window-batch", type=int, default=64)
     ap.add_argument("--chunks-per-batch", type=int, default=8)
     ap.add_argument("--decode-tasks", type=int, default=None)
-    ap.add_argument("--episodes-per-unit", type=int, default=4,
-                    help="units of work (also decode jobs); 4 gives the 1x run several jobs, so both runs use "
-                         "the same number of decode workers")
+    ap.add_argument(
+        "--episodes-per-unit",
+        type=int,
+        default=4,
+        help="units of work (also decode jobs); 4 gives the 1x run several jobs, so both runs use "
+        "the same number of decode workers",
+    )
     ap.add_argument("--threads2", action="store_true", help="also time model-only with 2 torch threads")
     ap.add_argument("--repeat", type=int, default=2, help="interleaved rounds of (b, a, d, c); best of each")
     return ap.parse_args()
@@ -222,8 +268,11 @@ def run_rounds(args: argparse.Namespace, info: dict, d_t: int, jobs: list, extra
     def keep(name: str, wall: float, cpu: float, n: int, **kw) -> None:
         if name not in best or n / wall > best[name][2] / best[name][0]:
             best[name] = (wall, cpu, n, kw)
-        print(f"  round {r + 1}: ({name}) {n:6d} rows {wall:7.2f}s wall = {n / wall:7.1f} frames/s, "
-              f"{cpu:7.2f} CPU-s = {n / cpu:7.1f} frames/CPU-s", flush=True)
+        print(
+            f"  round {r + 1}: ({name}) {n:6d} rows {wall:7.2f}s wall = {n / wall:7.1f} frames/s, "
+            f"{cpu:7.2f} CPU-s = {n / cpu:7.1f} frames/CPU-s",
+            flush=True,
+        )
 
     for r in range(args.repeat):
         tb, cb, nb, rows = bench_decode(jobs, d_t)
@@ -245,6 +294,7 @@ def run_rounds(args: argparse.Namespace, info: dict, d_t: int, jobs: list, extra
 
 def report(args: argparse.Namespace, best: dict[str, tuple], c1: dict) -> None:
     """The rates, the goals' ratios and peak memory, from the best round of each measurement."""
+
     def rate(k: str) -> float:
         return best[k][2] / best[k][0]
 
@@ -259,22 +309,34 @@ def report(args: argparse.Namespace, best: dict[str, tuple], c1: dict) -> None:
     print(f"\nbest of {args.repeat} rounds, frames = label rows ({best['c'][2]} per run):")
     print(f"(a) model-only     {a:8.1f} frames/s  ({cpu_rate('a'):7.1f} per CPU-s; 1 torch thread, actor batches)")
     print(f"(b) decode-only    {b:8.1f} frames/s  ({cpu_rate('b'):7.1f} per CPU-s)")
-    print(f"(c) villax label   {c:8.1f} frames/s  ({cpu_rate('c'):7.1f} per CPU-s of the whole process tree; "
-          f"process wall {c10['wall']:.1f}s incl. imports + Ray start)")
-    print(f"    stage run      {det['rows_per_s']:8.1f} frames/s  (Ray Data part, {det['run_s']:.1f}s; first output "
-          f"after {first:.1f}s)")
+    print(
+        f"(c) villax label   {c:8.1f} frames/s  ({cpu_rate('c'):7.1f} per CPU-s of the whole process tree; "
+        f"process wall {c10['wall']:.1f}s incl. imports + Ray start)"
+    )
+    print(
+        f"    stage run      {det['rows_per_s']:8.1f} frames/s  (Ray Data part, {det['run_s']:.1f}s; first output "
+        f"after {first:.1f}s)"
+    )
     print(f"    steady state   {steady:8.1f} frames/s  (after the first output)")
     print(f"(d) README loop    {d:8.1f} frames/s  ({cpu_rate('d'):7.1f} per CPU-s)")
     print(f"1/(1/a+1/b)        {bound:8.1f} frames/s  ({1 / (1 / cpu_rate('a') + 1 / cpu_rate('b')):7.1f} per CPU-s)")
-    print(f"c / (1/(1/a+1/b)) = {c / bound:.2f}  (goal >= 0.9)   stage {det['rows_per_s'] / bound:.2f}, steady "
-          f"{steady / bound:.2f}, per CPU-s {cpu_rate('c') * (1 / cpu_rate('a') + 1 / cpu_rate('b')):.2f}")
-    print(f"c / d             = {c / d:.2f}  (goal >= 2)     stage {det['rows_per_s'] / d:.2f}, "
-          f"steady {steady / d:.2f}, per CPU-s {cpu_rate('c') / cpu_rate('d'):.2f}")
+    print(
+        f"c / (1/(1/a+1/b)) = {c / bound:.2f}  (goal >= 0.9)   stage {det['rows_per_s'] / bound:.2f}, steady "
+        f"{steady / bound:.2f}, per CPU-s {cpu_rate('c') * (1 / cpu_rate('a') + 1 / cpu_rate('b')):.2f}"
+    )
+    print(
+        f"c / d             = {c / d:.2f}  (goal >= 2)     stage {det['rows_per_s'] / d:.2f}, "
+        f"steady {steady / d:.2f}, per CPU-s {cpu_rate('c') / cpu_rate('d'):.2f}"
+    )
     mib = 1 << 20
-    print(f"peak memory 10x / 1x = {c10['peak'] / mib:.0f} MiB / {c1['peak'] / mib:.0f} MiB = "
-          f"{c10['peak'] / c1['peak']:.2f}  (goal <= 1.2; summed PSS of the villax label process tree)")
-    print(f"  driver RSS 10x / 1x = {c10['peak_driver'] / mib:.0f} MiB / {c1['peak_driver'] / mib:.0f} MiB = "
-          f"{c10['peak_driver'] / c1['peak_driver']:.2f}; 1x run: {c1['rows']} rows in {c1['wall']:.1f}s")
+    print(
+        f"peak memory 10x / 1x = {c10['peak'] / mib:.0f} MiB / {c1['peak'] / mib:.0f} MiB = "
+        f"{c10['peak'] / c1['peak']:.2f}  (goal <= 1.2; summed PSS of the villax label process tree)"
+    )
+    print(
+        f"  driver RSS 10x / 1x = {c10['peak_driver'] / mib:.0f} MiB / {c1['peak_driver'] / mib:.0f} MiB = "
+        f"{c10['peak_driver'] / c1['peak_driver']:.2f}; 1x run: {c1['rows']} rows in {c1['wall']:.1f}s"
+    )
     if steady:
         fixed = c10["wall"] - best["c"][2] / steady
         print(f"fixed cost of one villax label process here: ~{fixed:.0f}s (process wall - rows / steady rate)")
@@ -286,10 +348,13 @@ def main() -> None:
     torch.set_num_threads(1)
     info = build(Path(args.workdir), args.episodes, args.steps, (h, w), args.scale, args.preset)
     cfg = LatentActionModel.from_pretrained(info["ckpt"]).config
-    print(f"# preset {args.preset} (res {cfg.resolution}, d_t {cfg.d_t}, depth {cfg.encoder_depth}, width "
-          f"{cfg.encoder_embed_dim}); video {h}x{w} @10 Hz, K=3, {args.steps} steps; bench1 {args.episodes} "
-          f"episodes, bench10 {args.episodes * args.scale}; {args.episodes_per_unit} episodes/unit; "
-          f"os.cpu_count() {os.cpu_count()}, load {os.getloadavg()[0]:.1f}", flush=True)
+    print(
+        f"# preset {args.preset} (res {cfg.resolution}, d_t {cfg.d_t}, depth {cfg.encoder_depth}, width "
+        f"{cfg.encoder_embed_dim}); video {h}x{w} @10 Hz, K=3, {args.steps} steps; bench1 {args.episodes} "
+        f"episodes, bench10 {args.episodes * args.scale}; {args.episodes_per_unit} episodes/unit; "
+        f"os.cpu_count() {os.cpu_count()}, load {os.getloadavg()[0]:.1f}",
+        flush=True,
+    )
     _, jobs = jobs_for(info, "bench10", cfg.resolution, args.episodes_per_unit)
     extra = ["--window-batch", str(args.window_batch), "--episodes-per-unit", str(args.episodes_per_unit)]
     if args.decode_tasks:

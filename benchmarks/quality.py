@@ -17,6 +17,7 @@ clock and per CPU-second (``time.process_time``, all threads: steadier on a shar
 ``--repeat`` rounds, and the ratio scored / decode-only (goal >= 0.8: scoring costs little beyond decoding).
 ``--stage`` also runs the whole quality stage under Ray on the store and reports its end-to-end frames/s.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,7 +31,7 @@ import cv2
 import numpy as np
 import yaml
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # run from a checkout: the pipeline below
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout: the pipeline below
 
 from pipeline import frames as F  # noqa: E402
 from pipeline import video  # noqa: E402
@@ -61,8 +62,15 @@ def _texture(rng, h, w):
     return cv2.normalize(acc, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
 
 
-def build(tmp: Path, robot_eps: int, robot_steps: int, robot_hw: tuple[int, int], human_clips: int,
-          human_frames: int, human_hw: tuple[int, int]) -> dict:
+def build(
+    tmp: Path,
+    robot_eps: int,
+    robot_steps: int,
+    robot_hw: tuple[int, int],
+    human_clips: int,
+    human_frames: int,
+    human_hw: tuple[int, int],
+) -> dict:
     rng = np.random.default_rng(0)
     reg_file = tmp / "registry.yaml"
     reg_file.write_text(REGISTRY)
@@ -80,14 +88,18 @@ def build(tmp: Path, robot_eps: int, robot_steps: int, robot_hw: tuple[int, int]
         for i in range(robot_steps):
             f = bg.copy()
             y0, x0 = int(cy[i] - h // 8), int(cx[i] - w // 8)
-            f[y0:y0 + h // 4, x0:x0 + w // 4] = obj
+            f[y0 : y0 + h // 4, x0 : x0 + w // 4] = obj
             frames[i] = f
         xyz = np.stack([cx / w, cy / h, np.zeros(robot_steps)], 1)
         st = np.concatenate([xyz, np.zeros((robot_steps, 3)), np.ones((robot_steps, 1))], 1).astype(np.float32)
-        ac = np.concatenate([np.diff(xyz, axis=0, append=xyz[-1:]), np.zeros((robot_steps, 3)),
-                             np.ones((robot_steps, 1))], 1).astype(np.float32)
-        wr.add(RawEpisode("bench_robot", f"ep{e}", f"mem://{e}", language="task", states=st, actions=ac,
-                          frames={"image": frames}))
+        ac = np.concatenate(
+            [np.diff(xyz, axis=0, append=xyz[-1:]), np.zeros((robot_steps, 3)), np.ones((robot_steps, 1))], 1
+        ).astype(np.float32)
+        wr.add(
+            RawEpisode(
+                "bench_robot", f"ep{e}", f"mem://{e}", language="task", states=st, actions=ac, frames={"image": frames}
+            )
+        )
     store.commit_unit("bench_robot", "bench-robot", wr.episodes, wr.steps, [], {})
     hh, hw_ = human_hw
     hspec = reg.get("bench_human")
@@ -96,12 +108,24 @@ def build(tmp: Path, robot_eps: int, robot_steps: int, robot_hw: tuple[int, int]
     for c in range(human_clips):
         a, b = _texture(rng, hh + 40, hw_ + 2 * human_frames), _texture(rng, hh + 40, hw_ + 2 * human_frames)
         top = [20 + int(3 * np.sin(i / 5)) for i in range(human_frames)]
-        frames = np.stack([(a if i < human_frames // 2 else b)[top[i]:top[i] + hh,
-                                                              2 * i:2 * i + hw_] for i in range(human_frames)])
+        frames = np.stack(
+            [
+                (a if i < human_frames // 2 else b)[top[i] : top[i] + hh, 2 * i : 2 * i + hw_]
+                for i in range(human_frames)
+            ]
+        )
         uri = str(src / f"clip{c}.mp4")
         video.encode_mp4(frames, uri, fps=30.0, crf=23)
-        hwr.add(RawEpisode("bench_human", f"clip{c}.mp4#0", uri, timestamps=np.arange(human_frames) / 30.0, fps=30.0,
-                           videos={"ego": VideoRef(uri, 0.0, None)}))
+        hwr.add(
+            RawEpisode(
+                "bench_human",
+                f"clip{c}.mp4#0",
+                uri,
+                timestamps=np.arange(human_frames) / 30.0,
+                fps=30.0,
+                videos={"ego": VideoRef(uri, 0.0, None)},
+            )
+        )
     store.commit_unit("bench_human", "bench-human", hwr.episodes, hwr.steps, [], {})
     return dict(root=str(tmp / "root"), registry=str(reg_file), store=store, reg=reg)
 
@@ -116,7 +140,7 @@ def decode_only(ep: dict, analysis) -> int:
         for i, f in it:
             if i >= ep["num_steps"]:
                 break
-            downscale(f, hw)    # the same downscale the scorer does: decode-only = the frames it consumes
+            downscale(f, hw)  # the same downscale the scorer does: decode-only = the frames it consumes
             n += 1
     return n
 
@@ -138,7 +162,7 @@ def bench_dataset(b: dict, ds: str, cfg: QualityConfig, args: argparse.Namespace
     lowdim = {}
     for iu in sorted({e["ingest_unit"] for e in eps}):
         lowdim.update(read_lowdim(plan.steps.get(iu, []), [e["episode_id"] for e in eps if e["has_state"]]))
-    for e in eps:            # warm-up: file cache, imports (scipy for phash, scenedetect), decoder init
+    for e in eps:  # warm-up: file cache, imports (scipy for phash, scenedetect), decoder init
         decode_only(e, analysis)
     measure_episode(eps[0], analysis, lowdim.get(eps[0]["episode_id"], (None, None)))
     best_dec = best_sc = best_cdec = best_csc = 0.0
@@ -146,7 +170,7 @@ def bench_dataset(b: dict, ds: str, cfg: QualityConfig, args: argparse.Namespace
     for _ in range(args.repeat):
         td = ts = cd = cs = 0.0
         frames = 0
-        for e in eps:        # alternate per episode so machine noise hits both alike
+        for e in eps:  # alternate per episode so machine noise hits both alike
             t, c = time.perf_counter(), time.process_time()
             frames += decode_only(e, analysis)
             td += time.perf_counter() - t
@@ -159,10 +183,19 @@ def bench_dataset(b: dict, ds: str, cfg: QualityConfig, args: argparse.Namespace
         best_dec, best_sc = max(best_dec, frames / td), max(best_sc, frames / ts)
         best_cdec, best_csc = max(best_cdec, frames / cd), max(best_csc, frames / cs)
     size = args.robot_size if ds == "bench_robot" else args.human_size
-    return dict(episodes=len(eps), frames=frames, size=list(size), analysis_short_side=analysis.short_side,
-                cuts=analysis.detect_cuts, decode_fps=round(best_dec, 1), scored_fps=round(best_sc, 1),
-                ratio=round(best_sc / best_dec, 3), decode_fps_per_cpu_s=round(best_cdec, 1),
-                scored_fps_per_cpu_s=round(best_csc, 1), cpu_ratio=round(best_csc / best_cdec, 3))
+    return dict(
+        episodes=len(eps),
+        frames=frames,
+        size=list(size),
+        analysis_short_side=analysis.short_side,
+        cuts=analysis.detect_cuts,
+        decode_fps=round(best_dec, 1),
+        scored_fps=round(best_sc, 1),
+        ratio=round(best_sc / best_dec, 3),
+        decode_fps_per_cpu_s=round(best_cdec, 1),
+        scored_fps_per_cpu_s=round(best_csc, 1),
+        cpu_ratio=round(best_csc / best_cdec, 3),
+    )
 
 
 def _all(results: dict) -> dict:
@@ -171,9 +204,15 @@ def _all(results: dict) -> dict:
     sc_s = sum(r["frames"] / r["scored_fps"] for r in results.values())
     cdec_s = sum(r["frames"] / r["decode_fps_per_cpu_s"] for r in results.values())
     csc_s = sum(r["frames"] / r["scored_fps_per_cpu_s"] for r in results.values())
-    return dict(frames=tot_frames, decode_fps=round(tot_frames / dec_s, 1), scored_fps=round(tot_frames / sc_s, 1),
-                ratio=round(dec_s / sc_s, 3), decode_fps_per_cpu_s=round(tot_frames / cdec_s, 1),
-                scored_fps_per_cpu_s=round(tot_frames / csc_s, 1), cpu_ratio=round(cdec_s / csc_s, 3))
+    return dict(
+        frames=tot_frames,
+        decode_fps=round(tot_frames / dec_s, 1),
+        scored_fps=round(tot_frames / sc_s, 1),
+        ratio=round(dec_s / sc_s, 3),
+        decode_fps_per_cpu_s=round(tot_frames / cdec_s, 1),
+        scored_fps_per_cpu_s=round(tot_frames / csc_s, 1),
+        cpu_ratio=round(cdec_s / csc_s, 3),
+    )
 
 
 def run_stage(b: dict, workdir: str, frames: int) -> dict:
@@ -183,20 +222,31 @@ def run_stage(b: dict, workdir: str, frames: int) -> dict:
     t = time.perf_counter()
     res = QualityStage().run(QualityStageConfig(root=b["root"], episodes_per_unit=4), ctx)
     wall = time.perf_counter() - t
-    return dict(wall_s=round(wall, 2), episodes=res.count_in, decisions=res.details["decisions"],
-                frames_per_s_end_to_end=round(frames / wall, 1), measure_frames_per_s=round(res.throughput or 0, 1))
+    return dict(
+        wall_s=round(wall, 2),
+        episodes=res.count_in,
+        decisions=res.details["decisions"],
+        frames_per_s_end_to_end=round(frames / wall, 1),
+        measure_frames_per_s=round(res.throughput or 0, 1),
+    )
 
 
 def _print(results: dict) -> None:
-    print(f"{'dataset':<12} {'frames':>7} {'size':>9} {'decode fr/s':>12} {'scored fr/s':>12} {'ratio':>6}"
-          f" {'decode fr/cpu-s':>16} {'scored fr/cpu-s':>16} {'cpu ratio':>9}")
+    print(
+        f"{'dataset':<12} {'frames':>7} {'size':>9} {'decode fr/s':>12} {'scored fr/s':>12} {'ratio':>6}"
+        f" {'decode fr/cpu-s':>16} {'scored fr/cpu-s':>16} {'cpu ratio':>9}"
+    )
     for ds in ("bench_robot", "bench_human", "all"):
         r = results[ds]
         size = "x".join(map(str, r.get("size", []))) or "-"
-        print(f"{ds:<12} {r['frames']:>7} {size:>9} {r['decode_fps']:>12} {r['scored_fps']:>12} {r['ratio']:>6}"
-              f" {r['decode_fps_per_cpu_s']:>16} {r['scored_fps_per_cpu_s']:>16} {r['cpu_ratio']:>9}")
-    print(f"ratio scored/decode-only (all files, wall clock): {results['all']['ratio']}  (goal >= 0.8); "
-          f"per CPU-second: {results['all']['cpu_ratio']}")
+        print(
+            f"{ds:<12} {r['frames']:>7} {size:>9} {r['decode_fps']:>12} {r['scored_fps']:>12} {r['ratio']:>6}"
+            f" {r['decode_fps_per_cpu_s']:>16} {r['scored_fps_per_cpu_s']:>16} {r['cpu_ratio']:>9}"
+        )
+    print(
+        f"ratio scored/decode-only (all files, wall clock): {results['all']['ratio']}  (goal >= 0.8); "
+        f"per CPU-second: {results['all']['cpu_ratio']}"
+    )
     if "stage" in results:
         print("stage under Ray:", json.dumps(results["stage"]))
 
@@ -212,14 +262,26 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="rounds; best round is reported")
     ap.add_argument("--stage", action="store_true", help="also run the quality stage under Ray")
     ap.add_argument("--json", action="store_true", help="print the result as JSON only")
-    ap.add_argument("--analysis", action="append", default=[], metavar="KEY=VALUE",
-                    help="override an analysis setting for both datasets (e.g. cut_every=2, cut_detector=content)")
+    ap.add_argument(
+        "--analysis",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an analysis setting for both datasets (e.g. cut_every=2, cut_detector=content)",
+    )
     args = ap.parse_args()
-    cv2.setNumThreads(1)   # as the stage's tasks do (pipeline.quality.scan.MeasureWork); same for both paths
+    cv2.setNumThreads(1)  # as the stage's tasks do (pipeline.quality.scan.MeasureWork); same for both paths
     with tempfile.TemporaryDirectory(prefix="villax-bench-quality-") as d:
         t0 = time.perf_counter()
-        b = build(Path(d), args.robot_episodes, args.robot_steps, tuple(args.robot_size), args.human_clips,
-                  args.human_frames, tuple(args.human_size))
+        b = build(
+            Path(d),
+            args.robot_episodes,
+            args.robot_steps,
+            tuple(args.robot_size),
+            args.human_clips,
+            args.human_frames,
+            tuple(args.human_size),
+        )
         build_s = time.perf_counter() - t0
         cfg = load_config()
         results = {ds: bench_dataset(b, ds, cfg, args) for ds in ("bench_robot", "bench_human")}

@@ -21,6 +21,7 @@ first run of each, the figures are the best of ``--repeat`` runs):
 
 Disk: ~6 bytes/row (int16 codes compress well, strings are dictionary-encoded): ~0.3 GB for 50M.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,7 +41,7 @@ import polars as pl
 import pyarrow as pa
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # run as a script from a checkout
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from a checkout
 
 from pipeline import schema, storage
 from pipeline.act import ActConfig, ActDataset, MixtureSampler
@@ -62,10 +63,12 @@ LABEL_SET = "bench"
 def generate(root: str, rows: int, datasets: int, chunk: int = 2_500_000, seed: int = 0) -> dict:
     """Write the label table (and a matching episodes table) under ``root``, each part committed by its
     unit's marker as the stages do; returns what was written."""
+
     def commit(ledger, key: str, table_name: str, tbl: pa.Table, uri: str, schema_id: str, **kw) -> None:
         def work(_: WorkUnit) -> UnitOutcome:
             schema.write(tbl, uri, schema_id, **kw)
             return UnitOutcome(files={table_name: [uri]}, counts=Counts(read=len(tbl), written=len(tbl)))
+
         commit_unit(ledger, work, WorkUnit(unit_id_for(key), key, "bench"))
 
     marker = os.path.join(root, "_bench.json")
@@ -90,49 +93,88 @@ def generate(root: str, rows: int, datasets: int, chunk: int = 2_500_000, seed: 
             g = np.arange(a, a + m)
             codes = rng.choice(N_CODES, size=(m, N_TOK), p=p).astype(np.int16)
             t = (g % EP_LEN).astype(np.int64)
-            def constant(value: str, m: int = m) -> pa.Array:   # one dictionary-encoded value, m times
+
+            def constant(value: str, m: int = m) -> pa.Array:  # one dictionary-encoded value, m times
                 return pa.DictionaryArray.from_arrays(np.zeros(m, np.int8), pa.array([value])).cast(pa.string())
 
-            tbl = pa.table({
-                "label_set": constant(LABEL_SET),
-                "dataset_id": constant(ds),
-                "episode_id": pa.array(eids).take(pa.array(g // EP_LEN)),
-                "segment_index": pa.array(np.zeros(m, np.int32)),
-                "t": pa.array(t), "t_next": pa.array(t + 3), "stride": pa.array(np.full(m, 3, np.int32)),
-                "phase": pa.array((t % 3).astype(np.int32)),
-                "codes": pa.ListArray.from_arrays(pa.array(np.arange(0, m * N_TOK + 1, N_TOK, dtype=np.int32)),
-                                                  pa.array(codes.ravel())),
-                "checkpoint_hash": constant("bench"),
-                "unit": constant(f"{ds}/{k}"),
-            })
+            tbl = pa.table(
+                {
+                    "label_set": constant(LABEL_SET),
+                    "dataset_id": constant(ds),
+                    "episode_id": pa.array(eids).take(pa.array(g // EP_LEN)),
+                    "segment_index": pa.array(np.zeros(m, np.int32)),
+                    "t": pa.array(t),
+                    "t_next": pa.array(t + 3),
+                    "stride": pa.array(np.full(m, 3, np.int32)),
+                    "phase": pa.array((t % 3).astype(np.int32)),
+                    "codes": pa.ListArray.from_arrays(
+                        pa.array(np.arange(0, m * N_TOK + 1, N_TOK, dtype=np.int32)), pa.array(codes.ravel())
+                    ),
+                    "checkpoint_hash": constant("bench"),
+                    "unit": constant(f"{ds}/{k}"),
+                }
+            )
             uri = StoreLayout(root).label_part(LABEL_SET, ds, unit_id_for(f"{ds}/{k}"))
-            commit(labelset.ledger(root, LABEL_SET), f"{ds}/{k}", labelset.LABELS, tbl, uri, "latent_label",
-                   use_dictionary=True)
+            commit(
+                labelset.ledger(root, LABEL_SET),
+                f"{ds}/{k}",
+                labelset.LABELS,
+                tbl,
+                uri,
+                "latent_label",
+                use_dictionary=True,
+            )
         n = len(eids)
-        ep = pa.table({
-            "dataset_id": pa.array([ds] * n), "episode_id": pa.array(eids),
-            "dataset_index": pa.array(np.full(n, d, np.int32)),
-            "kind": pa.array(["robot"] * n), "source_uri": pa.array([f"mem://{ds}/{e}" for e in eids]),
-            "source_key": pa.array(eids), "split": pa.array(["train"] * n),
-            "num_steps": pa.array(np.full(n, EP_LEN + 3)),
-            "control_hz": pa.array(np.full(n, 10.0)), "fps": pa.array(np.full(n, 10.0)),
-            "language": pa.array([f"task {i % 997} of {ds}" for i in range(n)]),
-            "cameras": pa.array([["image"]] * n), "has_state": pa.array([True] * n), "has_action": pa.array([True] * n),
-            "state_dim": pa.array(np.full(n, 7, np.int32)), "action_dim": pa.array(np.full(n, 7, np.int32)),
-            "is_terminal": pa.array([True] * n),
-            "videos": pa.array([[]] * n, schema.load("episode").arrow.field("videos").type),
-            "extra_json": pa.array(["{}"] * n), "ingest_unit": pa.array([f"{ds}/u"] * n),
-            "ingest_version": pa.array(["bench"] * n)})
+        ep = pa.table(
+            {
+                "dataset_id": pa.array([ds] * n),
+                "episode_id": pa.array(eids),
+                "dataset_index": pa.array(np.full(n, d, np.int32)),
+                "kind": pa.array(["robot"] * n),
+                "source_uri": pa.array([f"mem://{ds}/{e}" for e in eids]),
+                "source_key": pa.array(eids),
+                "split": pa.array(["train"] * n),
+                "num_steps": pa.array(np.full(n, EP_LEN + 3)),
+                "control_hz": pa.array(np.full(n, 10.0)),
+                "fps": pa.array(np.full(n, 10.0)),
+                "language": pa.array([f"task {i % 997} of {ds}" for i in range(n)]),
+                "cameras": pa.array([["image"]] * n),
+                "has_state": pa.array([True] * n),
+                "has_action": pa.array([True] * n),
+                "state_dim": pa.array(np.full(n, 7, np.int32)),
+                "action_dim": pa.array(np.full(n, 7, np.int32)),
+                "is_terminal": pa.array([True] * n),
+                "videos": pa.array([[]] * n, schema.load("episode").arrow.field("videos").type),
+                "extra_json": pa.array(["{}"] * n),
+                "ingest_unit": pa.array([f"{ds}/u"] * n),
+                "ingest_version": pa.array(["bench"] * n),
+            }
+        )
         store = EpisodeStore(root)
         commit(store.ledger(ds), ds, "episodes", ep, store.part_uri(ds, "episodes", ds), "episode")
     # the label-set manifest (pipeline.labeling.manifest layout): the codebook fixes K = 32
     book = np.random.default_rng(1).normal(size=(N_CODES, 8)).astype(np.float32)
-    storage.write_text(StoreLayout(root).label_manifest(LABEL_SET), json.dumps(dict(
-        manifest_version=1, label_set=LABEL_SET, mode="exact", checkpoint=dict(path="", hash="bench"),
-        n_tokens=N_TOK, code_dim=8, codebook=dict(n_codes=N_CODES, dim=8, vectors=book.tolist()),
-        datasets={f"ds{d:02d}": dict(labeled=n) for d, n in enumerate(per_ds)})))
-    info = dict(want=want, generate_s=round(time.monotonic() - t0, 1), episodes=ep_count,
-                bytes=sum(f.stat().st_size for f in Path(root).rglob("*.parquet")))
+    storage.write_text(
+        StoreLayout(root).label_manifest(LABEL_SET),
+        json.dumps(
+            dict(
+                manifest_version=1,
+                label_set=LABEL_SET,
+                mode="exact",
+                checkpoint=dict(path="", hash="bench"),
+                n_tokens=N_TOK,
+                code_dim=8,
+                codebook=dict(n_codes=N_CODES, dim=8, vectors=book.tolist()),
+                datasets={f"ds{d:02d}": dict(labeled=n) for d, n in enumerate(per_ds)},
+            )
+        ),
+    )
+    info = dict(
+        want=want,
+        generate_s=round(time.monotonic() - t0, 1),
+        episodes=ep_count,
+        bytes=sum(f.stat().st_size for f in Path(root).rglob("*.parquet")),
+    )
     storage.write_text(marker, json.dumps(info))
     return info
 
@@ -152,14 +194,21 @@ def hist_duckdb(root: str):
 
     def run():
         return con.sql("SELECT dataset_id, pos, code, count(*) AS n FROM label_codes GROUP BY ALL").fetchall()
+
     return run
 
 
 def hist_polars(root: str):
     def run():
         lf = open_labels(root, LABEL_SET).select("dataset_id", "codes")
-        return (lf.with_columns(pos=pl.int_ranges(0, pl.col("codes").list.len(), dtype=pl.UInt8))
-                  .explode("codes", "pos").group_by("dataset_id", "pos", "codes").len().collect())
+        return (
+            lf.with_columns(pos=pl.int_ranges(0, pl.col("codes").list.len(), dtype=pl.UInt8))
+            .explode("codes", "pos")
+            .group_by("dataset_id", "pos", "codes")
+            .len()
+            .collect()
+        )
+
     return run
 
 
@@ -170,16 +219,24 @@ def hist_stats_cold(root: str):
 def hist_stats(root: str, cache: bool = True):
     def run():
         st = code_stats(root, LABEL_SET, n_codes=N_CODES, with_pairs=False, cache=cache)
-        return [(d, p, c, int(st.counts[d][p, c])) for d in st.datasets for p in range(st.n_tok)
-                for c in range(st.n_codes) if st.counts[d][p, c]]
+        return [
+            (d, p, c, int(st.counts[d][p, c]))
+            for d in st.datasets
+            for p in range(st.n_tok)
+            for c in range(st.n_codes)
+            if st.counts[d][p, c]
+        ]
+
     return run
 
 
 def hist_duckdb_counts(root: str):
     """DuckDB over the code_counts table (connect(code_counts=True)): per-part counts from the cache."""
+
     def run():
         con = connect(root, code_counts=True)
         return con.sql("SELECT dataset_id, pos, code, sum(n) FROM code_counts GROUP BY ALL").fetchall()
+
     return run
 
 
@@ -190,10 +247,11 @@ def hist_pandas(root: str):
         parts = []
         for f in files:
             df = pd.read_parquet(f, columns=["dataset_id", "codes"])
-            df["pos"] = [list(range(N_TOK))] * len(df)          # every label has n codes
+            df["pos"] = [list(range(N_TOK))] * len(df)  # every label has n codes
             long = df.explode(["codes", "pos"])
             parts.append(long.groupby(["dataset_id", "pos", "codes"]).size())
         return pd.concat(parts).groupby(level=[0, 1, 2]).sum()
+
     return run
 
 
@@ -212,14 +270,21 @@ def join_duckdb(root: str, ds: str, pattern: list[int]):
 
     def run():
         return con.sql(q).fetchall()
+
     return run
 
 
 def join_polars(root: str, ds: str, pattern: list[int]):
     def run():
         lab = open_labels(root, LABEL_SET, ds).filter(pl.col("codes") == pl.lit(pattern, dtype=pl.List(pl.Int16)))
-        return (lab.join(open_episodes(root, ds).select("dataset_id", "episode_id", "language"),
-                         on=["dataset_id", "episode_id"]).select("episode_id", "t", "language").collect())
+        return (
+            lab.join(
+                open_episodes(root, ds).select("dataset_id", "episode_id", "language"), on=["dataset_id", "episode_id"]
+            )
+            .select("episode_id", "t", "language")
+            .collect()
+        )
+
     return run
 
 
@@ -233,6 +298,7 @@ def join_pandas(root: str, ds: str, pattern: list[int]):
         lab = lab[[tuple(c) == pat for c in lab["codes"]]]
         ep = pd.read_parquet(eps, columns=["dataset_id", "episode_id", "language"])
         return lab.merge(ep, on=["dataset_id", "episode_id"])[["episode_id", "t", "language"]]
+
     return run
 
 
@@ -241,25 +307,41 @@ def bench_queries(root: str, sections: list[str], repeat: int, skip_pandas: bool
     if "hist" in sections:
         ref = None
 
-        shutil.rmtree(os.path.join(root, "_cache"), ignore_errors=True)      # cold: count every part
-        for name, mk in (("duckdb", hist_duckdb), ("polars", hist_polars), ("code_stats_cold", hist_stats_cold),
-                         ("code_stats_cached", hist_stats), ("duckdb_code_counts_cached", hist_duckdb_counts),
-                         ("pandas", hist_pandas)):
+        shutil.rmtree(os.path.join(root, "_cache"), ignore_errors=True)  # cold: count every part
+        for name, mk in (
+            ("duckdb", hist_duckdb),
+            ("polars", hist_polars),
+            ("code_stats_cold", hist_stats_cold),
+            ("code_stats_cached", hist_stats),
+            ("duckdb_code_counts_cached", hist_duckdb_counts),
+            ("pandas", hist_pandas),
+        ):
             if name == "pandas" and skip_pandas:
                 continue
             fn = mk(root)
             if name.endswith("_cached"):
-                fn()                             # fill the per-part cache first; the timed runs read it
+                fn()  # fill the per-part cache first; the timed runs read it
             s, res = best_of(fn, 1 if name == "pandas" else repeat)
             if name == "duckdb":
                 ref = {(d, int(p), int(c)): int(n) for d, p, c, n in res}
             else:
-                got = ({(d, int(p), int(c)): int(n) for d, p, c, n in res.iter_rows()} if name == "polars" else
-                       {(d, int(p), int(c)): int(n) for d, p, c, n in res} if name != "pandas" else
-                       {(d, int(p), int(c)): int(n) for (d, p, c), n in res.items()})
+                got = (
+                    {(d, int(p), int(c)): int(n) for d, p, c, n in res.iter_rows()}
+                    if name == "polars"
+                    else {(d, int(p), int(c)): int(n) for d, p, c, n in res}
+                    if name != "pandas"
+                    else {(d, int(p), int(c)): int(n) for (d, p, c), n in res.items()}
+                )
                 assert got == ref, f"{name} histogram differs from DuckDB's"
-            out.append(dict(section="hist", engine=name, seconds=round(s, 3), groups=len(ref or []),
-                            rows_counted=sum((ref or {}).values()) // N_TOK))
+            out.append(
+                dict(
+                    section="hist",
+                    engine=name,
+                    seconds=round(s, 3),
+                    groups=len(ref or []),
+                    rows_counted=sum((ref or {}).values()) // N_TOK,
+                )
+            )
     if "join" in sections:
         ds, pattern = join_pattern(root)
         ref = None
@@ -286,9 +368,11 @@ def bench_reader(workdir: str, samples: int, size: int) -> list[dict]:
     root = os.path.join(workdir, "reader-root")
     shutil.rmtree(root, ignore_errors=True)
     n = 150
-    spec = [F.DsSpec("bridge", [n] * 4, 3, 2, ("image",), [[(0, n)]] * 4),
-            F.DsSpec("jaco_play", [n] * 4, 4, 3, ("image", "image_wrist"), [[(0, n)]] * 4),
-            F.DsSpec("demo_ego", [n] * 4, 0, 0, ("ego",), [[(0, n)]] * 4)]
+    spec = [
+        F.DsSpec("bridge", [n] * 4, 3, 2, ("image",), [[(0, n)]] * 4),
+        F.DsSpec("jaco_play", [n] * 4, 4, 3, ("image", "image_wrist"), [[(0, n)]] * 4),
+        F.DsSpec("demo_ego", [n] * 4, 0, 0, ("ego",), [[(0, n)]] * 4),
+    ]
     base = F.frames_for
     tex = _texture(np.random.default_rng(0), 2 * size, 2 * size)
 
@@ -320,22 +404,38 @@ def bench_reader(workdir: str, samples: int, size: int) -> list[dict]:
                 read_episode_frames(eps[e], [t], camera=ds.index.wrist[e])
                 frames += 1
         return frames
+
     s, frames = best_of(decode_only, 2)
-    out.append(dict(section="reader", what=f"decode limit: read_episode_frames only ({frames} frames)",
-                    samples_per_s=round(samples / s, 1), frames_per_s=round(frames / s, 1)))
+    out.append(
+        dict(
+            section="reader",
+            what=f"decode limit: read_episode_frames only ({frames} frames)",
+            samples_per_s=round(samples / s, 1),
+            frames_per_s=round(frames / s, 1),
+        )
+    )
     s, _ = best_of(lambda: [ds[int(i)] for i in idx], 2)
     out.append(dict(section="reader", what="ActDataset, same samples, 1 process", samples_per_s=round(samples / s, 1)))
     for workers in (2,):
-        dl = torch.utils.data.DataLoader(ds, batch_size=16, num_workers=workers, multiprocessing_context="forkserver",
-                                         sampler=MixtureSampler(ds, num_samples=samples + 64, seed=1))
+        dl = torch.utils.data.DataLoader(
+            ds,
+            batch_size=16,
+            num_workers=workers,
+            multiprocessing_context="forkserver",
+            sampler=MixtureSampler(ds, num_samples=samples + 64, seed=1),
+        )
         it = iter(dl)
-        next(it)                      # worker start-up (forkserver, imports) is not counted
+        next(it)  # worker start-up (forkserver, imports) is not counted
         t = time.perf_counter()
         got = sum(len(b["t"]) for b in it)
         s = time.perf_counter() - t
-        out.append(dict(section="reader",
-                        what=f"DataLoader, MixtureSampler, {workers} workers, batch 16 (after start-up)",
-                        samples_per_s=round(got / s, 1)))
+        out.append(
+            dict(
+                section="reader",
+                what=f"DataLoader, MixtureSampler, {workers} workers, batch 16 (after start-up)",
+                samples_per_s=round(got / s, 1),
+            )
+        )
     return out
 
 
@@ -354,8 +454,11 @@ def main() -> None:
     sections = args.sections.split(",")
     os.makedirs(args.workdir, exist_ok=True)
     root = os.path.join(args.workdir, "label-root")
-    report: dict = dict(cpus=os.cpu_count(), load_avg_before=[round(x, 2) for x in os.getloadavg()],
-                        command=" ".join([os.path.basename(sys.executable)] + sys.argv))
+    report: dict = dict(
+        cpus=os.cpu_count(),
+        load_avg_before=[round(x, 2) for x in os.getloadavg()],
+        command=" ".join([os.path.basename(sys.executable)] + sys.argv),
+    )
     results = []
     if {"hist", "join"} & set(sections):
         info = generate(root, int(args.rows), args.datasets)

@@ -21,6 +21,7 @@ Measured (each in a fresh subprocess, so RSS and caches do not leak between runs
   the ratio of the sums per round (robust to other users' load, which drifts slower than a shard);
 * memory: peak RSS (``ru_maxrss``) of a build of the 1x and the 10x store; goal 10x <= 1.2 x 1x.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -83,10 +84,18 @@ def make_store(root: str, episodes: int, steps: int, videos: int = 6) -> None:
             w = EpisodeWriter(store, spec, unit)
             for k in range(u, min(u + per_unit, episodes)):
                 rng = np.random.default_rng(k)
-                w.add(RawEpisode(dataset_id=ds, source_key=f"ep{k}", source_uri=f"bench#{k}", language=f"task {k % 7}",
-                                 states=rng.normal(size=(steps, 8)).astype(np.float32),
-                                 actions=rng.normal(size=(steps, 7)).astype(np.float32),
-                                 videos={spec.cameras[0]: VideoRef(paths[k % videos])}, fps=spec.control_hz))
+                w.add(
+                    RawEpisode(
+                        dataset_id=ds,
+                        source_key=f"ep{k}",
+                        source_uri=f"bench#{k}",
+                        language=f"task {k % 7}",
+                        states=rng.normal(size=(steps, 8)).astype(np.float32),
+                        actions=rng.normal(size=(steps, 7)).astype(np.float32),
+                        videos={spec.cameras[0]: VideoRef(paths[k % videos])},
+                        fps=spec.control_hz,
+                    )
+                )
             store.commit_unit(ds, unit, w.episodes, w.steps, [], dict(written=len(w.episodes)))
 
 
@@ -127,8 +136,12 @@ class _Measure:
         return {split: SplitShards(plan, split, episodes) for split in SPLITS}
 
     def decode(self, smp) -> None:
-        read_episode_frames(smp["episode"], frame_indices(smp["t0"], smp["clip_frames"], smp["stride"]),
-                            camera=smp["camera"], size=tuple(self.spec.image.size))
+        read_episode_frames(
+            smp["episode"],
+            frame_indices(smp["t0"], smp["clip_frames"], smp["stride"]),
+            camera=smp["camera"],
+            size=tuple(self.spec.image.size),
+        )
 
     def decode_pass(self) -> tuple[int, float, float]:
         shards = self.split_shards()
@@ -163,8 +176,15 @@ class _Measure:
                     for smp in samples:
                         self.decode(smp)
                     t1 = time.perf_counter()
-                    write_shard(layout.shard("paired"), layout.shard_index("paired"), samples, root=self.root,
-                                image=image, mixture="bench", split=split)
+                    write_shard(
+                        layout.shard("paired"),
+                        layout.shard_index("paired"),
+                        samples,
+                        root=self.root,
+                        image=image,
+                        mixture="bench",
+                        split=split,
+                    )
                     td, tb = td + t1 - t0, tb + time.perf_counter() - t1
             ratios.append(td / tb)
         return ratios
@@ -180,8 +200,9 @@ class _Measure:
         rep = builds[0][0]
         assert all(d[0] == n for d in dec) and rep.samples_written == n, (dec, rep.samples_written)
         shard_s = [b[0].shard_wall_s for b in builds]
-        res: dict = dict(decode_s=[d[1] for d in dec], decode_clips_per_s=n / min(d[1] for d in dec),
-                         build_shard_s=shard_s)
+        res: dict = dict(
+            decode_s=[d[1] for d in dec], decode_clips_per_s=n / min(d[1] for d in dec), build_shard_s=shard_s
+        )
         res.update(clips=n, build_clips_per_s=n / min(shard_s), build_wall_s=min(b[1] for b in builds))
         res["ratio"] = res["build_clips_per_s"] / res["decode_clips_per_s"]
         res.update(decode_cpu_s=[d[2] for d in dec], build_cpu_s=[b[0].shard_cpu_s for b in builds])
@@ -199,10 +220,14 @@ def child(mode: str, root: str, out: str, shard_samples: int, use_ray: bool, rep
         res.update(figures)
     else:
         rep, wall = m.build_pass()
-        res.update(build_wall_s=wall, clips=rep.samples_written,
-                   build_clips_per_s=rep.samples_written / rep.shard_wall_s)
-    res.update(shard_wall_s=rep.shard_wall_s, shards=len(rep.manifest["shards"]),
-               bytes=sum(s["bytes"] for s in rep.manifest["shards"]))
+        res.update(
+            build_wall_s=wall, clips=rep.samples_written, build_clips_per_s=rep.samples_written / rep.shard_wall_s
+        )
+    res.update(
+        shard_wall_s=rep.shard_wall_s,
+        shards=len(rep.manifest["shards"]),
+        bytes=sum(s["bytes"] for s in rep.manifest["shards"]),
+    )
     res["peak_rss_mb"] = _rss_mb()
     return res
 
@@ -233,30 +258,44 @@ def main() -> None:
     t0 = time.perf_counter()
     make_store(r1, a.episodes, a.steps)
     make_store(r10, a.episodes * a.scale, a.steps)
-    print(f"stores: {a.episodes} and {a.episodes * a.scale} episodes per dataset x 2 datasets, {a.steps} steps, "
-          f"{H}x{W} ({time.perf_counter() - t0:.0f}s to write) in {work}")
+    print(
+        f"stores: {a.episodes} and {a.episodes * a.scale} episodes per dataset x 2 datasets, {a.steps} steps, "
+        f"{H}x{W} ({time.perf_counter() - t0:.0f}s to write) in {work}"
+    )
     tp = run_child("throughput", r1, os.path.join(work, "out-tp"), str(a.shard_samples), "0")
     m1 = run_child("memory", r1, os.path.join(work, "out-m1"), str(a.shard_samples), "0")
     m10 = run_child("memory", r10, os.path.join(work, "out-m10"), str(a.shard_samples), "0")
-    print(f"build (1 process):  {tp['clips']} clips, best of {len(tp['build_shard_s'])} shard phases "
-          f"{min(tp['build_shard_s']):.2f}s = {tp['build_clips_per_s']:.1f} clips/s "
-          f"({tp['shards']} shards, {tp['bytes'] / 1e6:.1f} MB)")
-    print(f"decode-only:        {tp['decode_clips_per_s']:.1f} clips/s (best of passes "
-          f"{', '.join(f'{x:.2f}s' for x in tp['decode_s'])}; "
-          f"build passes {', '.join(f'{x:.2f}s' for x in tp['build_shard_s'])})")
-    print(f"ratio build/decode: {tp['ratio']:.2f} wall-clock (goal >= 0.8); {tp['ratio_cpu']:.2f} by process CPU time "
-          f"(decode {min(tp['decode_cpu_s']):.2f}s, build {min(tp['build_cpu_s']):.2f}s: less sensitive to other load)")
+    print(
+        f"build (1 process):  {tp['clips']} clips, best of {len(tp['build_shard_s'])} shard phases "
+        f"{min(tp['build_shard_s']):.2f}s = {tp['build_clips_per_s']:.1f} clips/s "
+        f"({tp['shards']} shards, {tp['bytes'] / 1e6:.1f} MB)"
+    )
+    print(
+        f"decode-only:        {tp['decode_clips_per_s']:.1f} clips/s (best of passes "
+        f"{', '.join(f'{x:.2f}s' for x in tp['decode_s'])}; "
+        f"build passes {', '.join(f'{x:.2f}s' for x in tp['build_shard_s'])})"
+    )
+    print(
+        f"ratio build/decode: {tp['ratio']:.2f} wall-clock (goal >= 0.8); {tp['ratio_cpu']:.2f} by process CPU time "
+        f"(decode {min(tp['decode_cpu_s']):.2f}s, build {min(tp['build_cpu_s']):.2f}s: less sensitive to other load)"
+    )
     pr = sorted(tp["paired_ratios"])
-    print(f"paired per shard:   decode/build time ratios {', '.join(f'{x:.2f}' for x in tp['paired_ratios'])} "
-          f"(median {pr[len(pr) // 2]:.2f}; each shard decoded, then written, back to back)")
-    print(f"peak RSS: 1x {m1['peak_rss_mb']:.0f} MB ({m1['clips']} clips), {a.scale}x {m10['peak_rss_mb']:.0f} MB "
-          f"({m10['clips']} clips): ratio {m10['peak_rss_mb'] / m1['peak_rss_mb']:.2f} (goal <= 1.2); "
-          f"above the post-import baseline: {m1['peak_rss_mb'] - m1['base_rss_mb']:.0f} MB vs "
-          f"{m10['peak_rss_mb'] - m10['base_rss_mb']:.0f} MB")
+    print(
+        f"paired per shard:   decode/build time ratios {', '.join(f'{x:.2f}' for x in tp['paired_ratios'])} "
+        f"(median {pr[len(pr) // 2]:.2f}; each shard decoded, then written, back to back)"
+    )
+    print(
+        f"peak RSS: 1x {m1['peak_rss_mb']:.0f} MB ({m1['clips']} clips), {a.scale}x {m10['peak_rss_mb']:.0f} MB "
+        f"({m10['clips']} clips): ratio {m10['peak_rss_mb'] / m1['peak_rss_mb']:.2f} (goal <= 1.2); "
+        f"above the post-import baseline: {m1['peak_rss_mb'] - m1['base_rss_mb']:.0f} MB vs "
+        f"{m10['peak_rss_mb'] - m10['base_rss_mb']:.0f} MB"
+    )
     if a.ray:
         rr = run_child("memory", r1, os.path.join(work, "out-ray"), str(a.shard_samples), "1")
-        print(f"build (Ray tasks):  {rr['clips']} clips in {rr['shard_wall_s']:.2f}s = "
-              f"{rr['build_clips_per_s']:.1f} clips/s")
+        print(
+            f"build (Ray tasks):  {rr['clips']} clips in {rr['shard_wall_s']:.2f}s = "
+            f"{rr['build_clips_per_s']:.1f} clips/s"
+        )
     print(json.dumps(dict(throughput=tp, memory_1x=m1, memory_scaled=m10), default=str))
 
 

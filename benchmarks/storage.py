@@ -15,6 +15,7 @@ per work unit (from the server's request log; goal: a constant that does not gro
 steps). ``--scale`` repeats the S3 run with every episode ``scale`` times longer (same number of
 units): requests per unit must stay put.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,8 +39,9 @@ def make_sources(out: str, episodes: int, steps: int, ego_seconds: float) -> tup
 
     rlds = write_rlds("demo_rlds", os.path.join(out, "rlds"), num_episodes=episodes, steps_per_episode=steps, seed=0)
     ego = os.path.join(out, "ego")
-    write_egocentric_dataset(ego, "video_manifest", num_videos=4, clips_per_video=2, seed=0, size=(64, 64), fps=10.0,
-                             seconds=ego_seconds)
+    write_egocentric_dataset(
+        ego, "video_manifest", num_videos=4, clips_per_video=2, seed=0, size=(64, 64), fps=10.0, seconds=ego_seconds
+    )
     return str(rlds), ego
 
 
@@ -91,8 +93,13 @@ def run_stages(root: str, rlds: str, ego: str, ckpt: str, s3: LoopbackS3 | None)
         wall = time.perf_counter() - t0
         reqs = s3.requests()[before:] if s3 else []
         n = units(root, stage)
-        out[stage] = dict(wall=wall, units=n, requests=len(reqs),
-                          methods=dict(Counter(m for m, _, _ in reqs)), per_unit=len(reqs) / n if n else None)
+        out[stage] = dict(
+            wall=wall,
+            units=n,
+            requests=len(reqs),
+            methods=dict(Counter(m for m, _, _ in reqs)),
+            per_unit=len(reqs) / n if n else None,
+        )
     return out
 
 
@@ -111,8 +118,9 @@ def main() -> None:
         ensure_ray()
         tmp = tempfile.mkdtemp(prefix="villax-storage-bench-")
         rlds, ego = make_sources(os.path.join(tmp, "s1"), args.episodes, args.steps, args.ego_seconds)
-        rlds_x, ego_x = make_sources(os.path.join(tmp, "s2"), args.episodes, args.steps * args.scale,
-                                     args.ego_seconds * args.scale)
+        rlds_x, ego_x = make_sources(
+            os.path.join(tmp, "s2"), args.episodes, args.steps * args.scale, args.ego_seconds * args.scale
+        )
         ckpt_local = tiny_checkpoint(os.path.join(tmp, "ckpt"))
         ckpt_s3 = f"s3://villax-bench/ckpt-{uuid.uuid4().hex[:6]}"
         from pipeline import storage
@@ -126,14 +134,20 @@ def main() -> None:
         remote = run_stages(f"s3://villax-bench/{uuid.uuid4().hex[:8]}", rlds, ego, ckpt_s3, s3)
         longer = run_stages(f"s3://villax-bench/{uuid.uuid4().hex[:8]}", rlds_x, ego_x, ckpt_s3, s3)
 
-    print(f"\nstorage benchmark: {args.episodes} RLDS episodes x {args.steps} steps + 8 egocentric clips; "
-          f"second S3 run with episodes {args.scale}x longer")
-    print(f"{'stage':8s} {'local s':>8s} {'s3 s':>8s} {'local/s3':>9s} {'units':>6s} {'req/unit':>9s} "
-          f"{'req/unit x' + str(args.scale):>12s}  requests by method (s3 run)")
+    print(
+        f"\nstorage benchmark: {args.episodes} RLDS episodes x {args.steps} steps + 8 egocentric clips; "
+        f"second S3 run with episodes {args.scale}x longer"
+    )
+    print(
+        f"{'stage':8s} {'local s':>8s} {'s3 s':>8s} {'local/s3':>9s} {'units':>6s} {'req/unit':>9s} "
+        f"{'req/unit x' + str(args.scale):>12s}  requests by method (s3 run)"
+    )
     for stage in STAGE_ORDER:
         lo, s3r, lx = local[stage], remote[stage], longer[stage]
-        print(f"{stage:8s} {lo['wall']:8.2f} {s3r['wall']:8.2f} {lo['wall'] / s3r['wall']:9.2f} {s3r['units']:6d} "
-              f"{s3r['per_unit'] or 0:9.1f} {lx['per_unit'] or 0:12.1f}  {s3r['methods']}")
+        print(
+            f"{stage:8s} {lo['wall']:8.2f} {s3r['wall']:8.2f} {lo['wall'] / s3r['wall']:9.2f} {s3r['units']:6d} "
+            f"{s3r['per_unit'] or 0:9.1f} {lx['per_unit'] or 0:12.1f}  {s3r['methods']}"
+        )
     print("goals: local/s3 >= 0.7 per stage; req/unit bounded (the x-scale column close to the first)")
 
 

@@ -15,6 +15,7 @@ action std (targets normalised per dataset), lower is better.
 
 Results (3 seeds x 3 worlds, with the commands and what holds): experiments/lam_science_results.md.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,8 +45,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--json", default=None, help="also write the results here")
     args = ap.parse_args(argv)
     kw = dict(SMOKE) if args.smoke else {}
-    kw.update(out=args.out, seed=args.seed, threads=args.threads, use_ray=args.ray, same_look=args.same_look,
-              arm_b_rgb=tuple(int(c) for c in args.arm_b_rgb.split(",")) if args.arm_b_rgb else None)
+    kw.update(
+        out=args.out,
+        seed=args.seed,
+        threads=args.threads,
+        use_ray=args.ray,
+        same_look=args.same_look,
+        arm_b_rgb=tuple(int(c) for c in args.arm_b_rgb.split(",")) if args.arm_b_rgb else None,
+    )
     if args.steps:
         kw["steps"] = args.steps
     if args.variants:
@@ -56,8 +63,10 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.monotonic()
     results = run_experiment(cfg, log=lambda m: print(m, flush=True))
     print(f"\n{format_table(results)}\n")
-    print(f"(config {cfg.preset} + {cfg.overrides}, {cfg.steps} steps x batch {cfg.batch_size}, "
-          f"total {time.monotonic() - t0:.0f} s)")
+    print(
+        f"(config {cfg.preset} + {cfg.overrides}, {cfg.steps} steps x batch {cfg.batch_size}, "
+        f"total {time.monotonic() - t0:.0f} s)"
+    )
     for claim, holds, numbers in comparisons(results):
         print(f"- {'HOLDS' if holds else 'does NOT hold'}: {claim} ({numbers})")
     if args.json:

@@ -11,6 +11,7 @@
 Every node gets a fingerprint: sha256 of its stage, its validated params, the code version and its
 inputs' fingerprints. A completion marker stores it; a rerun skips nodes whose marker matches.
 """
+
 from __future__ import annotations
 
 import re
@@ -35,7 +36,7 @@ class Node:
     stage: str
     params: dict[str, Any]
     inputs: list[str]
-    config: Any = None          # the stage's validated Config, after substitution
+    config: Any = None  # the stage's validated Config, after substitution
 
 
 @dataclass
@@ -150,7 +151,7 @@ def _check_cycles(dag: Dag) -> None:
 
     def visit(n: str, trail: list[str]) -> None:
         if state.get(n) == 1:
-            cycle = trail[trail.index(n):] + [n]
+            cycle = trail[trail.index(n) :] + [n]
             raise ConfigError(dag.path, f"nodes.{n}.inputs", f"cycle: {' -> '.join(cycle)}")
         if state.get(n) == 2:
             return
@@ -176,5 +177,7 @@ def _file_contents(config: Any) -> dict[str, str]:
 
 def fingerprint(node: Node, input_fps: list[str]) -> str:
     params = node.config.model_dump(mode="json")
-    return make_fingerprint(dict(stage=node.stage, params=params, files=_file_contents(node.config),
-                                 code=code_version(), inputs=input_fps), length=20)
+    return make_fingerprint(
+        dict(stage=node.stage, params=params, files=_file_contents(node.config), code=code_version(), inputs=input_fps),
+        length=20,
+    )

@@ -1,4 +1,5 @@
 """Errors with enough context to act on: which file, which field, what is wrong."""
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -40,8 +41,9 @@ class BadInput(VillaxError):
         super().__init__(f"{reason}: {message}")
 
 
-def config_error(exc: ValidationError, source: str, prefix: str = "", *,
-                 field: Callable[[tuple], str] | None = None, note: str = "") -> ConfigError:
+def config_error(
+    exc: ValidationError, source: str, prefix: str = "", *, field: Callable[[tuple], str] | None = None, note: str = ""
+) -> ConfigError:
     """The one mapping from a pydantic ``ValidationError`` to a ConfigError naming the file and the field.
 
     ``prefix`` is where the validated object sits inside ``source`` (``nodes.ingest.params``, ``reader``),
@@ -52,5 +54,6 @@ def config_error(exc: ValidationError, source: str, prefix: str = "", *,
     err = exc.errors()[0]
     loc = tuple(p for p in err["loc"] if p != "[key]")
     name = field(loc) if field is not None else ".".join(str(p) for p in loc)
-    return ConfigError(source, ".".join(p for p in (prefix, name) if p) or "<root>",
-                       err["msg"].removeprefix("Value error, ") + note)
+    return ConfigError(
+        source, ".".join(p for p in (prefix, name) if p) or "<root>", err["msg"].removeprefix("Value error, ") + note
+    )

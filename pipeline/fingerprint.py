@@ -8,6 +8,7 @@ Canonical JSON: keys sorted, no whitespace variations, anything not JSON-native 
 either hash changes ids or fingerprints of stored data: ``stable_id`` names episodes and units on disk,
 so its algorithm is part of the store format (docs/store.md).
 """
+
 from __future__ import annotations
 
 import hashlib

@@ -10,6 +10,7 @@ its folder (``..``, ``/``, empty) is refused, so no dataset id or label-set name
 Tables (``episodes``, ``steps``, ...) are folders of part files, one per work unit, visible to readers
 only through the unit's marker under the scope's ``_units/`` folder (:mod:`pipeline.engine.commit`).
 """
+
 from __future__ import annotations
 
 import re
@@ -19,14 +20,20 @@ from pipeline import storage
 
 # name -> (template relative to the root, what it holds). Order = the order docs/store.md draws them.
 TEMPLATES: dict[str, tuple[str, str]] = {
-    "episodes.table": ("episodes/<dataset>/<table>/part-<unit>.parquet",
-                       "tables episodes | steps | quarantine (schemas episode, step, quarantine), a part per unit"),
+    "episodes.table": (
+        "episodes/<dataset>/<table>/part-<unit>.parquet",
+        "tables episodes | steps | quarantine (schemas episode, step, quarantine), a part per unit",
+    ),
     "episodes.video": ("episodes/<dataset>/videos/<camera>/<episode>.mp4", "image streams encoded once (H.264)"),
-    "episodes.media": ("episodes/<dataset>/media/<source_path>",
-                       "byte copies of local source videos referenced in place, when the root is remote"),
+    "episodes.media": (
+        "episodes/<dataset>/media/<source_path>",
+        "byte copies of local source videos referenced in place, when the root is remote",
+    ),
     "episodes.units": ("episodes/<dataset>/_units/<unit>.json", "ingest unit markers: files, counts, reasons"),
-    "quality.table": ("quality/<dataset>/<table>/part-<unit>.parquet",
-                      "tables scores | segments (schemas quality, segment), one part per quality unit"),
+    "quality.table": (
+        "quality/<dataset>/<table>/part-<unit>.parquet",
+        "tables scores | segments (schemas quality, segment), one part per quality unit",
+    ),
     "quality.units": ("quality/<dataset>/_units/<unit>.json", "decide-pass unit markers"),
     "quality.measure": ("quality/<dataset>/_work/measure/part-<unit>.parquet", "measure-pass per-frame metrics"),
     "quality.measure_units": ("quality/<dataset>/_work/_units/<unit>.json", "measure-pass unit markers"),
@@ -34,20 +41,28 @@ TEMPLATES: dict[str, tuple[str, str]] = {
     "mixtures.manifest": ("mixtures/<mixture>/manifest.json", "schema mixture_manifest, written last"),
     "mixtures.stats": ("mixtures/<mixture>/stats.json", "per-dataset normalisation statistics"),
     "mixtures.shard": ("mixtures/<mixture>/shards/<shard>.tar", "WebDataset shards <split>-NNNNNN"),
-    "mixtures.shard_index": ("mixtures/<mixture>/shards/<shard>.index.json",
-                             "each shard's member offsets, written with it (random access without a scan)"),
+    "mixtures.shard_index": (
+        "mixtures/<mixture>/shards/<shard>.index.json",
+        "each shard's member offsets, written with it (random access without a scan)",
+    ),
     "mixtures.units": ("mixtures/<mixture>/_units/<shard>.json", "shard markers: fingerprint, files, sha256, counts"),
-    "mixtures.dataset_units": ("mixtures/<mixture>/_datasets/<dataset>.json",
-                               "per-dataset preparation markers: clip index file, statistics, clip report"),
-    "mixtures.clip_index": ("mixtures/<mixture>/clip_index/<dataset>-<fingerprint>.parquet",
-                            "per-dataset clip index (a cache: safe to delete)"),
+    "mixtures.dataset_units": (
+        "mixtures/<mixture>/_datasets/<dataset>.json",
+        "per-dataset preparation markers: clip index file, statistics, clip report",
+    ),
+    "mixtures.clip_index": (
+        "mixtures/<mixture>/clip_index/<dataset>-<fingerprint>.parquet",
+        "per-dataset clip index (a cache: safe to delete)",
+    ),
     "lam.run": ("lam/<run>/", "LAM training runs: step-NNNNNN/ and final/ checkpoints, metrics.jsonl, tb/"),
     "labels.manifest": ("labels/<label_set>/manifest.json", "checkpoint hash, config, codebook, counts"),
     "labels.part": ("labels/<label_set>/dataset_id=<dataset>/part-<unit>.parquet", "schema latent_label"),
     "labels.quarantine": ("labels/<label_set>/_quarantine/part-<unit>.parquet", "schema quarantine (stage label)"),
     "labels.units": ("labels/<label_set>/_units/<unit>.json", "label unit markers"),
-    "cache.query": ("_cache/query/<label_set>/<dataset>/<part>.npz",
-                    "code counts kept by villax query (safe to delete)"),
+    "cache.query": (
+        "_cache/query/<label_set>/<dataset>/<part>.npz",
+        "code counts kept by villax query (safe to delete)",
+    ),
 }
 
 # Under a workdir (the DAG runner's state, on the driver's disk or a URI).
@@ -69,7 +84,7 @@ def _fill(template: str, values: dict[str, str]) -> str:
         if name not in values:
             raise KeyError(f"layout template '{template}' needs '{name}'")
         v = str(values[name])
-        if name == "source_path":   # a relative path inside a dataset root: each component checked
+        if name == "source_path":  # a relative path inside a dataset root: each component checked
             parts = v.split("/")
         else:
             parts = [v]
@@ -78,6 +93,7 @@ def _fill(template: str, values: dict[str, str]) -> str:
             if not p or p in (".", "..") or not ok:
                 raise ValueError(f"layout: {name}={v!r} is not a safe path component")
         return v
+
     return _FIELD.sub(one, template)
 
 
@@ -229,7 +245,7 @@ class MixtureLayout:
         prefix = self.dir.rstrip("/") + "/"
         if not uri.startswith(prefix):
             raise ValueError(f"{uri} is not inside the mixture folder {self.dir}")
-        return uri[len(prefix):]
+        return uri[len(prefix) :]
 
     def resolve(self, rel: str) -> str:
         """A path a manifest names, relative to the mixture folder (absolute paths and URIs as they are)."""
@@ -252,8 +268,9 @@ class RunLayout:
     workdir: str
 
     def node_units(self, dag: str) -> str:
-        return storage.parent(_inside(RUN_TEMPLATES, "runs.node", ".villax", storage.join(self.workdir, ".villax"),
-                                      dag=dag, node="x"))
+        return storage.parent(
+            _inside(RUN_TEMPLATES, "runs.node", ".villax", storage.join(self.workdir, ".villax"), dag=dag, node="x")
+        )
 
     def run_record(self, run_id: str) -> str:
         return _inside(RUN_TEMPLATES, "runs.record", ".villax", storage.join(self.workdir, ".villax"), run_id=run_id)
@@ -271,8 +288,8 @@ def unit_id_of(path: str) -> str:
 def shard_index_of(shard_uri: str) -> str:
     """The member index written beside a shard (templates ``mixtures.shard`` and ``mixtures.shard_index``
     share their folder), for a shard anywhere: a mixture's, or a list of tars given by hand."""
-    shard_tail = TEMPLATES["mixtures.shard"][0].rsplit("/", 1)[1]          # <shard>.tar
-    index_tail = TEMPLATES["mixtures.shard_index"][0].rsplit("/", 1)[1]    # <shard>.index.json
+    shard_tail = TEMPLATES["mixtures.shard"][0].rsplit("/", 1)[1]  # <shard>.tar
+    index_tail = TEMPLATES["mixtures.shard_index"][0].rsplit("/", 1)[1]  # <shard>.index.json
     suffix = shard_tail.replace("<shard>", "")
     name = storage.basename(shard_uri)
     if not name.endswith(suffix):
@@ -282,9 +299,11 @@ def shard_index_of(shard_uri: str) -> str:
 
 def render() -> str:
     """The layout as docs/store.md draws it (``python -m pipeline.layout`` prints it; a test compares)."""
+
     def block(title: str, templates: dict[str, tuple[str, str]]) -> list[str]:
         width = max(len(t) for t, _ in templates.values()) + 2
         return [title, *(f"  {t:<{width}}{d}" for t, d in templates.values())]
+
     return "\n".join(block("<root>/", TEMPLATES) + [""] + block("<workdir>/", RUN_TEMPLATES))
 
 

@@ -11,6 +11,7 @@ symlinks, so ``..`` is folded away by the components and the result must still l
 key prefix. An absolute local path is always an escape there; a URI is accepted only when it lies under
 the root (same scheme, bucket and prefix).
 """
+
 from __future__ import annotations
 
 import os
@@ -36,33 +37,37 @@ def resolve_inside(root: str | os.PathLike, relative: str | os.PathLike) -> str:
     if not _within(real_root, real):
         lexical = os.path.normpath(candidate)
         how = "through a symlink" if _within(real_root, lexical) else "by '..' or an absolute path"
-        raise BadInput("path_escape", f"{rel_s}: resolves to {real}, outside the dataset root {real_root} "
-                       f"(escapes {how})", rel_s)
+        raise BadInput(
+            "path_escape", f"{rel_s}: resolves to {real}, outside the dataset root {real_root} (escapes {how})", rel_s
+        )
     return real
 
 
 def relative_to_root(root: str, resolved: str) -> str:
     """The '/'-separated path of ``resolved`` (a result of :func:`resolve_inside`) relative to ``root``."""
     if storage.is_remote(root):
-        return resolved[len(root.rstrip("/")) + 1:]
+        return resolved[len(root.rstrip("/")) + 1 :]
     return os.path.relpath(resolved, os.path.realpath(root)).replace(os.sep, "/")
 
 
 def _resolve_uri(root: str, rel: str) -> str:
     scheme, rest = root.rstrip("/").split("://", 1)
-    base = "/" + rest                            # '/bucket/prefix': normpath must not climb above the bucket
+    base = "/" + rest  # '/bucket/prefix': normpath must not climb above the bucket
     if storage.is_remote(rel):
         r_scheme, r_rest = rel.split("://", 1)
         candidate = "/" + r_rest if r_scheme == scheme else None
     elif rel.startswith("/"):
-        candidate = None                         # a local absolute path never lies in an object store
+        candidate = None  # a local absolute path never lies in an object store
     else:
         candidate = base + "/" + rel
     lexical = posixpath.normpath(candidate) if candidate is not None else None
     if lexical is None or not (lexical == base or lexical.startswith(base + "/")):
         shown = f"{scheme}:/{lexical}" if lexical is not None else rel
-        raise BadInput("path_escape", f"{rel}: resolves to {shown}, outside the dataset root {root} "
-                       "(escapes by '..' or an absolute path)", rel)
+        raise BadInput(
+            "path_escape",
+            f"{rel}: resolves to {shown}, outside the dataset root {root} (escapes by '..' or an absolute path)",
+            rel,
+        )
     return f"{scheme}:/{lexical}"
 
 

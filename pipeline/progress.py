@@ -1,4 +1,5 @@
 """Progress on the console for long work (rich), quiet when not attached to a terminal or asked."""
+
 from __future__ import annotations
 
 import sys
@@ -16,8 +17,14 @@ class Progress:
         self.done, self.items, self.t0 = 0, 0, time.monotonic()
         self._rich = None
         if not quiet and sys.stderr.isatty():
-            self._rich = RichProgress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                            TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), transient=False)
+            self._rich = RichProgress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[rate]}"),
+                TimeRemainingColumn(),
+                transient=False,
+            )
             self._rich.start()
             self._task = self._rich.add_task(description, total=total, rate="")
         self._quiet, self._last = quiet, 0.0
@@ -31,8 +38,11 @@ class Progress:
         elif not self._quiet and time.monotonic() - self._last > 5:
             self._last = time.monotonic()
             eta = self.eta_s
-            print(f"  {self.description}: {self.done}/{self.total} ({rate:.1f} {self.unit}/s"
-                  f"{f', ETA {eta:.0f}s' if eta is not None else ''})", file=sys.stderr)
+            print(
+                f"  {self.description}: {self.done}/{self.total} ({rate:.1f} {self.unit}/s"
+                f"{f', ETA {eta:.0f}s' if eta is not None else ''})",
+                file=sys.stderr,
+            )
 
     @property
     def elapsed(self) -> float:

@@ -1,4 +1,5 @@
 """One place that starts or joins Ray, and what every worker of the job inherits from the driver."""
+
 from __future__ import annotations
 
 import logging
@@ -8,10 +9,22 @@ import ray
 
 # Storage settings the driver was given travel with the job, so tasks on every node reach the same
 # object store (docs/cluster.md: on a real cluster prefer instance roles to keys in the environment).
-FORWARDED_ENV = ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY",
-                 "AWS_SESSION_TOKEN", "AWS_DEFAULT_REGION", "AWS_REGION", "AWS_EC2_METADATA_DISABLED",
-                 "GOOGLE_APPLICATION_CREDENTIALS", "VILLAX_STORAGE_RETRIES", "VILLAX_STORAGE_BACKOFF_S",
-                 "VILLAX_S3_CONNECT_TIMEOUT_S", "VILLAX_S3_REQUEST_TIMEOUT_S", "VILLAX_CACHE_BYTES")
+FORWARDED_ENV = (
+    "AWS_ENDPOINT_URL",
+    "AWS_ENDPOINT_URL_S3",
+    "AWS_ACCESS_KEY_ID",
+    "AWS_SECRET_ACCESS_KEY",
+    "AWS_SESSION_TOKEN",
+    "AWS_DEFAULT_REGION",
+    "AWS_REGION",
+    "AWS_EC2_METADATA_DISABLED",
+    "GOOGLE_APPLICATION_CREDENTIALS",
+    "VILLAX_STORAGE_RETRIES",
+    "VILLAX_STORAGE_BACKOFF_S",
+    "VILLAX_S3_CONNECT_TIMEOUT_S",
+    "VILLAX_S3_REQUEST_TIMEOUT_S",
+    "VILLAX_CACHE_BYTES",
+)
 
 
 def job_env() -> dict[str, str]:
@@ -30,8 +43,13 @@ def ensure_ray(address: str | None = None) -> None:
     if ray.is_initialized():
         return
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
-    kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=True, logging_level=logging.WARNING,
-                  runtime_env={"env_vars": job_env()})
+    kwargs = dict(
+        include_dashboard=False,
+        log_to_driver=False,
+        configure_logging=True,
+        logging_level=logging.WARNING,
+        runtime_env={"env_vars": job_env()},
+    )
     address = address or os.environ.get("RAY_ADDRESS") or None
     if address and address != "local":
         ray.init(address=address, **kwargs)

@@ -5,6 +5,7 @@ dataset embedding in the LAM's proprio-FDM and in ACT) and ``control_hz``. Users
 in their own YAML files (``--registry my.yaml``) without touching the package; ids and indices must stay
 unique across all files.
 """
+
 from __future__ import annotations
 
 import math
@@ -35,8 +36,9 @@ class DatasetSpec(BaseModel):
     source_format: SourceFormat
     control_hz: float = Field(gt=0, description="control rate (robot) or nominal frame rate (human)")
     embodiment: str
-    stride: int | None = Field(default=None, ge=1,
-                               description="latent-action frame stride K; None: derived from control_hz")
+    stride: int | None = Field(
+        default=None, ge=1, description="latent-action frame stride K; None: derived from control_hz"
+    )
     cameras: list[str] = Field(default_factory=list, description="canonical camera names, primary first")
     requires_language: bool = False
     description: str = ""
@@ -108,8 +110,9 @@ def load_registry(extra: list[str | Path] | None = None) -> Registry:
             if spec.dataset_id in datasets:
                 raise ConfigError(path, f"{spec.dataset_id}.dataset_id", "defined twice")
             if spec.index in owner:
-                raise ConfigError(path, f"{spec.dataset_id}.index",
-                                  f"index {spec.index} is already used by '{owner[spec.index]}'")
+                raise ConfigError(
+                    path, f"{spec.dataset_id}.index", f"index {spec.index} is already used by '{owner[spec.index]}'"
+                )
             datasets[spec.dataset_id] = spec
             owner[spec.index] = spec.dataset_id
     return Registry(datasets)

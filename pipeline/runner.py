@@ -6,6 +6,7 @@ fingerprint + stage result) is written only after its stage returned, so a run k
 rerun by running the same command again. Each run writes a run record (schema run_record) beside,
 ``runs/LATEST`` naming the newest (paths: :class:`pipeline.layout.RunLayout`).
 """
+
 from __future__ import annotations
 
 import json
@@ -28,18 +29,45 @@ def node_ledger(workdir: str, dag: str) -> UnitLedger:
     return UnitLedger(RunLayout(workdir).node_units(dag))
 
 
-def _row(run_id: str, dag: Dag, node: str, status: str, fp: str, started: str, wall: float,
-         result: StageResult | None, error: str = "") -> dict[str, Any]:
+def _row(
+    run_id: str,
+    dag: Dag,
+    node: str,
+    status: str,
+    fp: str,
+    started: str,
+    wall: float,
+    result: StageResult | None,
+    error: str = "",
+) -> dict[str, Any]:
     r = result or StageResult()
-    return dict(run_id=run_id, dag=dag.name, node=node, stage=dag.nodes[node].stage, status=status, fingerprint=fp,
-                started_at=started, wall_s=wall, count_in=r.count_in, count_out=r.count_out,
-                count_dropped=r.count_dropped, count_quarantined=r.count_quarantined, throughput=r.throughput,
-                throughput_unit=r.throughput_unit, error=error,
-                details_json=json.dumps(r.details, sort_keys=True, default=str))
+    return dict(
+        run_id=run_id,
+        dag=dag.name,
+        node=node,
+        stage=dag.nodes[node].stage,
+        status=status,
+        fingerprint=fp,
+        started_at=started,
+        wall_s=wall,
+        count_in=r.count_in,
+        count_out=r.count_out,
+        count_dropped=r.count_dropped,
+        count_quarantined=r.count_quarantined,
+        throughput=r.throughput,
+        throughput_unit=r.throughput_unit,
+        error=error,
+        details_json=json.dumps(r.details, sort_keys=True, default=str),
+    )
 
 
-def run_dag(dag: Dag, ctx: RunContext, force: set[str] = frozenset(), until: str | None = None,
-            log=lambda msg: print(msg, file=sys.stderr)) -> list[dict[str, Any]]:
+def run_dag(
+    dag: Dag,
+    ctx: RunContext,
+    force: set[str] = frozenset(),
+    until: str | None = None,
+    log=lambda msg: print(msg, file=sys.stderr),
+) -> list[dict[str, Any]]:
     """Run ``dag``; returns the run-record rows (also written to disk). Raises nothing for stage failures:
     a failed node is recorded, its dependants are 'not_run', and the caller checks the statuses."""
     for n in list(force) + ([until] if until else []):
@@ -83,8 +111,10 @@ def run_dag(dag: Dag, ctx: RunContext, force: set[str] = frozenset(), until: str
             continue
         wall = time.monotonic() - t0
         rate = f", {result.throughput:.1f} {result.throughput_unit}" if result.throughput else ""
-        log(f"[done] {nid}: in {result.count_in}, out {result.count_out}, dropped {result.count_dropped}, "
-            f"quarantined {result.count_quarantined}, {wall:.1f}s{rate}")
+        log(
+            f"[done] {nid}: in {result.count_in}, out {result.count_out}, dropped {result.count_dropped}, "
+            f"quarantined {result.count_quarantined}, {wall:.1f}s{rate}"
+        )
         rows.append(_row(run_id, dag, nid, "completed", fp, started, wall, result))
     write_run_record(ctx.workdir, run_id, rows)
     return rows
@@ -98,6 +128,7 @@ def _run_node(ledger: UnitLedger, unit: WorkUnit, node: Node, ctx: RunContext) -
     def work(_: WorkUnit) -> UnitOutcome:
         box["result"] = STAGES[node.stage]().run(node.config, ctx)
         return UnitOutcome(details=box["result"].to_dict())
+
     commit_unit(ledger, work, unit)
     return box["result"]
 

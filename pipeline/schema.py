@@ -6,6 +6,7 @@ file a stage writes carries ``villax.schema`` and ``villax.schema_version`` in i
 accepts the same major version at an equal or older minor (columns added later are filled with
 nulls); a newer minor or another major is refused with a message naming the file.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,9 +23,16 @@ from pipeline import storage
 from pipeline.errors import SchemaError
 
 _PRIMITIVES = {
-    "string": pa.string(), "bool": pa.bool_(), "binary": pa.binary(),
-    "int8": pa.int8(), "int16": pa.int16(), "int32": pa.int32(), "int64": pa.int64(),
-    "uint8": pa.uint8(), "float32": pa.float32(), "float64": pa.float64(),
+    "string": pa.string(),
+    "bool": pa.bool_(),
+    "binary": pa.binary(),
+    "int8": pa.int8(),
+    "int16": pa.int16(),
+    "int32": pa.int32(),
+    "int64": pa.int64(),
+    "uint8": pa.uint8(),
+    "float32": pa.float32(),
+    "float64": pa.float64(),
 }
 
 
@@ -62,7 +70,7 @@ class VersionedSchema:
     id: str
     version: str
     arrow: pa.Schema
-    added_in: dict[str, str]   # column -> minor version that added it (columns without it: x.0)
+    added_in: dict[str, str]  # column -> minor version that added it (columns without it: x.0)
 
     @property
     def major(self) -> int:
@@ -122,8 +130,9 @@ def validate(table: pa.Table, schema_id: str, source: str, columns: Iterable[str
             try:
                 col = col.cast(field.type, safe=True)
             except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
-                raise SchemaError(source, field.name,
-                                  f"type {col.type} where schema '{schema_id}' wants {field.type} ({exc})") from None
+                raise SchemaError(
+                    source, field.name, f"type {col.type} where schema '{schema_id}' wants {field.type} ({exc})"
+                ) from None
         if not field.nullable and col.null_count:
             raise SchemaError(source, field.name, f"{col.null_count} null value(s) in a non-nullable column")
         cols.append(col)
@@ -197,8 +206,12 @@ def check_metadata(meta: dict[bytes, bytes], schema_id: str, source: str) -> Non
         raise SchemaError(source, None, f"file holds schema '{got_id or 'none'}', expected '{schema_id}'")
     major, minor = (int(x) for x in got_v.split("."))
     if major != want.major or minor > want.minor:
-        raise SchemaError(source, None, f"schema '{schema_id}' version {got_v} is not readable by this code "
-                                        f"(reads {want.major}.0 to {want.version}); upgrade villax-pipeline")
+        raise SchemaError(
+            source,
+            None,
+            f"schema '{schema_id}' version {got_v} is not readable by this code "
+            f"(reads {want.major}.0 to {want.version}); upgrade villax-pipeline",
+        )
 
 
 def validate_record(record: dict[str, Any], schema_id: str, source: str) -> dict[str, Any]:

@@ -6,6 +6,7 @@ its episodes, so a rerun overwrites instead of duplicating. The unit's marker (`
 :mod:`pipeline.engine.ledger`) is written last and lists those files: readers see a unit's rows only
 once its marker is there, on a local disk as on an object store.
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterable
@@ -55,8 +56,9 @@ class EpisodeStore:
         return UnitLedger(self.layout.ingest_units(dataset_id), base=self.dataset_dir(dataset_id))
 
     # --- writing ------------------------------------------------------------------------------
-    def write_parts(self, dataset_id: str, unit: str, episodes: list[dict], steps: list[dict],
-                    quarantine: list[dict]) -> dict[str, list[str]]:
+    def write_parts(
+        self, dataset_id: str, unit: str, episodes: list[dict], steps: list[dict], quarantine: list[dict]
+    ) -> dict[str, list[str]]:
         """Write the unit's three parts (each atomically; empty ones too, so no older part survives a
         rerun). Returns the files by table, for the unit's marker."""
         src = f"{dataset_id}/{unit}"
@@ -67,15 +69,28 @@ class EpisodeStore:
             files[table] = [uri]
         return files
 
-    def commit_unit(self, dataset_id: str, unit: str, episodes: list[dict], steps: list[dict],
-                    quarantine: list[dict], details: dict[str, Any] | None = None, fingerprint: str = "",
-                    videos: Iterable[str] = ()) -> dict[str, Any]:
+    def commit_unit(
+        self,
+        dataset_id: str,
+        unit: str,
+        episodes: list[dict],
+        steps: list[dict],
+        quarantine: list[dict],
+        details: dict[str, Any] | None = None,
+        fingerprint: str = "",
+        videos: Iterable[str] = (),
+    ) -> dict[str, Any]:
         """Write one unit's parts and then its marker, in this process (what ingest does per unit)."""
+
         def work(_: WorkUnit) -> UnitOutcome:
             files = self.write_parts(dataset_id, unit, episodes, steps, quarantine)
             files["videos"] = sorted(videos)
-            return UnitOutcome(files=files, counts=Counts(read=len(episodes) + len(quarantine), written=len(episodes),
-                                                          quarantined=len(quarantine)), details=dict(details or {}))
+            return UnitOutcome(
+                files=files,
+                counts=Counts(read=len(episodes) + len(quarantine), written=len(episodes), quarantined=len(quarantine)),
+                details=dict(details or {}),
+            )
+
         return commit_unit(self.ledger(dataset_id), work, WorkUnit(unit_id_for(unit), unit, fingerprint))
 
     # --- reading ------------------------------------------------------------------------------
@@ -97,8 +112,9 @@ class EpisodeStore:
 
     def episodes(self, dataset_id: str, columns: list[str] | None = None) -> pa.Table:
         """All committed episode rows of a dataset, sorted by episode_id (stable order)."""
-        t = self._concat(dataset_id, "episodes", columns if columns is None or "episode_id" in columns
-                         else [*columns, "episode_id"])
+        t = self._concat(
+            dataset_id, "episodes", columns if columns is None or "episode_id" in columns else [*columns, "episode_id"]
+        )
         t = t.sort_by("episode_id") if len(t) else t
         return t.select(columns) if columns else t
 

@@ -1,4 +1,5 @@
 """Shared fixtures: one loopback S3 server and one local Ray for the whole session, temporary roots."""
+
 from __future__ import annotations
 
 import os
@@ -46,8 +47,14 @@ def ray_cluster(s3_server):
     from pipeline.ray_env import job_env
 
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
-    ray.init(address="local", num_cpus=4, include_dashboard=False, log_to_driver=False, configure_logging=False,
-             runtime_env={"env_vars": job_env()})
+    ray.init(
+        address="local",
+        num_cpus=4,
+        include_dashboard=False,
+        log_to_driver=False,
+        configure_logging=False,
+        runtime_env={"env_vars": job_env()},
+    )
     yield ray
     ray.shutdown()
 

@@ -1,4 +1,5 @@
 """How the tests run the quickstart DAG through the real CLI (a subprocess with its own Ray, or joining one)."""
+
 from __future__ import annotations
 
 import os
@@ -18,5 +19,10 @@ def quickstart_env() -> dict:
 
 def run_quickstart(workdir, *extra, timeout=900) -> subprocess.CompletedProcess:
     q = quickstart_env()
-    return subprocess.run([*VILLAX, "dag", "run", DAG, "--workdir", str(workdir), *q["params"], *extra],
-                          capture_output=True, text=True, timeout=timeout, env=q["env"])
+    return subprocess.run(
+        [*VILLAX, "dag", "run", DAG, "--workdir", str(workdir), *q["params"], *extra],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=q["env"],
+    )

@@ -7,6 +7,7 @@ that nothing under the S3 root points at a local path (what a real cluster, whos
 could not read). Compared with the local run of the same sample (tests/test_quickstart.py): the label
 rows and the mixture shards' bytes.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -45,8 +46,20 @@ def _run_on_cluster(address: str, workdir: Path, root: str, sample: Path, via_en
     the ``RAY_ADDRESS`` variable."""
     env = dict(quickstart_env()["env"], **({"RAY_ADDRESS": address} if via_env else {}))
     join = [] if via_env else ["--address", address]
-    cmd = [*VILLAX, "dag", "run", DAG, "--workdir", str(workdir), *join, "--param", f"root={root}",
-           "--param", f"sample={sample}", *quickstart_env()["params"]]
+    cmd = [
+        *VILLAX,
+        "dag",
+        "run",
+        DAG,
+        "--workdir",
+        str(workdir),
+        *join,
+        "--param",
+        f"root={root}",
+        "--param",
+        f"sample={sample}",
+        *quickstart_env()["params"],
+    ]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
 
 
@@ -61,8 +74,9 @@ def label_rows(root: str) -> list[tuple]:
 def shard_digests(root: str) -> dict[str, str]:
     mix = MixtureLayout(StoreLayout(root).mixture_dir("quickstart"))
     manifest = json.loads(storage.read_text(mix.manifest))
-    return {s["path"]: hashlib.sha256(storage.read_bytes(mix.resolve(s["path"]))).hexdigest()
-            for s in manifest["shards"]}
+    return {
+        s["path"]: hashlib.sha256(storage.read_bytes(mix.resolve(s["path"]))).hexdigest() for s in manifest["shards"]
+    }
 
 
 def _check_no_local_references(root: str) -> None:
@@ -96,7 +110,7 @@ def test_losing_a_worker_node_half_way_then_rerun_equals_local(cluster, quicksta
     proc = _run_on_cluster(c.address, tmp_path / "w", root, quickstart_local / "sample", via_env=True)
     removed = threading.Event()
 
-    def remove_when_quality_runs() -> None:   # half-way: ingest done, quality's units in flight
+    def remove_when_quality_runs() -> None:  # half-way: ingest done, quality's units in flight
         deadline = time.monotonic() + 600
         while time.monotonic() < deadline and proc.poll() is None:
             if storage.list_files(StoreLayout(root).measure_units("demo_rlds")):
@@ -111,10 +125,10 @@ def test_losing_a_worker_node_half_way_then_rerun_equals_local(cluster, quicksta
     watcher.join()
     assert removed.is_set(), "the run ended before a node could be removed"
     print(f"run with a node removed half-way: exit {rc}" + ("" if rc == 0 else f"\n{out[-1500:]}"))
-    if rc != 0:   # Ray may not retry everything a lost node held; the rerun must then finish the job
+    if rc != 0:  # Ray may not retry everything a lost node held; the rerun must then finish the job
         rc, out = _finish(_run_on_cluster(c.address, tmp_path / "w", root, quickstart_local / "sample", via_env=True))
     assert rc == 0, out[-4000:]
     assert label_rows(root) == label_rows(str(quickstart_local / "root"))
     assert shard_digests(root) == shard_digests(str(quickstart_local / "root"))
-    c.add_node(num_cpus=2)   # leave the module's cluster as it was
+    c.add_node(num_cpus=2)  # leave the module's cluster as it was
     c.wait_for_nodes()

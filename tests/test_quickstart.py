@@ -2,6 +2,7 @@
 
 Runs the real CLI in subprocesses (its own Ray each), so this is the slowest test of the suite.
 """
+
 import hashlib
 import json
 import os
@@ -22,8 +23,9 @@ _run = run_quickstart
 
 
 def _status(workdir):
-    out = subprocess.run([*VILLAX, "dag", "status", "--workdir", str(workdir), "--json"], capture_output=True,
-                         text=True, check=True)
+    out = subprocess.run(
+        [*VILLAX, "dag", "status", "--workdir", str(workdir), "--json"], capture_output=True, text=True, check=True
+    )
     return json.loads(out.stdout)
 
 
@@ -44,7 +46,8 @@ def _outputs(workdir):
         episodes={d: store.episodes(d).to_pylist() for d in ("demo_rlds", "demo_ego")},
         shards=[(s["path"], s["sha256"]) for s in manifest["shards"]],
         checkpoint=_sha(root / "lam" / "quickstart" / "final" / "model.safetensors"),
-        labels=labels)
+        labels=labels,
+    )
     # Paths inside the tables name the workdir; everything else must be identical.
     return json.loads(json.dumps(out, default=str).replace(str(workdir), "<W>"))
 
@@ -102,8 +105,9 @@ def test_sigkill_half_way_then_rerun_equals_uninterrupted(finished, tmp_path):
     deadline = time.monotonic() + 600
     try:  # kill the whole process group (driver + Ray) once training has written a checkpoint
         while time.monotonic() < deadline and proc.poll() is None:
-            written = ckpt.is_dir() and any(d.name.startswith("step-") and not d.name.endswith(".tmp")
-                                            for d in ckpt.iterdir())
+            written = ckpt.is_dir() and any(
+                d.name.startswith("step-") and not d.name.endswith(".tmp") for d in ckpt.iterdir()
+            )
             if written:
                 break
             time.sleep(0.2)

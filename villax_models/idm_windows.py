@@ -2,6 +2,7 @@
 planning (the labelling driver, decode tasks) and the model (``villax_models.lam.windows``) share
 one definition. The rule itself is documented in ``villax_models.lam.windows``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

@@ -11,6 +11,7 @@ arm_a + arm_b + human clips and reports, on held-out episodes:
   "unseen" probes embodiment C, which the LAM never saw (as the paper probes LIBERO).
 * the proprio-FDM loss on held-out clips, to compare embodiment context vs. none.
 """
+
 from __future__ import annotations
 
 import json
@@ -42,15 +43,16 @@ class ExperimentConfig:
     preset: str = "tiny"
     overrides: dict[str, Any] = field(default_factory=dict)
     size: int = 32
-    objects: int = 2                  # static objects per scene
-    distractor: bool = True           # a disc that drifts on its own (motion no action explains)
-    same_look: bool = False           # render synth_arm_b like synth_arm_a: only the context tells them apart
+    objects: int = 2  # static objects per scene
+    distractor: bool = True  # a disc that drifts on its own (motion no action explains)
+    same_look: bool = False  # render synth_arm_b like synth_arm_a: only the context tells them apart
     arm_b_rgb: tuple[int, int, int] | None = None  # another body colour for synth_arm_b, e.g. (40, 70, 210)
     clip_frames: int = 4
     clips_per_episode: int = 4
-    lam_episodes: dict[str, int] = field(default_factory=lambda: {"synth_arm_a": 200, "synth_arm_b": 200,
-                                                                   "synth_human": 200})
-    probe_episodes: int = 100         # held-out episodes per probed embodiment (half probe-train, half probe-val)
+    lam_episodes: dict[str, int] = field(
+        default_factory=lambda: {"synth_arm_a": 200, "synth_arm_b": 200, "synth_human": 200}
+    )
+    probe_episodes: int = 100  # held-out episodes per probed embodiment (half probe-train, half probe-val)
     steps: int = 3000
     batch_size: int = 32
     lr: float = 1e-3
@@ -62,13 +64,20 @@ class ExperimentConfig:
     seed: int = 0
     threads: int | None = None
     variants: tuple[str, ...] = ("full", "no_proprio", "no_context")
-    use_ray: bool = False             # train through Ray Train (fit) instead of in-process
-    untrained_row: bool = True        # also probe a randomly initialised LAM (a control)
+    use_ray: bool = False  # train through Ray Train (fit) instead of in-process
+    untrained_row: bool = True  # also probe a randomly initialised LAM (a control)
 
 
 # The seconds-scale configuration of the test suite (tests/experiments/test_lam_science.py).
-SMOKE: dict[str, Any] = dict(lam_episodes={"synth_arm_a": 20, "synth_arm_b": 20, "synth_human": 20}, probe_episodes=40,
-                             steps=150, batch_size=16, probe_steps=400, variants=("full",), untrained_row=False)
+SMOKE: dict[str, Any] = dict(
+    lam_episodes={"synth_arm_a": 20, "synth_arm_b": 20, "synth_human": 20},
+    probe_episodes=40,
+    steps=150,
+    batch_size=16,
+    probe_steps=400,
+    variants=("full",),
+    untrained_row=False,
+)
 
 
 VARIANTS = {
@@ -94,14 +103,31 @@ def build_world(cfg: ExperimentConfig, log: Callable[[str], None] = print) -> di
     world_dir = os.path.join(cfg.out, "world")
     train = []
     for ds, n in cfg.lam_episodes.items():
-        train += make_samples(_embodiment(ds, cfg), n, cfg.clip_frames, cfg.clips_per_episode, cfg.seed, cfg.size,
-                              objects=cfg.objects, distractor=cfg.distractor)
+        train += make_samples(
+            _embodiment(ds, cfg),
+            n,
+            cfg.clip_frames,
+            cfg.clips_per_episode,
+            cfg.seed,
+            cfg.size,
+            objects=cfg.objects,
+            distractor=cfg.distractor,
+        )
     stats = dataset_stats(train)
     held: dict[str, list] = {}
     probed = [d for d in cfg.lam_episodes if EMBODIMENTS[d].has_proprio] + ["synth_arm_c"]
     for ds in probed:
-        held[ds] = make_samples(_embodiment(ds, cfg), cfg.probe_episodes, cfg.clip_frames, cfg.clips_per_episode,
-                                cfg.seed + 1, cfg.size, split="val", objects=cfg.objects, distractor=cfg.distractor)
+        held[ds] = make_samples(
+            _embodiment(ds, cfg),
+            cfg.probe_episodes,
+            cfg.clip_frames,
+            cfg.clips_per_episode,
+            cfg.seed + 1,
+            cfg.size,
+            split="val",
+            objects=cfg.objects,
+            distractor=cfg.distractor,
+        )
     # embodiment C is never in LAM training; its normalisation comes from its probe-train half
     half = cfg.probe_episodes // 2
     c_train = [s for s in held["synth_arm_c"] if int(s["meta"]["episode_id"][-5:]) < half]
@@ -109,31 +135,52 @@ def build_world(cfg: ExperimentConfig, log: Callable[[str], None] = print) -> di
     shards = write_shards(train, world_dir, "train", seed=cfg.seed)
     with open(os.path.join(world_dir, "stats.json"), "w") as f:
         json.dump({"datasets": stats}, f, indent=1)
-    log(f"world: {len(train)} training clips ({', '.join(f'{d}: {n} episodes' for d, n in cfg.lam_episodes.items())}), "
-        f"{sum(map(len, held.values()))} held-out clips, {len(shards)} shards, {time.monotonic() - t0:.1f} s")
+    log(
+        f"world: {len(train)} training clips ({', '.join(f'{d}: {n} episodes' for d, n in cfg.lam_episodes.items())}), "
+        f"{sum(map(len, held.values()))} held-out clips, {len(shards)} shards, {time.monotonic() - t0:.1f} s"
+    )
     return dict(shards=shards, stats=stats, held=held, train_count=len(train))
 
 
-def train_variant(cfg: ExperimentConfig, world: dict[str, Any], variant: str | None,
-                  log: Callable[[str], None] = print):
+def train_variant(
+    cfg: ExperimentConfig, world: dict[str, Any], variant: str | None, log: Callable[[str], None] = print
+):
     """Train one LAM variant through the real training loop; ``None`` = untrained (random init)."""
     lam_over, train_over = VARIANTS[variant] if variant else ({}, {})
-    overrides = {"num_datasets": 8, "max_stride": 4, "proprio_state_dim": 3, "proprio_action_dim": 3,
-                 **cfg.overrides, **lam_over}
+    overrides = {
+        "num_datasets": 8,
+        "max_stride": 4,
+        "proprio_state_dim": 3,
+        "proprio_action_dim": 3,
+        **cfg.overrides,
+        **lam_over,
+    }
     if variant is None:
         torch.manual_seed(cfg.seed)
         return LatentActionModel(LamConfig.preset(cfg.preset, **overrides)).eval(), []
-    tc = TrainConfig(preset=cfg.preset, overrides=overrides, steps=cfg.steps, batch_size=cfg.batch_size,
-                     lr=cfg.lr, warmup_steps=cfg.warmup_steps, schedule="cosine",
-                     checkpoint_every=cfg.checkpoint_every, dead_code_every=cfg.dead_code_every, seed=cfg.seed,
-                     threads=cfg.threads, **train_over)
+    tc = TrainConfig(
+        preset=cfg.preset,
+        overrides=overrides,
+        steps=cfg.steps,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        warmup_steps=cfg.warmup_steps,
+        schedule="cosine",
+        checkpoint_every=cfg.checkpoint_every,
+        dead_code_every=cfg.dead_code_every,
+        seed=cfg.seed,
+        threads=cfg.threads,
+        **train_over,
+    )
     data = TrainData(ShardIndex(world["shards"]), world["stats"], tuple(os.path.basename(s) for s in world["shards"]))
     out = os.path.join(cfg.out, variant)
     t0 = time.monotonic()
     final = fit(tc, data, out) if cfg.use_ray else train_local(tc, data, out)
     rows = read_metrics(out)
-    log(f"{variant}: {cfg.steps} steps in {time.monotonic() - t0:.0f} s; loss {rows[0]['loss']:.3f} -> "
-        f"{rows[-1]['loss']:.3f}, codes used {rows[-1]['codes_used']}")
+    log(
+        f"{variant}: {cfg.steps} steps in {time.monotonic() - t0:.0f} s; loss {rows[0]['loss']:.3f} -> "
+        f"{rows[-1]['loss']:.3f}, codes used {rows[-1]['codes_used']}"
+    )
     return LatentActionModel.from_pretrained(final).eval(), rows
 
 
@@ -142,7 +189,7 @@ def latents(model, samples: list[dict[str, Any]], batch: int = 256) -> tuple[np.
     """Pre-VQ and post-VQ latents [N * (F-1), n*d] of every transition of the samples (eval path)."""
     pre, post = [], []
     for i in range(0, len(samples), batch):
-        video = torch.from_numpy(np.stack([s["frames"] for s in samples[i:i + batch]]))
+        video = torch.from_numpy(np.stack([s["frames"] for s in samples[i : i + batch]]))
         clips = preprocess(video, model.config.resolution)
         z = model.encoder(clips)  # [B, F-1, 1, n*d]
         zq, _, _ = model.vq(z)
@@ -159,7 +206,7 @@ def latent_gain(model, samples: list[dict[str, Any]], batch: int = 256, seed: in
     g = torch.Generator().manual_seed(seed)
     own = other = 0.0
     for i in range(0, len(samples), batch):
-        video = torch.from_numpy(np.stack([s["frames"] for s in samples[i:i + batch]]))
+        video = torch.from_numpy(np.stack([s["frames"] for s in samples[i : i + batch]]))
         clips = preprocess(video, model.config.resolution)
         zq = model.vq(model.encoder(clips))[0].flatten(0, 1)  # [B*(F-1), 1, n*d]
         pred, labels = model.decoder(clips, zq)
@@ -170,17 +217,26 @@ def latent_gain(model, samples: list[dict[str, Any]], batch: int = 256, seed: in
 
 
 @torch.no_grad()
-def proprio_eval(model, samples: list[dict[str, Any]], stats: dict[str, Any], context: bool,
-                 batch: int = 128) -> dict[str, float]:
+def proprio_eval(
+    model, samples: list[dict[str, Any]], stats: dict[str, Any], context: bool, batch: int = 128
+) -> dict[str, float]:
     """Mean image / proprio losses of the model on samples (no augmentation)."""
     cfg = model.config
     norm = Normaliser(stats)
     tot: dict[str, float] = {}
     n = 0
     for i in range(0, len(samples), batch):
-        chunk = samples[i:i + batch]
-        b = collate(chunk, cfg.d_t, cfg.max_stride, cfg.proprio_state_dim, cfg.proprio_action_dim, norm,
-                    [0] * len(chunk), context=context)
+        chunk = samples[i : i + batch]
+        b = collate(
+            chunk,
+            cfg.d_t,
+            cfg.max_stride,
+            cfg.proprio_state_dim,
+            cfg.proprio_action_dim,
+            norm,
+            [0] * len(chunk),
+            context=context,
+        )
         out = model.training_losses(b)
         for k in ("image_loss", "proprio_loss", "proprio_state_loss", "proprio_action_loss"):
             tot[k] = tot.get(k, 0.0) + float(out[k]) * len(chunk)
@@ -197,8 +253,15 @@ def probe_targets(samples: list[dict[str, Any]], stats: dict[str, Any]) -> np.nd
     return np.concatenate(out).astype(np.float32)
 
 
-def train_probe(x_tr: np.ndarray, y_tr: np.ndarray, x_va: np.ndarray, steps: int, hidden: int, seed: int,
-                groups: np.ndarray | None = None) -> np.ndarray:
+def train_probe(
+    x_tr: np.ndarray,
+    y_tr: np.ndarray,
+    x_va: np.ndarray,
+    steps: int,
+    hidden: int,
+    seed: int,
+    groups: np.ndarray | None = None,
+) -> np.ndarray:
     """The paper's probe: a 3-layer MLP (L1 loss, AdamW, minibatches of 256); returns val predictions.
 
     Early stopping on an inner split of the probe-train data (every 5th group, e.g. episode, when
@@ -243,16 +306,19 @@ def probe_split(held: dict[str, list], datasets: list[str], cfg: ExperimentConfi
     return parts
 
 
-def probe_l1(features: dict[str, tuple[np.ndarray, ...]], parts: dict[str, list], stats: dict[str, Any],
-             cfg: ExperimentConfig) -> dict[str, float]:
+def probe_l1(
+    features: dict[str, tuple[np.ndarray, ...]], parts: dict[str, list], stats: dict[str, Any], cfg: ExperimentConfig
+) -> dict[str, float]:
     """The probing protocol on given per-transition features: ``features[split][j]`` is one feature
     set [N * (F-1), D] of ``parts[split]``'s transitions (j = 0, 1, ...). Returns the probe-val L1
     (per-dataset mean, then averaged over datasets) of each feature set as ``l1_<j>``, and of the
     per-dataset-mean ``baseline``."""
     n_ds = len(EMBODIMENTS)
     ys = {k: probe_targets(v, stats) for k, v in parts.items()}
-    ids = {k: np.repeat([EMBODIMENTS[s["meta"]["dataset_id"]].dataset_index for s in v], cfg.clip_frames - 1)
-           for k, v in parts.items()}
+    ids = {
+        k: np.repeat([EMBODIMENTS[s["meta"]["dataset_id"]].dataset_index for s in v], cfg.clip_frames - 1)
+        for k, v in parts.items()
+    }
     onehot = {k: np.eye(n_ds, dtype=np.float32)[v] for k, v in ids.items()}
 
     def per_dataset_l1(pred: np.ndarray) -> float:
@@ -267,13 +333,19 @@ def probe_l1(features: dict[str, tuple[np.ndarray, ...]], parts: dict[str, list]
     for j, (f_tr, f_va) in enumerate(zip(features["train"], features["val"])):
         x_tr = np.concatenate([f_tr, onehot["train"]], 1)
         x_va = np.concatenate([f_va, onehot["val"]], 1)
-        res[f"l1_{j}"] = per_dataset_l1(train_probe(x_tr, ys["train"], x_va, cfg.probe_steps, cfg.probe_hidden,
-                                                    cfg.seed, groups=episode))
+        res[f"l1_{j}"] = per_dataset_l1(
+            train_probe(x_tr, ys["train"], x_va, cfg.probe_steps, cfg.probe_hidden, cfg.seed, groups=episode)
+        )
     return res
 
 
-def probe_scores(model, held: dict[str, list], stats: dict[str, Any], datasets: list[str], cfg: ExperimentConfig,
-                 ) -> dict[str, float]:
+def probe_scores(
+    model,
+    held: dict[str, list],
+    stats: dict[str, Any],
+    datasets: list[str],
+    cfg: ExperimentConfig,
+) -> dict[str, float]:
     """Probe L1 of the model's pre-VQ and post-VQ latents on ``datasets``, and the baseline."""
     parts = probe_split(held, datasets, cfg)
     res = probe_l1({k: latents(model, v) for k, v in parts.items()}, parts, stats, cfg)
@@ -305,24 +377,32 @@ def run_experiment(cfg: ExperimentConfig, log: Callable[[str], None] = print) ->
             r["codes_used"] = rows[-1]["codes_used"]
             r["train_loss_first"], r["train_loss_last"] = rows[0]["loss"], rows[-1]["loss"]
         results[variant or "untrained"] = r
-        log(f"{variant or 'untrained'}: evaluated in {time.monotonic() - t0:.0f} s: "
-            + ", ".join(f"{k} {v:.4f}" for k, v in r.items()))
+        log(
+            f"{variant or 'untrained'}: evaluated in {time.monotonic() - t0:.0f} s: "
+            + ", ".join(f"{k} {v:.4f}" for k, v in r.items())
+        )
     return results
 
 
 def format_table(results: dict[str, dict[str, float]]) -> str:
     """The experiment table (markdown)."""
-    cols = [("image_loss", "val image MSE"), ("latent_gain", "FDM gain from latent"),
-            ("proprio_loss", "val proprio MSE"),
-            ("probe_seen_pre_vq", "probe L1 seen (pre-VQ)"), ("probe_seen_post_vq", "probe L1 seen (post-VQ)"),
-            ("probe_unseen_pre_vq", "probe L1 unseen C (pre-VQ)"),
-            ("probe_unseen_post_vq", "probe L1 unseen C (post-VQ)"),
-            ("codes_used", "codes used")]
+    cols = [
+        ("image_loss", "val image MSE"),
+        ("latent_gain", "FDM gain from latent"),
+        ("proprio_loss", "val proprio MSE"),
+        ("probe_seen_pre_vq", "probe L1 seen (pre-VQ)"),
+        ("probe_seen_post_vq", "probe L1 seen (post-VQ)"),
+        ("probe_unseen_pre_vq", "probe L1 unseen C (pre-VQ)"),
+        ("probe_unseen_post_vq", "probe L1 unseen C (post-VQ)"),
+        ("codes_used", "codes used"),
+    ]
     lines = ["| LAM | " + " | ".join(c for _, c in cols) + " |", "|---" * (len(cols) + 1) + "|"]
     any_row = next(iter(results.values()))
-    lines.append("| mean-action baseline | - | - | - | " + f"{any_row['probe_seen_baseline']:.4f} | "
-                 f"{any_row['probe_seen_baseline']:.4f} | {any_row['probe_unseen_baseline']:.4f} | "
-                 f"{any_row['probe_unseen_baseline']:.4f} | - |")
+    lines.append(
+        "| mean-action baseline | - | - | - | " + f"{any_row['probe_seen_baseline']:.4f} | "
+        f"{any_row['probe_seen_baseline']:.4f} | {any_row['probe_unseen_baseline']:.4f} | "
+        f"{any_row['probe_unseen_baseline']:.4f} | - |"
+    )
     for name, r in results.items():
         cells = [(f"{r[k]:.4f}" if isinstance(r.get(k), float) else str(r.get(k, "-"))) for k, _ in cols]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
@@ -335,16 +415,31 @@ def comparisons(results: dict[str, dict[str, float]]) -> list[tuple[str, bool, s
     f = results.get("full")
     if f:
         b = f["probe_seen_baseline"]
-        out.append(("probe (full LAM, pre-VQ) beats the mean-action baseline", f["probe_seen_pre_vq"] < b,
-                    f"{f['probe_seen_pre_vq']:.4f} vs {b:.4f}"))
-        out.append(("probe (full LAM, post-VQ) beats the mean-action baseline", f["probe_seen_post_vq"] < b,
-                    f"{f['probe_seen_post_vq']:.4f} vs {b:.4f}"))
+        out.append(
+            (
+                "probe (full LAM, pre-VQ) beats the mean-action baseline",
+                f["probe_seen_pre_vq"] < b,
+                f"{f['probe_seen_pre_vq']:.4f} vs {b:.4f}",
+            )
+        )
+        out.append(
+            (
+                "probe (full LAM, post-VQ) beats the mean-action baseline",
+                f["probe_seen_post_vq"] < b,
+                f"{f['probe_seen_post_vq']:.4f} vs {b:.4f}",
+            )
+        )
     if f and "no_proprio" in results:
         n = results["no_proprio"]
         for k in ("probe_seen_pre_vq", "probe_seen_post_vq", "probe_unseen_pre_vq", "probe_unseen_post_vq"):
             out.append((f"with proprio-FDM beats without on {k}", f[k] < n[k], f"{f[k]:.4f} vs {n[k]:.4f}"))
     if f and "no_context" in results:
         n = results["no_context"]
-        out.append(("with embodiment context beats without on the val proprio loss",
-                    f["proprio_loss"] < n["proprio_loss"], f"{f['proprio_loss']:.4f} vs {n['proprio_loss']:.4f}"))
+        out.append(
+            (
+                "with embodiment context beats without on the val proprio loss",
+                f["proprio_loss"] < n["proprio_loss"],
+                f"{f['proprio_loss']:.4f} vs {n['proprio_loss']:.4f}",
+            )
+        )
     return out

@@ -29,6 +29,7 @@ pipeline/mixture/codec.py, PNG frames, on local disk or an object store) with a 
 
 The experiment that trains LAMs on this world is ``science.py`` here (script: experiments/lam_science.py).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -52,23 +53,26 @@ class Embodiment:
     dataset_id: str
     dataset_index: int
     control_hz: float
-    stride: int                       # K: native steps per recorded frame
+    stride: int  # K: native steps per recorded frame
     has_proprio: bool
     rotate: tuple[tuple[float, float], tuple[float, float]]  # world (dx, dy) -> action axes
-    scale: float                      # action units per world unit
+    scale: float  # action units per world unit
     gripper_close_is_one: bool
     body_rgb: tuple[int, int, int]
-    hand: bool = False                # render as a hand (ellipse + two fingers) instead of a gripper
+    hand: bool = False  # render as a hand (ellipse + two fingers) instead of a gripper
 
 
-EMBODIMENTS: dict[str, Embodiment] = {e.dataset_id: e for e in (
-    Embodiment("synth_arm_a", 0, 10.0, 2, True, ((1, 0), (0, 1)), 100.0, False, (225, 225, 225)),
-    # Bodies must stand out from the backgrounds (grey level 40..140): a blue arm_b (40, 70, 210),
-    # luma ~77, was camouflaged and its motion barely learned (see science.py's control run).
-    Embodiment("synth_arm_b", 1, 20.0, 4, True, ((0, 1), (-1, 0)), 400.0, True, (230, 230, 40)),
-    Embodiment("synth_human", 2, 15.0, 3, False, ((1, 0), (0, 1)), 1.0, False, (224, 172, 140), hand=True),
-    Embodiment("synth_arm_c", 3, 5.0, 1, True, ((-1, 0), (0, 1)), 50.0, False, (240, 150, 40)),
-)}
+EMBODIMENTS: dict[str, Embodiment] = {
+    e.dataset_id: e
+    for e in (
+        Embodiment("synth_arm_a", 0, 10.0, 2, True, ((1, 0), (0, 1)), 100.0, False, (225, 225, 225)),
+        # Bodies must stand out from the backgrounds (grey level 40..140): a blue arm_b (40, 70, 210),
+        # luma ~77, was camouflaged and its motion barely learned (see science.py's control run).
+        Embodiment("synth_arm_b", 1, 20.0, 4, True, ((0, 1), (-1, 0)), 400.0, True, (230, 230, 40)),
+        Embodiment("synth_human", 2, 15.0, 3, False, ((1, 0), (0, 1)), 1.0, False, (224, 172, 140), hand=True),
+        Embodiment("synth_arm_c", 3, 5.0, 1, True, ((-1, 0), (0, 1)), 50.0, False, (240, 150, 40)),
+    )
+}
 LAM_DATASETS = ("synth_arm_a", "synth_arm_b", "synth_human")
 FRAME_DT = 0.2  # seconds between recorded frames, for every embodiment (K / Hz)
 MAX_SPEED = 1.2  # world units (scene widths) per second: up to ~8 px per frame at 32 px
@@ -89,7 +93,7 @@ class Scene:
     """Per-episode static appearance and the distractor's own motion."""
 
     size: int
-    background: np.ndarray            # float32 [H, W, 3]
+    background: np.ndarray  # float32 [H, W, 3]
     distractor_rgb: np.ndarray
     distractor_r: float
     distractor: bool = True
@@ -105,8 +109,9 @@ class Scene:
             cx, cy = rng.uniform(0.1, 0.9, 2) * size
             m = _soft_box(px_x, px_y, cx, cy, *(rng.uniform(0.04, 0.09, 2) * size))[..., None]
             bg = bg * (1 - m) + rng.uniform(0, 255, 3) * m
-        return cls(size, bg.astype(np.float32), rng.uniform(60, 255, 3), float(rng.uniform(0.08, 0.11) * size),
-                   distractor)
+        return cls(
+            size, bg.astype(np.float32), rng.uniform(60, 255, 3), float(rng.uniform(0.08, 0.11) * size), distractor
+        )
 
     def render(self, emb: Embodiment, pos: np.ndarray, aperture: float, distractor: np.ndarray) -> np.ndarray:
         s = self.size
@@ -127,13 +132,13 @@ class Scene:
             paint(_soft_box(xx, yy, cx, cy, 3.5 * u, 3.5 * u), emb.body_rgb)
         gap = (1.2 + 3.5 * aperture) * u
         for side in (-1, 1):
-            paint(_soft_box(xx, yy, cx + side * gap, cy + 5.2 * u, 1.0 * u, 2.2 * u),
-                  np.asarray(emb.body_rgb) * 0.6)
+            paint(_soft_box(xx, yy, cx + side * gap, cy + 5.2 * u, 1.0 * u, 2.2 * u), np.asarray(emb.body_rgb) * 0.6)
         return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
 
-def simulate(emb: Embodiment, n_frames: int, rng: np.random.Generator, size: int = 32, objects: int = 2,
-             distractor: bool = True) -> dict[str, Any]:
+def simulate(
+    emb: Embodiment, n_frames: int, rng: np.random.Generator, size: int = 32, objects: int = 2, distractor: bool = True
+) -> dict[str, Any]:
     """One episode of ``n_frames`` recorded frames: frames [F, H, W, 3] uint8 and, per native step,
     world positions, apertures and the commanded deltas / gripper commands (plus the embodiment's
     recorded state [(F-1)K+1, 3] and action [(F-1)K, 3], empty for proprio-free embodiments)."""
@@ -188,9 +193,17 @@ def simulate(emb: Embodiment, n_frames: int, rng: np.random.Generator, size: int
     return dict(frames=frames, state=state, action=action, world_delta=D, gripper=G, aperture=A)
 
 
-def make_samples(emb: Embodiment, n_episodes: int, clip_frames: int, clips_per_episode: int, seed: int,
-                 size: int = 32, split: str = "train", objects: int = 2,
-                 distractor: bool = True) -> list[dict[str, Any]]:
+def make_samples(
+    emb: Embodiment,
+    n_episodes: int,
+    clip_frames: int,
+    clips_per_episode: int,
+    seed: int,
+    size: int = 32,
+    split: str = "train",
+    objects: int = 2,
+    distractor: bool = True,
+) -> list[dict[str, Any]]:
     """Clips of ``clip_frames`` frames cut back to back out of simulated episodes (episode ids are
     unique per (dataset, seed, index)). Each sample: frames, state, action, meta (shard_sample
     fields) and ``true_action`` [F-1, 3], the mean native action of each transition (raw units)."""
@@ -205,26 +218,46 @@ def make_samples(emb: Embodiment, n_episodes: int, clip_frames: int, clips_per_e
             f0 = c * (clip_frames - 1)
             t0 = f0 * K
             span = (clip_frames - 1) * K + 1
-            frames = ep["frames"][f0:f0 + clip_frames]
-            st = ep["state"][t0:t0 + span]
-            ac = ep["action"][t0:t0 + span - 1]
+            frames = ep["frames"][f0 : f0 + clip_frames]
+            st = ep["state"][t0 : t0 + span]
+            ac = ep["action"][t0 : t0 + span - 1]
             true = None
             if emb.has_proprio:
                 true = ac.reshape(clip_frames - 1, K, -1).mean(1)
             key = f"{emb.dataset_index}_{eid}_{t0}_r0"
-            meta = dict(sample_key=key, mixture="synthetic", split=split, dataset_id=emb.dataset_id,
-                        dataset_index=emb.dataset_index, control_hz=emb.control_hz, stride=K, language="",
-                        has_proprio=emb.has_proprio, episode_id=eid, segment_index=0,
-                        frame_indices=[t0 + j * K for j in range(clip_frames)], state_dim=int(st.shape[1]),
-                        action_dim=int(ac.shape[1]), camera="top", t0=t0)
+            meta = dict(
+                sample_key=key,
+                mixture="synthetic",
+                split=split,
+                dataset_id=emb.dataset_id,
+                dataset_index=emb.dataset_index,
+                control_hz=emb.control_hz,
+                stride=K,
+                language="",
+                has_proprio=emb.has_proprio,
+                episode_id=eid,
+                segment_index=0,
+                frame_indices=[t0 + j * K for j in range(clip_frames)],
+                state_dim=int(st.shape[1]),
+                action_dim=int(ac.shape[1]),
+                camera="top",
+                t0=t0,
+            )
             out.append(dict(frames=frames, state=st, action=ac, meta=meta, key=key, true_action=true))
     return out
 
 
 # ============================================================================================ shards
 
-def write_shards(samples: list[dict[str, Any]], out_dir: str, prefix: str = "train", shard_samples: int = 256,
-                 encoding: str = "png", seed: int = 0) -> list[str]:
+
+def write_shards(
+    samples: list[dict[str, Any]],
+    out_dir: str,
+    prefix: str = "train",
+    shard_samples: int = 256,
+    encoding: str = "png",
+    seed: int = 0,
+) -> list[str]:
     """Shuffle ``samples`` (seeded) and write them as ``<out_dir>/<prefix>-NNNNNN.tar`` (a local folder or a
     URI), each with its member index beside it, through the mixture's one codec (pipeline/mixture/codec.py:
     the members a built mixture's shards hold, PNG or JPEG quality 95 frames)."""
@@ -236,10 +269,19 @@ def write_shards(samples: list[dict[str, Any]], out_dir: str, prefix: str = "tra
         with storage.atomic_local_path(uri) as tmp:
             with open(tmp, "wb") as f:
                 tw = codec.ShardTarWriter(f, user=TAR_USER)
-                for j in order[i:i + shard_samples]:
+                for j in order[i : i + shard_samples]:
                     s = samples[j]
-                    tw.write(codec.encode_members(s["key"], np.ascontiguousarray(s["frames"]), s["state"], s["action"],
-                                                  s["meta"], encoding, 95))
+                    tw.write(
+                        codec.encode_members(
+                            s["key"],
+                            np.ascontiguousarray(s["frames"]),
+                            s["state"],
+                            s["action"],
+                            s["meta"],
+                            encoding,
+                            95,
+                        )
+                    )
                 tw.close()
             data = open(tmp, "rb").read()
             index = codec.member_index(tmp, uri, len(data), hashlib.sha256(data).hexdigest())
@@ -265,6 +307,12 @@ def dataset_stats(samples: list[dict[str, Any]]) -> dict[str, Any]:
                 out[ds][k] = None
                 continue
             x = np.concatenate(rows).astype(np.float64)
-            out[ds][k] = dict(count=len(x), dim=x.shape[1], mean=x.mean(0).tolist(), std=x.std(0).tolist(),
-                              min=x.min(0).tolist(), max=x.max(0).tolist())
+            out[ds][k] = dict(
+                count=len(x),
+                dim=x.shape[1],
+                mean=x.mean(0).tolist(),
+                std=x.std(0).tolist(),
+                min=x.min(0).tolist(),
+                max=x.max(0).tolist(),
+            )
     return out

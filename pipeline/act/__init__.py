@@ -3,8 +3,19 @@
 See :mod:`pipeline.act.dataset` for the sample layout and :mod:`pipeline.act.index` for what
 can be sampled.
 """
+
 from pipeline.act.dataset import ActConfig, ActDataset, ActIterable, MixtureSampler, dataset_own_stats, normalise
 from pipeline.act.index import ActIndex, DatasetEntry, build_index, mixture_datasets
 
-__all__ = ["ActConfig", "ActDataset", "ActIterable", "MixtureSampler", "dataset_own_stats", "normalise",
-           "ActIndex", "DatasetEntry", "build_index", "mixture_datasets"]
+__all__ = [
+    "ActConfig",
+    "ActDataset",
+    "ActIterable",
+    "MixtureSampler",
+    "dataset_own_stats",
+    "normalise",
+    "ActIndex",
+    "DatasetEntry",
+    "build_index",
+    "mixture_datasets",
+]

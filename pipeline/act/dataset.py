@@ -33,6 +33,7 @@ each worker (a small LRU of step parts per worker), nothing is opened in the con
 be an object store (``s3://``): step parts are read through pipeline.storage, frames through
 pipeline.frames, each worker with the AWS variables it inherits.
 """
+
 from __future__ import annotations
 
 import os
@@ -61,12 +62,12 @@ NORMS = ("mean_std", "q01_q99", "none")
 
 @dataclass(frozen=True)
 class ActConfig:
-    chunk: int = 4                                   # m: robot actions per sample
-    n_latents: int = 6                               # n: latent actions per sample
-    image_size: tuple[int, int] | str | None = "mixture"   # (H, W); "mixture": the manifest's; None: native
-    wrist: bool = True                               # read the wrist camera when the episode has one
+    chunk: int = 4  # m: robot actions per sample
+    n_latents: int = 6  # n: latent actions per sample
+    image_size: tuple[int, int] | str | None = "mixture"  # (H, W); "mixture": the manifest's; None: native
+    wrist: bool = True  # read the wrist camera when the episode has one
     norm: str = "mean_std"
-    cache_parts: int = 8                             # step parts kept decoded per worker
+    cache_parts: int = 8  # step parts kept decoded per worker
 
     def __post_init__(self) -> None:
         if self.chunk < 1 or self.n_latents < 1:
@@ -99,34 +100,76 @@ class ActDataset(Dataset):
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def pretrain(cls, root: str, mixture: str, label_set: str | None = None, *, split: str = "train",
-                 config: ActConfig = ActConfig(), wrist_cameras: dict[str, str] | None = None) -> ActDataset:
+    def pretrain(
+        cls,
+        root: str,
+        mixture: str,
+        label_set: str | None = None,
+        *,
+        split: str = "train",
+        config: ActConfig = ActConfig(),
+        wrist_cameras: dict[str, str] | None = None,
+    ) -> ActDataset:
         """Over a built mixture: its datasets, weights (``share``), split, fractions, cameras and stats."""
         m, entries, spec = mixture_datasets(root, mixture)
         img = m.get("image") or {}
         size = (int(img["height"]), int(img["width"])) if img.get("height") else None
-        index = build_index(root, entries, split=split, seed=int(m["seed"]),
-                            val_ratio=float((spec.get("split") or {}).get("val", 0.05)),
-                            fractions={d["dataset_id"]: float(d["fraction"]) for d in m["datasets"]},
-                            segments_source=spec.get("segments", "quality"), label_set=label_set,
-                            wrist_cameras=wrist_cameras, max_state_dim=m.get("max_state_dim") or 0,
-                            max_action_dim=m.get("max_action_dim") or 0, image_size=size)
+        index = build_index(
+            root,
+            entries,
+            split=split,
+            seed=int(m["seed"]),
+            val_ratio=float((spec.get("split") or {}).get("val", 0.05)),
+            fractions={d["dataset_id"]: float(d["fraction"]) for d in m["datasets"]},
+            segments_source=spec.get("segments", "quality"),
+            label_set=label_set,
+            wrist_cameras=wrist_cameras,
+            max_state_dim=m.get("max_state_dim") or 0,
+            max_action_dim=m.get("max_action_dim") or 0,
+            image_size=size,
+        )
         return cls(index, config)
 
     @classmethod
-    def finetune(cls, root: str, dataset_id: str, label_set: str | None = None, *, split: str = "train",
-                 seed: int = 0, val_ratio: float = 0.05, segments: str = "quality", config: ActConfig | None = None,
-                 stats: dict[str, Any] | None = None, wrist_camera: str | None = None) -> ActDataset:
+    def finetune(
+        cls,
+        root: str,
+        dataset_id: str,
+        label_set: str | None = None,
+        *,
+        split: str = "train",
+        seed: int = 0,
+        val_ratio: float = 0.05,
+        segments: str = "quality",
+        config: ActConfig | None = None,
+        stats: dict[str, Any] | None = None,
+        wrist_camera: str | None = None,
+    ) -> ActDataset:
         """One dataset, normalised with its own statistics (computed over its train-split kept steps)."""
         config = config or ActConfig(image_size=None)
         reg = load_registry().get(dataset_id)
         if stats is None:
             stats = dataset_own_stats(root, dataset_id, seed=seed, val_ratio=val_ratio, segments=segments)
-        entry = DatasetEntry(dataset_id=dataset_id, dataset_index=reg.index, control_hz=reg.control_hz,
-                             stride=reg.frame_stride, weight=1.0, kind=reg.kind, stats=stats,
-                             cameras=reg.cameras[:1])
-        index = build_index(root, [entry], split=split, seed=seed, val_ratio=val_ratio, segments_source=segments,
-                            label_set=label_set, wrist_cameras={dataset_id: wrist_camera} if wrist_camera else None)
+        entry = DatasetEntry(
+            dataset_id=dataset_id,
+            dataset_index=reg.index,
+            control_hz=reg.control_hz,
+            stride=reg.frame_stride,
+            weight=1.0,
+            kind=reg.kind,
+            stats=stats,
+            cameras=reg.cameras[:1],
+        )
+        index = build_index(
+            root,
+            [entry],
+            split=split,
+            seed=seed,
+            val_ratio=val_ratio,
+            segments_source=segments,
+            label_set=label_set,
+            wrist_cameras={dataset_id: wrist_camera} if wrist_camera else None,
+        )
         if config.image_size == "mixture":
             config = replace(config, image_size=None)
         return cls(index, config)
@@ -156,7 +199,7 @@ class ActDataset(Dataset):
             self._parts = OrderedDict()
         uri = EpisodeStore(self.index.root).part_uri(ep["dataset_id"], "steps", ep["ingest_unit"])
         part = self._parts.get(uri)
-        if part is None:   # the episode's own ingest unit's part: committed with the episode row itself
+        if part is None:  # the episode's own ingest unit's part: committed with the episode row itself
             t = schema.read(uri, "step", columns=["episode_id", "step_index", "state", "action"])
             part = {}
             if len(t):
@@ -176,7 +219,7 @@ class ActDataset(Dataset):
             return None, None
         idx, st, ac = hit
         n = int(ep["num_steps"])
-        if len(idx) != n or (len(idx) and (idx[0] != 0 or idx[-1] != n - 1)):   # sparse: densify (NaN gaps)
+        if len(idx) != n or (len(idx) and (idx[0] != 0 or idx[-1] != n - 1)):  # sparse: densify (NaN gaps)
             st = _dense(idx, st, n)
             ac = _dense(idx, ac, n)
         return st, ac
@@ -219,18 +262,18 @@ class ActDataset(Dataset):
         state_mask = np.zeros(Ds, bool)
         if st is not None and st.shape[1] and t < len(st) and np.isfinite(st[t]).all():
             q = normalise(st[t][None], stats.get("state"), cfg.norm)[0]
-            state[:len(q)], state_mask[:len(q)] = q, True
+            state[: len(q)], state_mask[: len(q)] = q, True
 
         actions = np.zeros((m, Da), np.float32)
         action_mask = np.zeros((m, Da), bool)
         if ac is not None and ac.shape[1]:
             ts = t + np.arange(m)
-            ok = (ts < min(seg_end, len(ac)))
+            ok = ts < min(seg_end, len(ac))
             ok[ok] = np.isfinite(ac[ts[ok]]).all(1)
             if ok.any():
                 a = normalise(ac[ts[ok]], stats.get("action"), cfg.norm)
-                actions[ok, :a.shape[1]] = a
-                action_mask[ok, :a.shape[1]] = True
+                actions[ok, : a.shape[1]] = a
+                action_mask[ok, : a.shape[1]] = True
 
         K = int(d.stride)
         lt = t + K * np.arange(n, dtype=np.int64)
@@ -247,15 +290,23 @@ class ActDataset(Dataset):
         return dict(
             image=torch.from_numpy(np.ascontiguousarray(image)),
             wrist_image=torch.from_numpy(np.ascontiguousarray(wrist)),
-            has_wrist=torch.tensor(wrist_cam is not None), language=ep["language"],
-            state=torch.from_numpy(state), state_mask=torch.from_numpy(state_mask),
-            actions=torch.from_numpy(actions), action_mask=torch.from_numpy(action_mask),
-            latent_codes=torch.from_numpy(codes), latent_vectors=torch.from_numpy(vectors),
-            latent_mask=torch.from_numpy(lmask), latent_t=torch.from_numpy(lt),
+            has_wrist=torch.tensor(wrist_cam is not None),
+            language=ep["language"],
+            state=torch.from_numpy(state),
+            state_mask=torch.from_numpy(state_mask),
+            actions=torch.from_numpy(actions),
+            action_mask=torch.from_numpy(action_mask),
+            latent_codes=torch.from_numpy(codes),
+            latent_vectors=torch.from_numpy(vectors),
+            latent_mask=torch.from_numpy(lmask),
+            latent_t=torch.from_numpy(lt),
             dataset_index=torch.tensor(int(d.dataset_index), dtype=torch.int64),
             control_hz=torch.tensor(float(ep.get("control_hz") or d.control_hz), dtype=torch.float32),
-            stride=torch.tensor(K, dtype=torch.int64), t=torch.tensor(t, dtype=torch.int64),
-            dataset_id=d.dataset_id, episode_id=ep["episode_id"])
+            stride=torch.tensor(K, dtype=torch.int64),
+            t=torch.tensor(t, dtype=torch.int64),
+            dataset_id=d.dataset_id,
+            episode_id=ep["episode_id"],
+        )
 
 
 def _stack(col) -> np.ndarray | None:
@@ -278,8 +329,9 @@ def _dense(idx: np.ndarray, x: np.ndarray | None, n: int) -> np.ndarray | None:
     return out
 
 
-def dataset_own_stats(root: str, dataset_id: str, *, seed: int = 0, val_ratio: float = 0.05,
-                      segments: str = "quality") -> dict[str, Any]:
+def dataset_own_stats(
+    root: str, dataset_id: str, *, seed: int = 0, val_ratio: float = 0.05, segments: str = "quality"
+) -> dict[str, Any]:
     """Statistics of one dataset's train-split kept steps (pipeline.mixture.stats, as the mixture does)."""
     eps = EpisodeStore(root).episodes(dataset_id)
     src = load_segments(root, dataset_id, eps, segments)

@@ -16,6 +16,7 @@ Latent labels. Each label set row (episode, segment, t) -> codes int16 [n_tok]. 
 runs of consecutive t (one run per (episode, segment) when every kept t is labelled): ``run_*`` arrays
 plus one flat codes array, looked up with a binary search inside the episode's runs.
 """
+
 from __future__ import annotations
 
 import json
@@ -38,8 +39,21 @@ from pipeline.registry import load_registry
 from pipeline.store import EpisodeStore
 
 WRIST_PATTERN = re.compile(r"wrist|gripper|hand", re.IGNORECASE)
-EPISODE_FIELDS = ("dataset_id", "episode_id", "language", "control_hz", "num_steps", "has_state", "has_action",
-                  "state_dim", "action_dim", "videos", "ingest_unit", "cameras", "dataset_index")
+EPISODE_FIELDS = (
+    "dataset_id",
+    "episode_id",
+    "language",
+    "control_hz",
+    "num_steps",
+    "has_state",
+    "has_action",
+    "state_dim",
+    "action_dim",
+    "videos",
+    "ingest_unit",
+    "cameras",
+    "dataset_index",
+)
 
 
 @dataclass
@@ -47,13 +61,13 @@ class DatasetEntry:
     dataset_id: str
     dataset_index: int
     control_hz: float
-    stride: int                  # K: spacing of the latent sequence (the labels' stride)
-    weight: float                # sampling weight (the mixture manifest's share)
+    stride: int  # K: spacing of the latent sequence (the labels' stride)
+    weight: float  # sampling weight (the mixture manifest's share)
     kind: str = "robot"
     state_dim: int = 0
     action_dim: int = 0
-    stats: dict[str, Any] | None = None     # {"state": {mean, std, q01, q99, ...} | None, "action": ...}
-    cameras: list[str] = field(default_factory=list)    # camera preference (primary first)
+    stats: dict[str, Any] | None = None  # {"state": {mean, std, q01, q99, ...} | None, "action": ...}
+    cameras: list[str] = field(default_factory=list)  # camera preference (primary first)
 
 
 @dataclass
@@ -61,29 +75,29 @@ class ActIndex:
     root: str
     split: str
     datasets: list[DatasetEntry]
-    episodes: list[dict[str, Any]]          # slim episode rows, referenced by position
-    episode_ds: np.ndarray                  # int32 [E] dataset slot
-    camera: list[str | None]                # [E] primary camera of each episode
-    wrist: list[str | None]                 # [E] wrist camera (None: none)
+    episodes: list[dict[str, Any]]  # slim episode rows, referenced by position
+    episode_ds: np.ndarray  # int32 [E] dataset slot
+    camera: list[str | None]  # [E] primary camera of each episode
+    wrist: list[str | None]  # [E] wrist camera (None: none)
     # sample ranges
-    r_ep: np.ndarray                        # int32 [R]
-    r_seg: np.ndarray                       # int32 [R]
-    r_start: np.ndarray                     # int64 [R] first t
-    r_end: np.ndarray                       # int64 [R] one past the last t
-    r_seg_end: np.ndarray                   # int64 [R] end of the kept segment holding the range
-    r_cum: np.ndarray                       # int64 [R+1] samples before range r
-    ds_ranges: np.ndarray                   # int64 [D, 2] range indices [r0, r1) of each dataset (ranges sorted by ds)
+    r_ep: np.ndarray  # int32 [R]
+    r_seg: np.ndarray  # int32 [R]
+    r_start: np.ndarray  # int64 [R] first t
+    r_end: np.ndarray  # int64 [R] one past the last t
+    r_seg_end: np.ndarray  # int64 [R] end of the kept segment holding the range
+    r_cum: np.ndarray  # int64 [R+1] samples before range r
+    ds_ranges: np.ndarray  # int64 [D, 2] range indices [r0, r1) of each dataset (ranges sorted by ds)
     # labels
     label_set: str | None = None
     n_tok: int = 0
-    codebook: np.ndarray | None = None      # float32 [K, d]
+    codebook: np.ndarray | None = None  # float32 [K, d]
     run_ep: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     run_seg: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     run_t0: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     run_len: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     run_off: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    ep_runs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))   # [E, 2] run range per episode
-    codes: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.int16))     # [L, n_tok]
+    ep_runs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))  # [E, 2] run range per episode
+    codes: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.int16))  # [L, n_tok]
     max_state_dim: int = 0
     max_action_dim: int = 0
     image_size: tuple[int, int] | None = None
@@ -121,7 +135,7 @@ class ActIndex:
         if a == b:
             return out
         t0 = self.run_t0[a:b]
-        j = np.searchsorted(t0, ts, side="right") - 1          # segments never overlap in time
+        j = np.searchsorted(t0, ts, side="right") - 1  # segments never overlap in time
         jj = np.clip(j, 0, None) + a
         ok = (j >= 0) & (self.run_seg[jj] == seg) & (ts < self.run_t0[jj] + self.run_len[jj])
         out[ok] = self.run_off[jj[ok]] + (ts[ok] - self.run_t0[jj[ok]])
@@ -164,22 +178,37 @@ def load_labels(root: str, label_set: str, dataset_ids: list[str], ep_pos: dict[
     empty = (np.zeros(0, np.int64),) * 4 + (np.zeros((0, 0), np.int16),)
     if not ep_pos:
         return empty
-    keys = pl.DataFrame({"dataset_id": [k[0] for k in ep_pos], "episode_id": [k[1] for k in ep_pos],
-                         "_ep": np.fromiter(ep_pos.values(), np.int64, len(ep_pos))})
-    lf = (open_labels(root, label_set).filter(pl.col("dataset_id").is_in(dataset_ids))   # other folders unopened
-          .select("dataset_id", "episode_id", "segment_index", "t", "stride", "codes"))
-    df = collect(lf.join(keys.lazy(), on=["dataset_id", "episode_id"], how="inner")
-                 .sort("_ep", "segment_index", "t"), root)
+    keys = pl.DataFrame(
+        {
+            "dataset_id": [k[0] for k in ep_pos],
+            "episode_id": [k[1] for k in ep_pos],
+            "_ep": np.fromiter(ep_pos.values(), np.int64, len(ep_pos)),
+        }
+    )
+    lf = (
+        open_labels(root, label_set)
+        .filter(pl.col("dataset_id").is_in(dataset_ids))  # other folders unopened
+        .select("dataset_id", "episode_id", "segment_index", "t", "stride", "codes")
+    )
+    df = collect(
+        lf.join(keys.lazy(), on=["dataset_id", "episode_id"], how="inner").sort("_ep", "segment_index", "t"), root
+    )
     if df.height == 0:
         return empty
     lens = df["codes"].list.len().to_numpy()
     n = int(lens.max())
     if (lens != n).any():
-        raise ValueError(f"label set '{label_set}': rows hold different numbers of codes "
-                         f"({sorted(set(lens.tolist()))})")
+        raise ValueError(
+            f"label set '{label_set}': rows hold different numbers of codes ({sorted(set(lens.tolist()))})"
+        )
     codes = df["codes"].explode().to_numpy().astype(np.int16).reshape(df.height, n)
-    return (df["_ep"].to_numpy().astype(np.int64), df["segment_index"].to_numpy().astype(np.int64),
-            df["t"].to_numpy().astype(np.int64), df["stride"].to_numpy().astype(np.int64), codes)
+    return (
+        df["_ep"].to_numpy().astype(np.int64),
+        df["segment_index"].to_numpy().astype(np.int64),
+        df["t"].to_numpy().astype(np.int64),
+        df["stride"].to_numpy().astype(np.int64),
+        codes,
+    )
 
 
 @dataclass
@@ -191,7 +220,7 @@ class _Episodes:
     cams: list[str] = field(default_factory=list)
     wrists: list[str | None] = field(default_factory=list)
     ep_pos: dict[tuple[str, str], int] = field(default_factory=dict)
-    seg_rows: list[tuple[int, int, int, int, int]] = field(default_factory=list)   # (slot, ep, seg, start, end)
+    seg_rows: list[tuple[int, int, int, int, int]] = field(default_factory=list)  # (slot, ep, seg, start, end)
 
 
 @dataclass
@@ -209,9 +238,17 @@ class _Labels:
     codes: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.int16))
 
 
-def _select_episodes(root: str, datasets: list[DatasetEntry], split: str, seed: int, val_ratio: float,
-                     fractions: dict[str, float], segments_source: str, wrist_cameras: dict[str, str],
-                     notes: list[str]) -> _Episodes:
+def _select_episodes(
+    root: str,
+    datasets: list[DatasetEntry],
+    split: str,
+    seed: int,
+    val_ratio: float,
+    fractions: dict[str, float],
+    segments_source: str,
+    wrist_cameras: dict[str, str],
+    notes: list[str],
+) -> _Episodes:
     """The episodes of ``split`` selected by ``fractions`` that have a camera, with their kept segments;
     raises each dataset entry's state / action dims to its episodes' largest."""
     store = EpisodeStore(root)
@@ -251,8 +288,7 @@ def _select_episodes(root: str, datasets: list[DatasetEntry], split: str, seed: 
     return out
 
 
-def _index_labels(root: str, label_set: str, datasets: list[DatasetEntry], eps: _Episodes,
-                  notes: list[str]) -> _Labels:
+def _index_labels(root: str, label_set: str, datasets: list[DatasetEntry], eps: _Episodes, notes: list[str]) -> _Labels:
     """The label set's codes of the indexed episodes as runs; sets each dataset entry's stride to its labels'."""
     ep_a, seg_a, t_a, stride_a, codes = load_labels(root, label_set, [d.dataset_id for d in datasets], eps.ep_pos)
     lab = _Labels(n_tok=int(codes.shape[1]) if codes.size else 0, codebook=load_codebook(root, label_set))
@@ -299,36 +335,74 @@ def _sample_ranges(eps: _Episodes, lab: _Labels | None) -> np.ndarray:
     return np.array(ranges, np.int64).reshape(-1, 6)
 
 
-def build_index(root: str, datasets: list[DatasetEntry], *, split: str, seed: int, val_ratio: float,
-                fractions: dict[str, float] | None = None, segments_source: str = "quality",
-                label_set: str | None = None, wrist_cameras: dict[str, str] | None = None,
-                max_state_dim: int | None = None, max_action_dim: int | None = None,
-                image_size: tuple[int, int] | None = None) -> ActIndex:
+def build_index(
+    root: str,
+    datasets: list[DatasetEntry],
+    *,
+    split: str,
+    seed: int,
+    val_ratio: float,
+    fractions: dict[str, float] | None = None,
+    segments_source: str = "quality",
+    label_set: str | None = None,
+    wrist_cameras: dict[str, str] | None = None,
+    max_state_dim: int | None = None,
+    max_action_dim: int | None = None,
+    image_size: tuple[int, int] | None = None,
+) -> ActIndex:
     """Index the split's samples of ``datasets`` (episodes selected by ``fractions``, split by episode)."""
     notes: list[str] = []
-    eps = _select_episodes(root, datasets, split, seed, val_ratio, fractions or {}, segments_source,
-                           wrist_cameras or {}, notes)
+    eps = _select_episodes(
+        root, datasets, split, seed, val_ratio, fractions or {}, segments_source, wrist_cameras or {}, notes
+    )
     lab = _index_labels(root, label_set, datasets, eps, notes) if label_set is not None else None
     arr = _sample_ranges(eps, lab)
     counts = arr[:, 4] - arr[:, 3]
     cum = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     slots = arr[:, 0]
-    ds_ranges = np.stack([np.searchsorted(slots, np.arange(len(datasets)), side="left"),
-                          np.searchsorted(slots, np.arange(len(datasets)), side="right")], 1).astype(np.int64)
+    ds_ranges = np.stack(
+        [
+            np.searchsorted(slots, np.arange(len(datasets)), side="left"),
+            np.searchsorted(slots, np.arange(len(datasets)), side="right"),
+        ],
+        1,
+    ).astype(np.int64)
     for slot, d in enumerate(datasets):
         if ds_ranges[slot, 0] == ds_ranges[slot, 1]:
             notes.append(f"{d.dataset_id}: no samples in split '{split}'")
     ms = max([d.state_dim for d in datasets] + [max_state_dim or 0])
     ma = max([d.action_dim for d in datasets] + [max_action_dim or 0])
     lab = lab or _Labels(ep_runs=np.zeros((len(eps.episodes), 2), np.int64))
-    return ActIndex(root=root, split=split, datasets=datasets, episodes=eps.episodes,
-                    episode_ds=np.asarray(eps.ep_ds, np.int32), camera=eps.cams, wrist=eps.wrists,
-                    r_ep=arr[:, 1].astype(np.int32), r_seg=arr[:, 2].astype(np.int32), r_start=arr[:, 3].copy(),
-                    r_end=arr[:, 4].copy(), r_seg_end=arr[:, 5].copy(), r_cum=cum, ds_ranges=ds_ranges,
-                    label_set=label_set, n_tok=lab.n_tok, codebook=lab.codebook, run_ep=lab.run_ep.astype(np.int32),
-                    run_seg=lab.run_seg.astype(np.int32), run_t0=lab.run_t0.astype(np.int64), run_len=lab.run_len,
-                    run_off=lab.run_off, ep_runs=lab.ep_runs, codes=lab.codes, max_state_dim=ms, max_action_dim=ma,
-                    image_size=image_size, notes=notes)
+    return ActIndex(
+        root=root,
+        split=split,
+        datasets=datasets,
+        episodes=eps.episodes,
+        episode_ds=np.asarray(eps.ep_ds, np.int32),
+        camera=eps.cams,
+        wrist=eps.wrists,
+        r_ep=arr[:, 1].astype(np.int32),
+        r_seg=arr[:, 2].astype(np.int32),
+        r_start=arr[:, 3].copy(),
+        r_end=arr[:, 4].copy(),
+        r_seg_end=arr[:, 5].copy(),
+        r_cum=cum,
+        ds_ranges=ds_ranges,
+        label_set=label_set,
+        n_tok=lab.n_tok,
+        codebook=lab.codebook,
+        run_ep=lab.run_ep.astype(np.int32),
+        run_seg=lab.run_seg.astype(np.int32),
+        run_t0=lab.run_t0.astype(np.int64),
+        run_len=lab.run_len,
+        run_off=lab.run_off,
+        ep_runs=lab.ep_runs,
+        codes=lab.codes,
+        max_state_dim=ms,
+        max_action_dim=ma,
+        image_size=image_size,
+        notes=notes,
+    )
 
 
 def mixture_folder(root: str, mixture: str) -> str:
@@ -356,7 +430,16 @@ def mixture_datasets(root: str, mixture: str) -> tuple[dict[str, Any], list[Data
         ds = d["dataset_id"]
         known = ds in reg
         cams = (spec_entries.get(ds) or {}).get("cameras") or (reg.get(ds).cameras[:1] if known else [])
-        out.append(DatasetEntry(dataset_id=ds, dataset_index=int(d["dataset_index"]), control_hz=float(d["control_hz"]),
-                                stride=int(d["stride"]), weight=float(d["share"]),
-                                kind=reg.get(ds).kind if known else "robot", stats=stats.get(ds), cameras=list(cams)))
+        out.append(
+            DatasetEntry(
+                dataset_id=ds,
+                dataset_index=int(d["dataset_index"]),
+                control_hz=float(d["control_hz"]),
+                stride=int(d["stride"]),
+                weight=float(d["share"]),
+                kind=reg.get(ds).kind if known else "robot",
+                stats=stats.get(ds),
+                cameras=list(cams),
+            )
+        )
     return m, out, spec

@@ -7,6 +7,7 @@ Examples:
     villax dag status --workdir W --json
     villax ingest --dataset bridge_dataset --source /data/bridge_dataset/1.0.0 --root /data/store
 """
+
 from __future__ import annotations
 
 import os

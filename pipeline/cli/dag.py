@@ -1,4 +1,5 @@
 """``villax dag run|status|show`` and ``villax demo``: DAGs (``dags/*.yaml``) from the command line."""
+
 from __future__ import annotations
 
 import json
@@ -36,28 +37,38 @@ def parse_params(items: list[str] | None) -> dict[str, str]:
     return out
 
 
-def run_dag_file(dag_path: str, workdir: str, address: str | None = None, force: list[str] | None = None,
-                 until: str | None = None, params: list[str] | None = None,
-                 registry: list[str] | None = None) -> list[dict]:
+def run_dag_file(
+    dag_path: str,
+    workdir: str,
+    address: str | None = None,
+    force: list[str] | None = None,
+    until: str | None = None,
+    params: list[str] | None = None,
+    registry: list[str] | None = None,
+) -> list[dict]:
     """Run a DAG file; a node that failed or did not run is a VillaxError naming it and why."""
     ctx = run_context(address, registry, workdir=workdir)
     dag = load_dag(dag_path, ctx.workdir, parse_params(params))
     rows = run_dag(dag, ctx, force=set(force or []), until=until)
     bad = [r for r in rows if r["status"] in ("failed", "not_run")]
     if bad:
-        raise VillaxError(f"{dag_path}: {len(bad)} node(s) did not complete: "
-                          + ", ".join(f"{r['node']} ({r['status']}: {r['error']})" for r in bad))
+        raise VillaxError(
+            f"{dag_path}: {len(bad)} node(s) did not complete: "
+            + ", ".join(f"{r['node']} ({r['status']}: {r['error']})" for r in bad)
+        )
     return rows
 
 
 @app.command("run")
-def run(dag: str = typer.Argument(..., help="DAG YAML file"),
-        workdir: str = WORKDIR,
-        address: str | None = ADDRESS,
-        force: list[str] | None = typer.Option(None, help="rerun this node even if complete (repeatable)"),
-        until: str | None = typer.Option(None, help="run only this node and what it needs"),
-        param: list[str] | None = PARAM,
-        registry: list[str] | None = REGISTRY):
+def run(
+    dag: str = typer.Argument(..., help="DAG YAML file"),
+    workdir: str = WORKDIR,
+    address: str | None = ADDRESS,
+    force: list[str] | None = typer.Option(None, help="rerun this node even if complete (repeatable)"),
+    until: str | None = typer.Option(None, help="run only this node and what it needs"),
+    param: list[str] | None = PARAM,
+    registry: list[str] | None = REGISTRY,
+):
     """Run a DAG; complete nodes whose fingerprint matches are skipped.
 
     Example: villax dag run dags/quickstart.yaml --workdir W --force train_lam
@@ -66,30 +77,48 @@ def run(dag: str = typer.Argument(..., help="DAG YAML file"),
 
 
 @app.command("status")
-def status(workdir: str = typer.Option(".", help="the workdir of the run"),
-           as_json: bool = typer.Option(False, "--json", help="print the run record as JSON")):
+def status(
+    workdir: str = typer.Option(".", help="the workdir of the run"),
+    as_json: bool = typer.Option(False, "--json", help="print the run record as JSON"),
+):
     """The last run's per-node status. Example: villax dag status --workdir W --json"""
     rows = last_run(str(Path(workdir).resolve()))
     if as_json:
         for r in rows:
             r["details"] = json.loads(r.pop("details_json"))
-        typer.echo(json.dumps({"run_id": rows[0]["run_id"] if rows else None, "dag": rows[0]["dag"] if rows else None,
-                               "nodes": rows}, indent=2, default=str))
+        typer.echo(
+            json.dumps(
+                {"run_id": rows[0]["run_id"] if rows else None, "dag": rows[0]["dag"] if rows else None, "nodes": rows},
+                indent=2,
+                default=str,
+            )
+        )
         return
     t = Table(title=f"run {rows[0]['run_id']} of {rows[0]['dag']}" if rows else "run")
     for col in ("node", "stage", "status", "in", "out", "dropped", "quarantined", "wall s", "throughput"):
         t.add_column(col)
     for r in rows:
         tp = f"{r['throughput']:.1f} {r['throughput_unit']}" if r["throughput"] else ""
-        t.add_row(r["node"], r["stage"], r["status"], str(r["count_in"]), str(r["count_out"]), str(r["count_dropped"]),
-                  str(r["count_quarantined"]), f"{r['wall_s']:.1f}", tp)
+        t.add_row(
+            r["node"],
+            r["stage"],
+            r["status"],
+            str(r["count_in"]),
+            str(r["count_out"]),
+            str(r["count_dropped"]),
+            str(r["count_quarantined"]),
+            f"{r['wall_s']:.1f}",
+            tp,
+        )
     Console().print(t)
 
 
 @app.command("show")
-def show(dag: str = typer.Argument(..., help="DAG YAML file"),
-         workdir: str = typer.Option(".", help="used to resolve ${workdir}"),
-         param: list[str] | None = PARAM):
+def show(
+    dag: str = typer.Argument(..., help="DAG YAML file"),
+    workdir: str = typer.Option(".", help="used to resolve ${workdir}"),
+    param: list[str] | None = PARAM,
+):
     """Print the graph: nodes in run order with their inputs and resolved params."""
     d = load_dag(dag, str(Path(workdir).resolve()), parse_params(param))
     typer.echo(f"{d.name}: {d.description}".rstrip(": "))
@@ -101,8 +130,10 @@ def show(dag: str = typer.Argument(..., help="DAG YAML file"),
             typer.echo(f"      {k}: {v}")
 
 
-def demo(workdir: str = typer.Option("demo-workdir", help="where the sample, the store and all outputs go"),
-         address: str | None = ADDRESS):
+def demo(
+    workdir: str = typer.Option("demo-workdir", help="where the sample, the store and all outputs go"),
+    address: str | None = ADDRESS,
+):
     """Generate the embedded sample (if absent) and run dags/quickstart.yaml end to end.
 
     Example: villax demo --workdir /tmp/villax-demo

@@ -1,4 +1,5 @@
 """``villax label``: the labelling stage, its options generated from :class:`pipeline.stages.label.LabelConfig`."""
+
 from __future__ import annotations
 
 import typer
@@ -11,13 +12,20 @@ from pipeline.stages.label import LabelConfig, LabelStage
 def _report(result: StageResult) -> None:
     """One summary line on stderr, the result as JSON on stdout."""
     d = result.details
-    typer.echo(f"label {d['label_set']}: eligible {result.count_in}, labeled {result.count_out}, quarantined "
-               f"{result.count_quarantined}; {d['units_run']}/{d['units']} units run, "
-               f"{d['rows_per_s'] or 0:.1f} rows/s -> {d['output']}", err=True)
+    typer.echo(
+        f"label {d['label_set']}: eligible {result.count_in}, labeled {result.count_out}, quarantined "
+        f"{result.count_quarantined}; {d['units_run']}/{d['units']} units run, "
+        f"{d['rows_per_s'] or 0:.1f} rows/s -> {d['output']}",
+        err=True,
+    )
     print_result(result)
 
 
 command = config_command(
-    LabelConfig, LabelStage().run, name="label", report=_report,
+    LabelConfig,
+    LabelStage().run,
+    name="label",
+    report=_report,
     summary="Label every kept frame with the LAM's latent actions (IDM) into <root>/labels/<label-set>/.",
-    example="villax label --checkpoint root/lam/quickstart/final --root root --label-set quickstart --mode exact")
+    example="villax label --checkpoint root/lam/quickstart/final --root root --label-set quickstart --mode exact",
+)

@@ -1,8 +1,9 @@
 """``villax labels``: label QA (``report``) and probing (``probe``) of the label sets under a root.
 
-    villax labels report --root /data/store --label-set lam-v3 --out report.html
-    villax labels probe --root /data/store --label-set lam-v3 --dataset bridge --compare lam-v3-nopp
+villax labels report --root /data/store --label-set lam-v3 --out report.html
+villax labels probe --root /data/store --label-set lam-v3 --dataset bridge --compare lam-v3-nopp
 """
+
 from __future__ import annotations
 
 import json
@@ -28,14 +29,20 @@ def _check_set(root: str, label_set: str) -> None:
 
 
 @app.command("report")
-def report(root: Annotated[str, typer.Option("--root", help="store root")],
-           label_set: Annotated[str, typer.Option("--label-set", help="labels/<set> under the root")],
-           out: Annotated[str, typer.Option("--out", help="HTML file to write")] = "label_report.html",
-           checkpoint: Annotated[str | None, typer.Option("--checkpoint", help="LAM checkpoint for the FDM section "
-                                                           "(default: the one the label manifest names)")] = None,
-           pairs: Annotated[int, typer.Option("--pairs", help="shared latent actions to show")] = 6,
-           fdm_samples: Annotated[int, typer.Option("--fdm-samples", help="FDM reconstructions to show")] = 6,
-           seed: Annotated[int, typer.Option("--seed")] = 0) -> None:
+def report(
+    root: Annotated[str, typer.Option("--root", help="store root")],
+    label_set: Annotated[str, typer.Option("--label-set", help="labels/<set> under the root")],
+    out: Annotated[str, typer.Option("--out", help="HTML file to write")] = "label_report.html",
+    checkpoint: Annotated[
+        str | None,
+        typer.Option(
+            "--checkpoint", help="LAM checkpoint for the FDM section (default: the one the label manifest names)"
+        ),
+    ] = None,
+    pairs: Annotated[int, typer.Option("--pairs", help="shared latent actions to show")] = 6,
+    fdm_samples: Annotated[int, typer.Option("--fdm-samples", help="FDM reconstructions to show")] = 6,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+) -> None:
     """Write a self-contained HTML label QA report (usage, perplexity, co-occurrence, dead codes, shared
     latent actions across embodiments, FDM reconstructions).
 
@@ -48,24 +55,26 @@ def report(root: Annotated[str, typer.Option("--root", help="store root")],
     _check_set(root, label_set)
     res = build_report(root, label_set, out, checkpoint=checkpoint, pairs=pairs, fdm_samples=fdm_samples, seed=seed)
     s = res.summary
-    typer.echo(f"wrote {out}: {s['labels']:,} labels in {len(s['datasets'])} dataset(s), "
-               f"{len(s['dead_codes'])} dead code(s) of {s['n_codes']}, {s['shared_pairs']} shared latent action(s), "
-               f"FDM: {s['fdm']['status']}")
+    typer.echo(
+        f"wrote {out}: {s['labels']:,} labels in {len(s['datasets'])} dataset(s), "
+        f"{len(s['dead_codes'])} dead code(s) of {s['n_codes']}, {s['shared_pairs']} shared latent action(s), "
+        f"FDM: {s['fdm']['status']}"
+    )
 
 
 @app.command("probe")
-def probe(root: Annotated[str, typer.Option("--root", help="store root")],
-          label_set: Annotated[str, typer.Option("--label-set")],
-          dataset: Annotated[str, typer.Option("--dataset", help="robot dataset to probe (needs actions)")],
-          compare: Annotated[list[str] | None,
-                             typer.Option("--compare", help="other label set(s), side by side")] = None,
-          target: Annotated[str, typer.Option("--target", help="mean | sum | first of the K native actions")] = "mean",
-          features: Annotated[str, typer.Option("--features", help="auto | tokens | vectors | onehot")] = "auto",
-          steps: Annotated[int, typer.Option("--steps", help="training steps")] = 1500,
-          val_fraction: Annotated[float, typer.Option("--val-fraction")] = 0.2,
-          seed: Annotated[int, typer.Option("--seed")] = 0,
-          json_out: Annotated[str | None, typer.Option("--json", help="also write the results as JSON here")] = None,
-          ) -> None:
+def probe(
+    root: Annotated[str, typer.Option("--root", help="store root")],
+    label_set: Annotated[str, typer.Option("--label-set")],
+    dataset: Annotated[str, typer.Option("--dataset", help="robot dataset to probe (needs actions)")],
+    compare: Annotated[list[str] | None, typer.Option("--compare", help="other label set(s), side by side")] = None,
+    target: Annotated[str, typer.Option("--target", help="mean | sum | first of the K native actions")] = "mean",
+    features: Annotated[str, typer.Option("--features", help="auto | tokens | vectors | onehot")] = "auto",
+    steps: Annotated[int, typer.Option("--steps", help="training steps")] = 1500,
+    val_fraction: Annotated[float, typer.Option("--val-fraction")] = 0.2,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    json_out: Annotated[str | None, typer.Option("--json", help="also write the results as JSON here")] = None,
+) -> None:
     """Probe latent actions: a 3-layer MLP from latents to the robot action over each transition; validation
     L1 per dimension and the histogram of each sample's max L1 over dimensions, vs the mean-action baseline.
 
@@ -90,4 +99,3 @@ def probe(root: Annotated[str, typer.Option("--root", help="store root")],
     typer.echo(format_comparison(results))
     if json_out:
         storage.write_text(json_out, json.dumps([r.to_dict() for r in results], indent=1))
-

@@ -12,6 +12,7 @@ Examples:
 ``build`` runs the ``mixture`` stage; its options are the fields of
 :class:`pipeline.stages.mixture.MixtureConfig`.
 """
+
 from __future__ import annotations
 
 import json
@@ -42,26 +43,33 @@ def _table(headers: list[str], rows: list[list[str]]) -> str:
 
     def fmt(r: list[str]) -> str:
         return "  ".join(c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
+
     return "\n".join([fmt(headers), "  ".join("-" * w for w in widths)] + [fmt(r) for r in rows])
 
 
 @app.command()
-def validate(specs: list[str] = typer.Argument(..., help="mixture spec file(s) or builtin:<name>"),
-             registry: list[str] | None = REGISTRY):
+def validate(
+    specs: list[str] = typer.Argument(..., help="mixture spec file(s) or builtin:<name>"),
+    registry: list[str] | None = REGISTRY,
+):
     """Check specs against the schema and the registry; one line per spec."""
     reg = _registry(registry)
     for p in specs:
         s = load_spec(p, reg)
         total = sum(e.weight for e in s.datasets)
-        typer.echo(f"ok: {p}: mixture '{s.name}', {len(s.datasets)} datasets, weights sum {total:g}"
-                   + (f" (declared {s.weights_sum:g})" if s.weights_sum is not None else ""))
+        typer.echo(
+            f"ok: {p}: mixture '{s.name}', {len(s.datasets)} datasets, weights sum {total:g}"
+            + (f" (declared {s.weights_sum:g})" if s.weights_sum is not None else "")
+        )
 
 
 @app.command()
-def show(spec: str = typer.Argument(..., help="mixture spec file or builtin:<name>"),
-         root: str | None = typer.Option(None, help="episode store root: adds clips available / to draw"),
-         as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
-         registry: list[str] | None = REGISTRY):
+def show(
+    spec: str = typer.Argument(..., help="mixture spec file or builtin:<name>"),
+    root: str | None = typer.Option(None, help="episode store root: adds clips available / to draw"),
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+    registry: list[str] | None = REGISTRY,
+):
     """The resolved table: weight, share, clips available, clips to draw, Hz, stride, and every note.
 
     Without --root only the spec side is shown. With --root the clip indices are computed in memory
@@ -73,9 +81,11 @@ def show(spec: str = typer.Argument(..., help="mixture spec file or builtin:<nam
     if as_json:
         typer.echo(json.dumps(dict(name=s.name, rows=rows, totals=totals, notes=notes), indent=1))
         return
-    typer.echo(f"mixture {s.name}: {len(rows)} datasets, seed {s.seed}, d_t={s.clip_frames}, "
-               f"{s.image.size[0]}x{s.image.size[1]} {s.image.encoding}, split train {s.split.train:g} / val "
-               f"{s.split.val:g}, weighting {s.weighting}, total_clips {s.total_clips}")
+    typer.echo(
+        f"mixture {s.name}: {len(rows)} datasets, seed {s.seed}, d_t={s.clip_frames}, "
+        f"{s.image.size[0]}x{s.image.size[1]} {s.image.encoding}, split train {s.split.train:g} / val "
+        f"{s.split.val:g}, weighting {s.weighting}, total_clips {s.total_clips}"
+    )
     typer.echo(_show_table(rows, planned=bool(root)))
     if totals:
         typer.echo(f"draws: train {totals['train']}, val {totals['val']}")
@@ -89,9 +99,18 @@ def _spec_rows(s: MixtureSpec, reg: Registry) -> list[dict[str, Any]]:
     rows = []
     for e in s.datasets:
         r = reg.get(e.dataset_id)
-        rows.append(dict(dataset=e.dataset_id, index=r.index, kind=r.kind, hz=r.control_hz,
-                         stride=e.stride or r.frame_stride, weight=e.weight,
-                         share=shares[e.dataset_id] if s.weighting == "explicit" else None, fraction=e.fraction))
+        rows.append(
+            dict(
+                dataset=e.dataset_id,
+                index=r.index,
+                kind=r.kind,
+                hz=r.control_hz,
+                stride=e.stride or r.frame_stride,
+                weight=e.weight,
+                share=shares[e.dataset_id] if s.weighting == "explicit" else None,
+                fraction=e.fraction,
+            )
+        )
     return rows
 
 
@@ -99,11 +118,25 @@ def _planned_rows(s: MixtureSpec, reg: Registry, root: str) -> tuple[list[dict[s
     """``show --root``: the plan's rows (clip indices computed in memory), its draw totals and its notes."""
     prepared = prepare_in_memory(s, reg, root, mixture_layout(s, root).dir)
     plan = plan_mixture(s, reg, {k: p.inputs() for k, p in prepared.items()})
-    rows = [dict(dataset=d.dataset_id, index=d.index, kind=d.kind, hz=d.control_hz, stride=d.params.stride,
-                 weight=d.entry.weight, share=d.share, fraction=d.entry.fraction, episodes=d.episodes,
-                 clips_available=d.clips_available, draw_train=d.draws["train"], draw_val=d.draws["val"],
-                 realised_share=plan.realised_share(d), status=d.status)
-            for d in plan.datasets]
+    rows = [
+        dict(
+            dataset=d.dataset_id,
+            index=d.index,
+            kind=d.kind,
+            hz=d.control_hz,
+            stride=d.params.stride,
+            weight=d.entry.weight,
+            share=d.share,
+            fraction=d.entry.fraction,
+            episodes=d.episodes,
+            clips_available=d.clips_available,
+            draw_train=d.draws["train"],
+            draw_val=d.draws["val"],
+            realised_share=plan.realised_share(d),
+            status=d.status,
+        )
+        for d in plan.datasets
+    ]
     return rows, plan.totals, [n for d in plan.datasets for n in d.notes] + plan.notes
 
 
@@ -114,18 +147,35 @@ def _show_table(rows: list[dict[str, Any]], planned: bool) -> str:
     out = []
     for r in rows:
         share = "by size" if r["share"] is None else f"{100 * r['share']:.2f}%"
-        line = [r["dataset"], str(r["index"]), r["kind"], f"{r['hz']:g}", str(r["stride"]), f"{r['weight']:g}",
-                share, f"{r['fraction']:g}"]
+        line = [
+            r["dataset"],
+            str(r["index"]),
+            r["kind"],
+            f"{r['hz']:g}",
+            str(r["stride"]),
+            f"{r['weight']:g}",
+            share,
+            f"{r['fraction']:g}",
+        ]
         if planned:
-            line += [str(r["episodes"]), str(r["clips_available"]), str(r["draw_train"]), str(r["draw_val"]),
-                     f"{100 * r['realised_share']:.2f}%", r["status"]]
+            line += [
+                str(r["episodes"]),
+                str(r["clips_available"]),
+                str(r["draw_train"]),
+                str(r["draw_val"]),
+                f"{100 * r['realised_share']:.2f}%",
+                r["status"],
+            ]
         out.append(line)
     return _table(head, out)
 
 
 @app.command()
-def diff(a: str = typer.Argument(..., help="spec A"), b: str = typer.Argument(..., help="spec B"),
-         registry: list[str] | None = REGISTRY):
+def diff(
+    a: str = typer.Argument(..., help="spec A"),
+    b: str = typer.Argument(..., help="spec B"),
+    registry: list[str] | None = REGISTRY,
+):
     """What changes from A to B: settings, datasets added/removed, weights, shares and overrides."""
     reg = _registry(registry)
     sa, sb = load_spec(a, reg), load_spec(b, reg)
@@ -153,38 +203,55 @@ def diff(a: str = typer.Argument(..., help="spec A"), b: str = typer.Argument(..
 
 
 @app.command("set-weight")
-def set_weight(spec: str = typer.Argument(..., help="spec file to edit in place"),
-               dataset: str = typer.Argument(..., help="registry dataset_id in the mixture"),
-               weight: float = typer.Argument(..., help="new weight (>= 0)"),
-               renormalize: bool = typer.Option(False, help="rescale the other weights to keep weights_sum"),
-               dry_run: bool = typer.Option(False, help="print the edited file instead of writing it"),
-               registry: list[str] | None = REGISTRY):
+def set_weight(
+    spec: str = typer.Argument(..., help="spec file to edit in place"),
+    dataset: str = typer.Argument(..., help="registry dataset_id in the mixture"),
+    weight: float = typer.Argument(..., help="new weight (>= 0)"),
+    renormalize: bool = typer.Option(False, help="rescale the other weights to keep weights_sum"),
+    dry_run: bool = typer.Option(False, help="print the edited file instead of writing it"),
+    registry: list[str] | None = REGISTRY,
+):
     """Change one dataset's weight (comments and formatting are kept). Example: set-weight m.yaml kuka 2.5"""
     _edit(spec, spec_edit.set_weight, registry, dry_run, dataset_id=dataset, weight=weight, renormalize=renormalize)
 
 
 @app.command()
-def add(spec: str = typer.Argument(..., help="spec file to edit in place"),
-        dataset: str = typer.Argument(..., help="registry dataset_id"),
-        weight: float = typer.Argument(..., help="its weight"),
-        fraction: float | None = typer.Option(None, help="fraction of its episodes to use"),
-        stride: int | None = typer.Option(None, help="frame stride K override"),
-        max_clips: int | None = typer.Option(None, help="cap on its clips"),
-        camera: list[str] | None = typer.Option(None, help="camera preference (repeatable)"),
-        renormalize: bool = typer.Option(False, help="rescale the other weights to keep weights_sum"),
-        dry_run: bool = typer.Option(False, help="print the edited file instead of writing it"),
-        registry: list[str] | None = REGISTRY):
+def add(
+    spec: str = typer.Argument(..., help="spec file to edit in place"),
+    dataset: str = typer.Argument(..., help="registry dataset_id"),
+    weight: float = typer.Argument(..., help="its weight"),
+    fraction: float | None = typer.Option(None, help="fraction of its episodes to use"),
+    stride: int | None = typer.Option(None, help="frame stride K override"),
+    max_clips: int | None = typer.Option(None, help="cap on its clips"),
+    camera: list[str] | None = typer.Option(None, help="camera preference (repeatable)"),
+    renormalize: bool = typer.Option(False, help="rescale the other weights to keep weights_sum"),
+    dry_run: bool = typer.Option(False, help="print the edited file instead of writing it"),
+    registry: list[str] | None = REGISTRY,
+):
     """Add a dataset at the end of the list. Example: add m.yaml hoi4d 2 --fraction 0.5"""
-    _edit(spec, spec_edit.add_dataset, registry, dry_run, dataset_id=dataset, weight=weight, renormalize=renormalize,
-          fraction=fraction, stride=stride, max_clips=max_clips, cameras=list(camera) if camera else None)
+    _edit(
+        spec,
+        spec_edit.add_dataset,
+        registry,
+        dry_run,
+        dataset_id=dataset,
+        weight=weight,
+        renormalize=renormalize,
+        fraction=fraction,
+        stride=stride,
+        max_clips=max_clips,
+        cameras=list(camera) if camera else None,
+    )
 
 
 @app.command()
-def remove(spec: str = typer.Argument(..., help="spec file to edit in place"),
-           dataset: str = typer.Argument(..., help="dataset_id to remove"),
-           renormalize: bool = typer.Option(False, help="rescale the remaining weights to keep weights_sum"),
-           dry_run: bool = typer.Option(False, help="print the edited file instead of writing it"),
-           registry: list[str] | None = REGISTRY):
+def remove(
+    spec: str = typer.Argument(..., help="spec file to edit in place"),
+    dataset: str = typer.Argument(..., help="dataset_id to remove"),
+    renormalize: bool = typer.Option(False, help="rescale the remaining weights to keep weights_sum"),
+    dry_run: bool = typer.Option(False, help="print the edited file instead of writing it"),
+    registry: list[str] | None = REGISTRY,
+):
     """Remove a dataset from the mixture. Example: remove m.yaml rh20t --renormalize"""
     _edit(spec, spec_edit.remove_dataset, registry, dry_run, dataset_id=dataset, renormalize=renormalize)
 
@@ -196,15 +263,23 @@ def _edit(spec, fn, registry, dry_run, **kwargs) -> None:
 
 def _build_report(result: StageResult) -> None:
     d = result.details
-    typer.echo(f"mixture {d['mixture']}: {d['samples']['train']} train / {d['samples']['val']} val samples; "
-               f"shards written {len(d['shards']['written'])}, reused {len(d['shards']['reused'])}; "
-               f"clip indices built {d['clip_index']['built']}, reused {d['clip_index']['reused']}")
+    typer.echo(
+        f"mixture {d['mixture']}: {d['samples']['train']} train / {d['samples']['val']} val samples; "
+        f"shards written {len(d['shards']['written'])}, reused {len(d['shards']['reused'])}; "
+        f"clip indices built {d['clip_index']['built']}, reused {d['clip_index']['reused']}"
+    )
     for n in d["notes"]:
         typer.echo(f"note: {n}")
     typer.echo(f"manifest: {d['manifest']}")
 
 
-app.command("build")(config_command(
-    MixtureConfig, MixtureStage().run, name="mixture build", report=_build_report,
-    summary="Build the shards, statistics and manifest (the `mixture` stage).",
-    example="villax mixture build --spec my_mix.yaml --root /data/store"))
+app.command("build")(
+    config_command(
+        MixtureConfig,
+        MixtureStage().run,
+        name="mixture build",
+        report=_build_report,
+        summary="Build the shards, statistics and manifest (the `mixture` stage).",
+        example="villax mixture build --spec my_mix.yaml --root /data/store",
+    )
+)

@@ -12,6 +12,7 @@ computes itself). The command adds the run options every stage shares (``--addre
 ``--quiet``), builds the config (validation errors name the option: ``villax label: field '--label-set':
 ...``), runs the stage and prints its result as JSON.
 """
+
 from __future__ import annotations
 
 import inspect
@@ -50,19 +51,30 @@ class Commands(TyperGroup):
 
 def command_group(help: str, **kwargs: Any) -> typer.Typer:
     """A ``villax`` command group: plain help (no rich boxes), no shell completion, errors as one line."""
-    return typer.Typer(cls=Commands, help=help, no_args_is_help=kwargs.pop("no_args_is_help", True),
-                       add_completion=False, rich_markup_mode=None, **kwargs)
+    return typer.Typer(
+        cls=Commands,
+        help=help,
+        no_args_is_help=kwargs.pop("no_args_is_help", True),
+        add_completion=False,
+        rich_markup_mode=None,
+        **kwargs,
+    )
 
 
 def option_name(field: str) -> str:
     return "--" + field.replace("_", "-")
 
 
-def run_context(address: str | None = None, registry: list[str] | None = None, quiet: bool = False,
-                workdir: str = ".") -> RunContext:
+def run_context(
+    address: str | None = None, registry: list[str] | None = None, quiet: bool = False, workdir: str = "."
+) -> RunContext:
     """The one RunContext factory of the command line."""
-    return RunContext(workdir=str(Path(workdir).resolve()), ray_address=address,
-                      registry_files=tuple(str(Path(r).resolve()) for r in registry or []), quiet=quiet)
+    return RunContext(
+        workdir=str(Path(workdir).resolve()),
+        ray_address=address,
+        registry_files=tuple(str(Path(r).resolve()) for r in registry or []),
+        quiet=quiet,
+    )
 
 
 def _unwrap(annotation: Any) -> Any:
@@ -83,7 +95,7 @@ def _cli_type(annotation: Any) -> tuple[Any, str]:
         return list[str], "list"
     if origin is dict:
         return list[str], "dict"
-    return list[str], "union"     # e.g. list[int] | Literal["all"]: strings in, pydantic decides
+    return list[str], "union"  # e.g. list[int] | Literal["all"]: strings in, pydantic decides
 
 
 def _choices(annotation: Any) -> list[str]:
@@ -137,12 +149,13 @@ def _value(kind: str, raw: Any, where: str, choices: list[str]) -> Any:
     if not items:
         return None
     if kind == "union" and items in ([c] for c in choices):
-        return items[0]      # a Literal alternative ('all'), not a one-item list
+        return items[0]  # a Literal alternative ('all'), not a one-item list
     return items
 
 
-def build_config(config: type[BaseModel], values: dict[str, Any], where: str,
-                 as_is: frozenset[str] = frozenset()) -> BaseModel:
+def build_config(
+    config: type[BaseModel], values: dict[str, Any], where: str, as_is: frozenset[str] = frozenset()
+) -> BaseModel:
     """The config from option values as typer parsed them (lists of strings for list and dict fields; the
     fields in ``as_is`` already typed); a validation error names the option (``field '--label-set'``)."""
     fields = config.model_fields
@@ -155,8 +168,11 @@ def build_config(config: type[BaseModel], values: dict[str, Any], where: str,
     try:
         return config.model_validate({k: v for k, v in data.items() if v is not None})
     except ValidationError as exc:
-        raise config_error(exc, where, field=lambda loc: option_name(str(loc[0])) if loc and loc[0] in fields
-                           else ".".join(map(str, loc))) from None
+        raise config_error(
+            exc,
+            where,
+            field=lambda loc: option_name(str(loc[0])) if loc and loc[0] in fields else ".".join(map(str, loc)),
+        ) from None
 
 
 def print_result(result: StageResult) -> None:
@@ -167,13 +183,24 @@ def _run_parameters() -> list[inspect.Parameter]:
     def keyword(name: str, annotation: Any, default: Any) -> inspect.Parameter:
         return inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation, default=default)
 
-    return [keyword("address", str | None, ADDRESS), keyword("registry", list[str] | None, REGISTRY),
-            keyword("quiet", bool, QUIET)]
+    return [
+        keyword("address", str | None, ADDRESS),
+        keyword("registry", list[str] | None, REGISTRY),
+        keyword("quiet", bool, QUIET),
+    ]
 
 
-def config_command(config: type[BaseModel], run: Callable[[Any, RunContext], Any], *, name: str, summary: str,
-                   example: str, exclude: tuple[str, ...] = (), report: Callable[[Any], None] = print_result,
-                   fixed: dict[str, Any] | None = None) -> Callable[..., None]:
+def config_command(
+    config: type[BaseModel],
+    run: Callable[[Any, RunContext], Any],
+    *,
+    name: str,
+    summary: str,
+    example: str,
+    exclude: tuple[str, ...] = (),
+    report: Callable[[Any], None] = print_result,
+    fixed: dict[str, Any] | None = None,
+) -> Callable[..., None]:
     """A typer command whose options are ``config``'s fields plus the shared run options.
 
     ``fixed`` supplies fields the command sets itself (left out of the options)."""

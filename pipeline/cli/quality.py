@@ -9,6 +9,7 @@ The options of ``villax quality`` and ``villax quality run`` are the fields of t
 (:class:`pipeline.stages.quality.QualityStageConfig`), those of ``report`` the fields of
 :class:`ReportConfig` (both through :func:`pipeline.cli.options.config_command`).
 """
+
 from __future__ import annotations
 
 import inspect
@@ -43,8 +44,9 @@ def _report(config: ReportConfig, ctx: RunContext) -> dict[str, Any]:
     # `villax` command (--help included) otherwise; only this command needs it.
     from pipeline.quality.report import render_report
 
-    return render_report(config.root, config.out, datasets=config.datasets, examples=config.examples,
-                         png_dir=config.png_dir)
+    return render_report(
+        config.root, config.out, datasets=config.datasets, examples=config.examples, png_dir=config.png_dir
+    )
 
 
 def _optional(p: inspect.Parameter) -> inspect.Parameter:
@@ -57,24 +59,35 @@ def _optional(p: inspect.Parameter) -> inspect.Parameter:
 
 def _group_running(run_command: Callable[..., None]) -> Callable[..., None]:
     """The group's callback: ``villax quality`` without a sub-command runs the stage with the same options."""
+
     def main(ctx: typer.Context, **options: Any) -> None:
         if ctx.invoked_subcommand is None:
             run_command(**options)
 
-    main.__signature__ = inspect.Signature(   # type: ignore[attr-defined]
+    main.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
         [inspect.Parameter("ctx", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=typer.Context)]
-        + [_optional(p) for p in inspect.signature(run_command).parameters.values()])
+        + [_optional(p) for p in inspect.signature(run_command).parameters.values()]
+    )
     main.__doc__ = run_command.__doc__
     return main
 
 
 run = config_command(
-    QualityStageConfig, QualityStage().run, name="quality",
+    QualityStageConfig,
+    QualityStage().run,
+    name="quality",
     summary="Score every episode, decide keep/trim/split/drop with a reason, write kept segments.",
-    example="villax quality --datasets bridge --root /data/store --config quality.yaml")
+    example="villax quality --datasets bridge --root /data/store --config quality.yaml",
+)
 app.command("run")(run)
 app.callback(invoke_without_command=True)(_group_running(run))
-app.command("report")(config_command(
-    ReportConfig, _report, name="quality report", report=lambda summary: typer.echo(json.dumps(summary, indent=2)),
-    summary="Write a self-contained HTML report: histograms with thresholds, counts per reason, example frames.",
-    example="villax quality report --root /data/store --out report.html"))
+app.command("report")(
+    config_command(
+        ReportConfig,
+        _report,
+        name="quality report",
+        report=lambda summary: typer.echo(json.dumps(summary, indent=2)),
+        summary="Write a self-contained HTML report: histograms with thresholds, counts per reason, example frames.",
+        example="villax quality report --root /data/store --out report.html",
+    )
+)

@@ -7,6 +7,7 @@
 ``--format table`` prints at most ``--max-rows`` rows (and says how many there were); csv and json
 print every row. json is one array of objects (lists and structs as JSON arrays/objects).
 """
+
 from __future__ import annotations
 
 import csv
@@ -63,8 +64,12 @@ def write_result(table, fmt: str, out=None, max_rows: int = 100) -> None:
         w = csv.writer(out, lineterminator="\n")
         w.writerow(table.column_names)
         for r in rows:
-            w.writerow(["" if v is None else (json.dumps(_jsonable(v)) if isinstance(v, (list, dict)) else v)
-                        for v in r.values()])
+            w.writerow(
+                [
+                    "" if v is None else (json.dumps(_jsonable(v)) if isinstance(v, (list, dict)) else v)
+                    for v in r.values()
+                ]
+            )
     elif fmt == "table":
         t = Table(show_header=True, header_style="bold")
         for name, typ in zip(table.column_names, table.schema.types):
@@ -82,9 +87,14 @@ def write_result(table, fmt: str, out=None, max_rows: int = 100) -> None:
 
 def command(
     root: Annotated[str, typer.Option("--root", help="store root (local path or URI, e.g. s3://bucket/store)")],
-    sql: Annotated[str, typer.Argument(help="one SQL statement over the views: labels, label_codes, episodes, "
-                                            "steps, quality, segments, mixtures, mixture_shards, mixture_stats, "
-                                            "label_sets, codebook")],
+    sql: Annotated[
+        str,
+        typer.Argument(
+            help="one SQL statement over the views: labels, label_codes, episodes, "
+            "steps, quality, segments, mixtures, mixture_shards, mixture_stats, "
+            "label_sets, codebook"
+        ),
+    ],
     format: Annotated[Format, typer.Option("--format", "-f", help="output format")] = "table",
     max_rows: Annotated[int, typer.Option("--max-rows", help="rows printed by --format table")] = 100,
     threads: Annotated[int, typer.Option("--threads", help="DuckDB threads (0: all cores)")] = 0,
@@ -96,4 +106,3 @@ def command(
     if not storage.is_remote(root) and not os.path.isdir(root):
         raise VillaxError(f"--root {root}: no such folder")
     write_result(run_query(root, sql, threads or None), format, max_rows=max_rows)
-

@@ -1,4 +1,5 @@
 """The end-of-demo summary: what ran, what it produced, where each output lives."""
+
 from __future__ import annotations
 
 import json
@@ -15,11 +16,27 @@ def print_summary(workdir: str, rows: list[dict[str, Any]], wall_s: float) -> No
         t.add_column(col, overflow="fold")
     for r in rows:
         d = json.loads(r["details_json"])
-        out = (d.get("store") or d.get("out") or (d.get("manifest") if r["stage"] == "label" else None)
-               or d.get("checkpoint") or d.get("manifest") or d.get("rlds") or "")
-        t.add_row(r["node"], r["status"], str(r["count_in"]), str(r["count_out"]), str(r["count_dropped"]),
-                  str(r["count_quarantined"]), f"{r['wall_s']:.1f}", str(out))
+        out = (
+            d.get("store")
+            or d.get("out")
+            or (d.get("manifest") if r["stage"] == "label" else None)
+            or d.get("checkpoint")
+            or d.get("manifest")
+            or d.get("rlds")
+            or ""
+        )
+        t.add_row(
+            r["node"],
+            r["status"],
+            str(r["count_in"]),
+            str(r["count_out"]),
+            str(r["count_dropped"]),
+            str(r["count_quarantined"]),
+            f"{r['wall_s']:.1f}",
+            str(out),
+        )
     console.print(t)
     console.print(f"run record: villax dag status --workdir {workdir} --json")
-    console.print(f"query the labels: villax query --root {workdir}/root "
-                  "\"SELECT dataset_id, count(*) FROM labels GROUP BY 1\"")
+    console.print(
+        f'query the labels: villax query --root {workdir}/root "SELECT dataset_id, count(*) FROM labels GROUP BY 1"'
+    )

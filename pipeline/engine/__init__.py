@@ -7,12 +7,28 @@
 marker-last commit protocol and the reader's view of committed files), :mod:`~pipeline.engine.executors`
 (where units run) and :mod:`~pipeline.engine.run` (the loop).
 """
+
 from pipeline.engine.context import RunContext, StageResult
 from pipeline.engine.executors import InProcess, RayTasks, describe_error, driver_node_id
 from pipeline.engine.ledger import UnitLedger, counts_of
 from pipeline.engine.run import UnitFailed, UnitRun, commit_unit, run_units
 from pipeline.engine.units import Counts, ReconcileError, UnitOutcome, WorkUnit
 
-__all__ = ["RunContext", "StageResult", "WorkUnit", "UnitOutcome", "Counts", "ReconcileError", "UnitLedger",
-           "counts_of", "run_units", "UnitRun", "UnitFailed", "commit_unit", "InProcess", "RayTasks", "describe_error",
-           "driver_node_id"]
+__all__ = [
+    "RunContext",
+    "StageResult",
+    "WorkUnit",
+    "UnitOutcome",
+    "Counts",
+    "ReconcileError",
+    "UnitLedger",
+    "counts_of",
+    "run_units",
+    "UnitRun",
+    "UnitFailed",
+    "commit_unit",
+    "InProcess",
+    "RayTasks",
+    "describe_error",
+    "driver_node_id",
+]

@@ -4,6 +4,7 @@ where units run) and its result (counts, one throughput figure, details for the 
 Both live in the engine, not in ``pipeline.stages``, so that a stage's own package (quality, mixture,
 labeling, ...) can use them without importing the stage registry that imports it.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -25,12 +26,18 @@ class StageResult:
     count_quarantined: int = 0
     throughput: float | None = None
     throughput_unit: str = ""
-    details: dict[str, Any] = field(default_factory=dict)   # per-reason counts, output paths, ...
+    details: dict[str, Any] = field(default_factory=dict)  # per-reason counts, output paths, ...
 
     def to_dict(self) -> dict[str, Any]:
-        return dict(count_in=self.count_in, count_out=self.count_out, count_dropped=self.count_dropped,
-                    count_quarantined=self.count_quarantined, throughput=self.throughput,
-                    throughput_unit=self.throughput_unit, details=self.details)
+        return dict(
+            count_in=self.count_in,
+            count_out=self.count_out,
+            count_dropped=self.count_dropped,
+            count_quarantined=self.count_quarantined,
+            throughput=self.throughput,
+            throughput_unit=self.throughput_unit,
+            details=self.details,
+        )
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> StageResult:
@@ -52,8 +59,14 @@ class RunContext:
     def ensure_ray(self) -> None:
         ensure_ray(self.ray_address)
 
-    def tasks(self, num_cpus: float = 1.0, *, local_source: str | None = None, max_in_flight: int | None = None,
-              in_process: bool = False) -> Executor:
+    def tasks(
+        self,
+        num_cpus: float = 1.0,
+        *,
+        local_source: str | None = None,
+        max_in_flight: int | None = None,
+        in_process: bool = False,
+    ) -> Executor:
         """The executor for a stage's units: Ray tasks (or this process, ``in_process``).
 
         A stage that reads a *local* source folder pins its tasks to the driver's node: on a cluster of

@@ -6,6 +6,7 @@ whose worker or node died (``max_retries``), which is what makes a lost node sur
 rewrites only its own files and publishes its marker last, so a retried unit leaves no trace of the
 lost attempt.
 """
+
 from __future__ import annotations
 
 import traceback
@@ -107,7 +108,7 @@ class RayTasks:
             unit_id = ids.pop(ref)
             try:
                 result, error = ray.get(ref), None
-            except Exception as exc:   # RayTaskError, WorkerCrashedError after retries, ...
+            except Exception as exc:  # RayTaskError, WorkerCrashedError after retries, ...
                 result, error = None, describe_error(exc)
             yield unit_id, result, error
 
@@ -115,6 +116,6 @@ class RayTasks:
         for ref in self._pending:
             try:
                 ray.cancel(ref)
-            except Exception:   # already finished or gone: nothing to stop
+            except Exception:  # already finished or gone: nothing to stop
                 pass
         self._pending = []

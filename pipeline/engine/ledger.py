@@ -13,6 +13,7 @@ so a half-written unit (files written, no marker) is invisible on a file system 
 and a unit being redone is absent rather than half old, half new. A kill anywhere leaves at worst a unit
 without a marker, which the next run redoes, overwriting its own files: no duplicates, no gaps.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,7 +27,7 @@ from pipeline.engine.units import Counts, UnitOutcome, WorkUnit
 from pipeline.layout import unit_id_of
 
 MARKER_VERSION = 2
-_READ_THREADS = 16   # markers are small: reading them is latency-bound on object stores
+_READ_THREADS = 16  # markers are small: reading them is latency-bound on object stores
 
 
 class UnitLedger:
@@ -42,7 +43,7 @@ class UnitLedger:
 
     def _rel(self, uri: str) -> str:
         prefix = self.base + "/"
-        return uri[len(prefix):] if uri.startswith(prefix) else uri
+        return uri[len(prefix) :] if uri.startswith(prefix) else uri
 
     def resolve(self, rel: str) -> str:
         return rel if storage.is_remote(rel) or rel.startswith("/") else storage.join(self.base, rel)
@@ -54,14 +55,17 @@ class UnitLedger:
             doc = json.loads(storage.read_text(uri))
         except FileNotFoundError:
             return None
-        except json.JSONDecodeError:   # cannot come from our writes (atomic); treat as not complete
+        except json.JSONDecodeError:  # cannot come from our writes (atomic); treat as not complete
             return None
         return doc if doc.get("marker_version") == MARKER_VERSION else None
 
     def markers(self, unit_ids: Iterable[str] | None = None) -> dict[str, dict[str, Any]]:
         """Markers by unit id: of ``unit_ids`` (absent ones left out), or of every unit in the scope."""
-        ids = sorted(unit_ids) if unit_ids is not None else [unit_id_of(u) for u in
-                                                             storage.list_files(self.units_dir, ".json")]
+        ids = (
+            sorted(unit_ids)
+            if unit_ids is not None
+            else [unit_id_of(u) for u in storage.list_files(self.units_dir, ".json")]
+        )
         if not ids:
             return {}
         with ThreadPoolExecutor(min(_READ_THREADS, len(ids))) as pool:
@@ -88,15 +92,26 @@ class UnitLedger:
 
     def publish(self, unit: WorkUnit, outcome: UnitOutcome, sizes: bool = True) -> dict[str, Any]:
         """Write the unit's marker (last): its files with their sizes, counts and details."""
-        files = {table: [dict(path=self._rel(u), size=storage.size(u) if sizes else None) for u in uris]
-                 for table, uris in sorted(outcome.files.items())}
+        files = {
+            table: [dict(path=self._rel(u), size=storage.size(u) if sizes else None) for u in uris]
+            for table, uris in sorted(outcome.files.items())
+        }
         missing = [f["path"] for fs in files.values() for f in fs if sizes and f["size"] is None]
         if missing:
-            raise AssertionError(f"{self.units_dir}: unit {unit.key}: files not written before the marker: "
-                                 f"{missing[:3]}")
-        marker = dict(marker_version=MARKER_VERSION, unit_id=unit.id, key=unit.key, fingerprint=unit.fingerprint,
-                      counts=outcome.counts.to_dict(), items=outcome.items, files=files, details=outcome.details,
-                      committed_at=datetime.now(UTC).isoformat(timespec="seconds"))
+            raise AssertionError(
+                f"{self.units_dir}: unit {unit.key}: files not written before the marker: {missing[:3]}"
+            )
+        marker = dict(
+            marker_version=MARKER_VERSION,
+            unit_id=unit.id,
+            key=unit.key,
+            fingerprint=unit.fingerprint,
+            counts=outcome.counts.to_dict(),
+            items=outcome.items,
+            files=files,
+            details=outcome.details,
+            committed_at=datetime.now(UTC).isoformat(timespec="seconds"),
+        )
         storage.write_text(self.marker_uri(unit.id), json.dumps(marker, sort_keys=True, default=str))
         return marker
 
@@ -105,8 +120,9 @@ class UnitLedger:
 
         A file that a kept unit lists too (a source video several units reference) stays."""
         ms = self.markers() if markers is None else markers
-        kept_files = {f["path"] for uid, m in ms.items() if uid in keep
-                      for fs in m.get("files", {}).values() for f in fs}
+        kept_files = {
+            f["path"] for uid, m in ms.items() if uid in keep for fs in m.get("files", {}).values() for f in fs
+        }
         n = 0
         for uid, m in sorted(ms.items()):
             if uid in keep:

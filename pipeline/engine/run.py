@@ -11,6 +11,7 @@ old marker away and afterwards writes the new one (:mod:`pipeline.engine.ledger`
 fails the run at once with its key and error (units already committed stay committed; a rerun skips
 them); content problems never raise, they are counted as dropped or quarantined by ``work`` itself.
 """
+
 from __future__ import annotations
 
 import time
@@ -50,8 +51,9 @@ class UnitRun:
         return self.items_run / self.elapsed_s if self.items_run and self.elapsed_s else None
 
 
-def commit_unit(ledger: UnitLedger, work: Callable[[WorkUnit], UnitOutcome], unit: WorkUnit,
-                begin: bool = True) -> dict[str, Any]:
+def commit_unit(
+    ledger: UnitLedger, work: Callable[[WorkUnit], UnitOutcome], unit: WorkUnit, begin: bool = True
+) -> dict[str, Any]:
     """begin -> work -> reconcile -> publish, in one process. Returns the marker.
 
     ``begin=False`` when the caller already took the old marker away (or knows there is none)."""
@@ -62,10 +64,19 @@ def commit_unit(ledger: UnitLedger, work: Callable[[WorkUnit], UnitOutcome], uni
     return ledger.publish(unit, outcome)
 
 
-def run_units(units: list[WorkUnit], work: Callable[[WorkUnit], UnitOutcome], ledger: UnitLedger,
-              executor: Executor | None = None, *, description: str, item_name: str = "items",
-              quiet: bool = False, force: bool = False, prune: bool = False,
-              on_commit: Callable[[WorkUnit, dict[str, Any]], None] | None = None) -> UnitRun:
+def run_units(
+    units: list[WorkUnit],
+    work: Callable[[WorkUnit], UnitOutcome],
+    ledger: UnitLedger,
+    executor: Executor | None = None,
+    *,
+    description: str,
+    item_name: str = "items",
+    quiet: bool = False,
+    force: bool = False,
+    prune: bool = False,
+    on_commit: Callable[[WorkUnit, dict[str, Any]], None] | None = None,
+) -> UnitRun:
     """Run the units of a plan that are not complete; see the module docstring.
 
     ``force`` redoes every unit; ``prune`` deletes markers and files of units the plan no longer has

@@ -1,4 +1,5 @@
 """What the engine moves around: a work unit, what it produced, and the counts that must reconcile."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -38,21 +39,28 @@ class Counts:
 
     def check(self, where: str) -> Counts:
         if self.read != self.written + self.dropped + self.quarantined:
-            raise ReconcileError(f"{where}: counts do not reconcile: read {self.read} != written {self.written} + "
-                                 f"dropped {self.dropped} + quarantined {self.quarantined}")
+            raise ReconcileError(
+                f"{where}: counts do not reconcile: read {self.read} != written {self.written} + "
+                f"dropped {self.dropped} + quarantined {self.quarantined}"
+            )
         return self
 
     def __add__(self, other: Counts) -> Counts:
-        return Counts(self.read + other.read, self.written + other.written, self.dropped + other.dropped,
-                      self.quarantined + other.quarantined)
+        return Counts(
+            self.read + other.read,
+            self.written + other.written,
+            self.dropped + other.dropped,
+            self.quarantined + other.quarantined,
+        )
 
     def to_dict(self) -> dict[str, int]:
         return dict(read=self.read, written=self.written, dropped=self.dropped, quarantined=self.quarantined)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Counts:
-        return cls(int(d.get("read", 0)), int(d.get("written", 0)), int(d.get("dropped", 0)),
-                   int(d.get("quarantined", 0)))
+        return cls(
+            int(d.get("read", 0)), int(d.get("written", 0)), int(d.get("dropped", 0)), int(d.get("quarantined", 0))
+        )
 
 
 @dataclass

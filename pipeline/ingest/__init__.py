@@ -1,4 +1,5 @@
 """Source readers, one module per source format; :func:`reader_for` picks one from the registry."""
+
 from __future__ import annotations
 
 import importlib
@@ -24,8 +25,9 @@ READER_MODULES = {
 
 def reader_class(fmt: str) -> type:
     if fmt not in READER_MODULES:
-        raise ConfigError("registry", "source_format",
-                          f"no reader for format '{fmt}' (known: {', '.join(sorted(READER_MODULES))})")
+        raise ConfigError(
+            "registry", "source_format", f"no reader for format '{fmt}' (known: {', '.join(sorted(READER_MODULES))})"
+        )
     module = importlib.import_module(READER_MODULES[fmt])
     for _, obj in inspect.getmembers(module, inspect.isclass):
         if getattr(obj, "format", None) == fmt and hasattr(obj, "read_unit") and obj.__module__ == module.__name__:

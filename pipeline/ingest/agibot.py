@@ -35,6 +35,7 @@ frames per key goes to ``extra["action_filled"]``.
 Timestamps: the HDF5 ``timestamp`` (unit auto-detected from the median step: ns, us, ms or s, or set
 ``timestamp_unit``) minus the first one, in seconds, strictly increasing.
 """
+
 from __future__ import annotations
 
 import fnmatch
@@ -69,10 +70,10 @@ class H5Part(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    key: str                                    # dataset path in proprio_stats.h5, e.g. "state/joint/position"
-    cols: tuple[int, int] | None = None         # [start, stop) of the flattened per-frame values; None: all
+    key: str  # dataset path in proprio_stats.h5, e.g. "state/joint/position"
+    cols: tuple[int, int] | None = None  # [start, stop) of the flattened per-frame values; None: all
     kind: Literal["value", "gripper", "quat_xyzw"] = "value"
-    open_closed: tuple[float, float] = (0.0, 1.0)   # gripper only: raw values meaning fully open, fully closed
+    open_closed: tuple[float, float] = (0.0, 1.0)  # gripper only: raw values meaning fully open, fully closed
 
     @field_validator("key")
     @classmethod
@@ -103,12 +104,14 @@ def _part(v: Any) -> Any:
 
 
 def _layout(prefix: str, with_velocity: bool) -> list[H5Part]:
-    parts = [H5Part(key=f"{prefix}/head/position"),
-             H5Part(key=f"{prefix}/joint/position", cols=(0, 7)),
-             H5Part(key=f"{prefix}/effector/position", cols=(0, 1), kind="gripper"),
-             H5Part(key=f"{prefix}/joint/position", cols=(7, 14)),
-             H5Part(key=f"{prefix}/effector/position", cols=(1, 2), kind="gripper"),
-             H5Part(key=f"{prefix}/waist/position")]
+    parts = [
+        H5Part(key=f"{prefix}/head/position"),
+        H5Part(key=f"{prefix}/joint/position", cols=(0, 7)),
+        H5Part(key=f"{prefix}/effector/position", cols=(0, 1), kind="gripper"),
+        H5Part(key=f"{prefix}/joint/position", cols=(7, 14)),
+        H5Part(key=f"{prefix}/effector/position", cols=(1, 2), kind="gripper"),
+        H5Part(key=f"{prefix}/waist/position"),
+    ]
     if with_velocity:
         parts.append(H5Part(key=f"{prefix}/robot/velocity"))
     return parts
@@ -119,22 +122,20 @@ class AgibotOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    state: list[H5Part] = Field(default_factory=lambda: _layout("state", False))    # canonical state, in order
-    action: list[H5Part] = Field(default_factory=lambda: _layout("action", True))   # canonical action, in order
-    action_fill: Literal["state", "error"] = "state"   # short action/* streams: fill from state, or reject
+    state: list[H5Part] = Field(default_factory=lambda: _layout("state", False))  # canonical state, in order
+    action: list[H5Part] = Field(default_factory=lambda: _layout("action", True))  # canonical action, in order
+    action_fill: Literal["state", "error"] = "state"  # short action/* streams: fill from state, or reject
     timestamp_key: str = "timestamp"
     timestamp_unit: Literal["auto", "s", "ms", "us", "ns"] = "auto"
-    video_dir: str = "videos"                          # under observations/<task>/<episode>/
-    video_ext: str = ".mp4"                            # camera c -> <video_dir>/<c><video_ext>
-    max_frame_diff: int = Field(default=0, ge=0)       # tolerated |video frames - T| (0: exact)
-    check_videos: bool = True                          # probe every camera for its frame count
+    video_dir: str = "videos"  # under observations/<task>/<episode>/
+    video_ext: str = ".mp4"  # camera c -> <video_dir>/<c><video_ext>
+    max_frame_diff: int = Field(default=0, ge=0)  # tolerated |video frames - T| (0: exact)
+    check_videos: bool = True  # probe every camera for its frame count
 
     @field_validator("state", "action", mode="before")
     @classmethod
     def _shorthand(cls, v: Any) -> Any:
         return [_part(p) for p in v] if isinstance(v, list) else v
-
-
 
 
 def quat_xyzw_to_euler(q: np.ndarray) -> np.ndarray:
@@ -159,10 +160,8 @@ def timestamps_to_seconds(raw: np.ndarray, unit: str = "auto") -> np.ndarray:
         # a 0.67-667 Hz stream is unambiguous: its step lies in [1.5e-3, 1.5) of its own unit
         unit = "s" if step < 1.5 else "ms" if step < 1.5e3 else "us" if step < 1.5e6 else "ns"
     flat = np.asarray(raw).reshape(-1)
-    rel = flat - flat[0]      # subtract in the raw dtype: int64 nanoseconds stay exact
+    rel = flat - flat[0]  # subtract in the raw dtype: int64 nanoseconds stay exact
     return rel.astype(np.float64) * _UNIT_SCALE[unit]
-
-
 
 
 @lru_cache(maxsize=16)
@@ -171,7 +170,7 @@ def _task_info_cached(path: str, mtime_ns: int, size: int) -> dict[str, dict]:
         records = json.loads(storage.read_text(path))
     except FileNotFoundError:
         raise BadInput("missing_file", f"{path}: task_info file not found", path) from None
-    except ValueError as exc:   # invalid JSON or UTF-8 (storage failures raise StorageError instead)
+    except ValueError as exc:  # invalid JSON or UTF-8 (storage failures raise StorageError instead)
         raise BadInput("bad_json", f"{path}: cannot read task_info ({exc})", path) from None
     if not isinstance(records, list):
         raise BadInput("bad_json", f"{path}: expected a list of episode records", path)
@@ -217,13 +216,14 @@ class AgibotReader:
         info_dir = storage.join(root, "task_info")
         local_dir = not storage.is_remote(info_dir) and os.path.isdir(info_dir)
         files = storage.list_files(info_dir) if local_dir or storage.is_remote(info_dir) else []
-        if not files and not local_dir:   # on an object store a folder exists when something is in it
-            raise BadInput("missing_file",
-                           f"{info_dir}: no task_info folder (is {root} an AgiBot World root?)", info_dir)
+        if not files and not local_dir:  # on an object store a folder exists when something is in it
+            raise BadInput(
+                "missing_file", f"{info_dir}: no task_info folder (is {root} an AgiBot World root?)", info_dir
+            )
         names = sorted((n for n in map(storage.basename, files) if fnmatch.fnmatchcase(n, "task_*.json")), key=_natural)
         units = []
         for name in names:
-            task = name[len("task_"):-len(".json")]
+            task = name[len("task_") : -len(".json")]
             for ep in sorted(load_task_info(storage.join(info_dir, name)), key=_natural):
                 units.append(f"{root}#{task}/{ep}")
         return units
@@ -255,35 +255,60 @@ class AgibotReader:
             videos[cam] = video_ref(root, uri)
 
         labels = record.get("label_info") or record.get("lable_info") or {}
-        segments = [dict(start_frame=int(s.get("start_frame", 0)), end_frame=int(s.get("end_frame", 0)),
-                         action_text=str(s.get("action_text", "")), skill=str(s.get("skill", "")))
-                    for s in (labels.get("action_config") or []) if isinstance(s, dict)]
-        extra = dict(task_id=task, episode_id=ep, init_scene_text=str(record.get("init_scene_text", "")),
-                     segments=segments, action_filled=filled,
-                     state_layout=[p.model_dump(mode="json") for p in self.opts.state],
-                     action_layout=[p.model_dump(mode="json") for p in self.opts.action])
+        segments = [
+            dict(
+                start_frame=int(s.get("start_frame", 0)),
+                end_frame=int(s.get("end_frame", 0)),
+                action_text=str(s.get("action_text", "")),
+                skill=str(s.get("skill", "")),
+            )
+            for s in (labels.get("action_config") or [])
+            if isinstance(s, dict)
+        ]
+        extra = dict(
+            task_id=task,
+            episode_id=ep,
+            init_scene_text=str(record.get("init_scene_text", "")),
+            segments=segments,
+            action_filled=filled,
+            state_layout=[p.model_dump(mode="json") for p in self.opts.state],
+            action_layout=[p.model_dump(mode="json") for p in self.opts.action],
+        )
         yield RawEpisode(
-            dataset_id=self.spec.dataset_id, source_key=key, source_uri=h5,
-            language=str(record.get("task_name", "")), timestamps=ts, states=states, actions=actions,
-            is_terminal=True, videos=videos,
-            fps=fps if fps and abs(fps - self.spec.control_hz) > 1e-3 else None, extra=extra)
+            dataset_id=self.spec.dataset_id,
+            source_key=key,
+            source_uri=h5,
+            language=str(record.get("task_name", "")),
+            timestamps=ts,
+            states=states,
+            actions=actions,
+            is_terminal=True,
+            videos=videos,
+            fps=fps if fps and abs(fps - self.spec.control_hz) > 1e-3 else None,
+            extra=extra,
+        )
 
     def _check_video(self, uri: str, cam: str, n: int, key: str) -> float | None:
         try:
             info = video.probe(uri)
         except BadInput as exc:
             raise BadInput(exc.reason, exc.message, exc.path or uri, key) from None
-        except Exception as exc:   # decoder errors of any kind: the file is unusable
+        except Exception as exc:  # decoder errors of any kind: the file is unusable
             if storage.is_infrastructure(exc):
-                raise   # could not be fetched: says nothing about the file
+                raise  # could not be fetched: says nothing about the file
             raise BadInput("undecodable_video", f"{uri}: cannot probe camera '{cam}' ({exc})", uri, key) from None
         if abs(int(info.num_frames) - n) > self.opts.max_frame_diff:
-            raise BadInput("length_mismatch", f"{uri}: camera '{cam}' has {info.num_frames} frames, "
-                           f"proprio_stats has {n}", uri, key)
+            raise BadInput(
+                "length_mismatch",
+                f"{uri}: camera '{cam}' has {info.num_frames} frames, proprio_stats has {n}",
+                uri,
+                key,
+            )
         return float(info.fps) if info.fps else None
 
     def _read_h5(self, path: str, key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
         with _open_h5(path, key) as f:
+
             def load(k: str) -> np.ndarray:
                 if k not in f or not isinstance(f[k], h5py.Dataset):
                     raise BadInput("missing_key", f"{path}: HDF5 dataset '{k}' not found", path, key)
@@ -293,8 +318,12 @@ class AgibotReader:
             n = len(next(iter(raw_state.values())))
             for k, arr in raw_state.items():
                 if len(arr) != n:
-                    raise BadInput("length_mismatch", f"{path}: '{k}' has {len(arr)} rows, "
-                                   f"'{self.opts.state[0].key}' has {n}", path, key)
+                    raise BadInput(
+                        "length_mismatch",
+                        f"{path}: '{k}' has {len(arr)} rows, '{self.opts.state[0].key}' has {n}",
+                        path,
+                        key,
+                    )
             raw_action, filled = {}, {}
             for p in self.opts.action:
                 if p.key not in raw_action:
@@ -303,8 +332,12 @@ class AgibotReader:
                         filled[p.key] = nfill
             ts = load(self.opts.timestamp_key)
             if len(ts) != n:
-                raise BadInput("length_mismatch", f"{path}: '{self.opts.timestamp_key}' has {len(ts)} rows, "
-                               f"state has {n}", path, key)
+                raise BadInput(
+                    "length_mismatch",
+                    f"{path}: '{self.opts.timestamp_key}' has {len(ts)} rows, state has {n}",
+                    path,
+                    key,
+                )
         for raws in (raw_state, raw_action):
             for k, arr in raws.items():
                 if arr.dtype.kind == "f" and not np.isfinite(arr).all():
@@ -313,8 +346,9 @@ class AgibotReader:
         seconds = timestamps_to_seconds(ts, self.opts.timestamp_unit)
         if n > 1 and not (np.diff(seconds) > 0).all():
             i = int(np.argmax(np.diff(seconds) <= 0)) + 1
-            raise BadInput("non_monotonic_time", f"{path}: '{self.opts.timestamp_key}' does not increase at "
-                           f"frame {i}", path, key)
+            raise BadInput(
+                "non_monotonic_time", f"{path}: '{self.opts.timestamp_key}' does not increase at frame {i}", path, key
+            )
         states = self._assemble(self.opts.state, raw_state, n, path, key)
         actions = self._assemble(self.opts.action, raw_action, n, path, key)
         return states, actions, seconds, filled
@@ -330,15 +364,17 @@ class AgibotReader:
         index_key = f"{part_dir}/index"
         index = np.asarray(f[index_key][()]).reshape(-1) if index_key in f else None
         if (index is None or len(index) == 0) and len(arr) > 0:
-            if "action/joint/index" in f:      # "agibot lost end index": the joint stream's index stands in
+            if "action/joint/index" in f:  # "agibot lost end index": the joint stream's index stands in
                 index = np.asarray(f["action/joint/index"][()]).reshape(-1)
             elif index is None:
-                raise BadInput("missing_key",
-                               f"{path}: '{k}' has {len(arr)} of {n} rows and no '{index_key}'", path, key)
+                raise BadInput(
+                    "missing_key", f"{path}: '{k}' has {len(arr)} of {n} rows and no '{index_key}'", path, key
+                )
         index = np.zeros(0, np.int64) if index is None else index
         if len(index) != len(arr):
-            raise BadInput("length_mismatch",
-                           f"{path}: '{k}' has {len(arr)} rows but its index has {len(index)}", path, key)
+            raise BadInput(
+                "length_mismatch", f"{path}: '{k}' has {len(arr)} rows but its index has {len(index)}", path, key
+            )
         if len(index) and (index.min() < 0 or index.max() >= n):
             raise BadInput("length_mismatch", f"{path}: '{part_dir}/index' points outside 0..{n - 1}", path, key)
         state_key = "state/" + k.split("/", 1)[1]
@@ -356,15 +392,23 @@ class AgibotReader:
             arr = raws[p.key].astype(np.float64)
             if p.kind == "quat_xyzw":
                 if arr.shape[-1] != 4:
-                    raise BadInput("bad_shape",
-                                   f"{path}: '{p.key}' has shape {arr.shape}, expected [..., 4] quaternions", path, key)
+                    raise BadInput(
+                        "bad_shape",
+                        f"{path}: '{p.key}' has shape {arr.shape}, expected [..., 4] quaternions",
+                        path,
+                        key,
+                    )
                 arr = quat_xyzw_to_euler(arr)
             arr = arr.reshape(n, -1)
             if p.cols is not None:
                 a, b = p.cols
                 if b > arr.shape[1] or a >= b:
-                    raise BadInput("bad_shape", f"{path}: '{p.key}' has {arr.shape[1]} values per frame, "
-                                   f"cannot take [{a}:{b}]", path, key)
+                    raise BadInput(
+                        "bad_shape",
+                        f"{path}: '{p.key}' has {arr.shape[1]} values per frame, cannot take [{a}:{b}]",
+                        path,
+                        key,
+                    )
                 arr = arr[:, a:b]
             if p.kind == "gripper":
                 o, c = p.open_closed

@@ -14,6 +14,7 @@ step or frame). A storage failure (:class:`pipeline.storage.StorageError`, or an
 :func:`pipeline.storage.is_infrastructure` classifies as one) is never turned into BadInput: it
 propagates and fails the unit.
 """
+
 from __future__ import annotations
 
 import os
@@ -60,18 +61,18 @@ class RawEpisode:
     """
 
     dataset_id: str
-    source_key: str                    # unique and stable within the dataset: drives the episode id
-    source_uri: str                    # where it came from (file path, with '#index' for multi-episode files)
+    source_key: str  # unique and stable within the dataset: drives the episode id
+    source_uri: str  # where it came from (file path, with '#index' for multi-episode files)
     split: str = "train"
     language: str = ""
     timestamps: np.ndarray | None = None
     states: np.ndarray | None = None
     actions: np.ndarray | None = None
-    is_terminal: bool = False          # RLDS is_terminal of the last step (True = real end, not truncation)
+    is_terminal: bool = False  # RLDS is_terminal of the last step (True = real end, not truncation)
     frames: dict[str, np.ndarray] = field(default_factory=dict)
     videos: dict[str, VideoRef] = field(default_factory=dict)
-    control_hz: float | None = None    # None: the registry's value; set when inferred from the data (MCAP)
-    fps: float | None = None           # frame rate of ``videos`` when it differs from control_hz
+    control_hz: float | None = None  # None: the registry's value; set when inferred from the data (MCAP)
+    fps: float | None = None  # frame rate of ``videos`` when it differs from control_hz
     extra: dict[str, Any] = field(default_factory=dict)  # JSON-serialisable: tasks, sub-task segments, ...
 
     @property

@@ -30,6 +30,7 @@ The dataset root may be an object-store URI. Then the manifest costs a HEAD per 
 parse current?) and one GET per worker, finding each video's extension one LIST of ``video_dir`` (not a
 request per video), and each video a HEAD plus one GET into the node's cache (probe and frame times).
 """
+
 from __future__ import annotations
 
 import functools
@@ -66,8 +67,10 @@ class Ego4DOptions(EgoOptions):
     manifest: str = "annotations/narration.json"
     video_dir: str = "full_scale"
     video_exts: list[str] = [".mp4"]
-    passes: list[str] = Field(default_factory=lambda: ["narration_pass_1"],
-                              description="narration passes to use; pass 2 re-narrates the same video")
+    passes: list[str] = Field(
+        default_factory=lambda: ["narration_pass_1"],
+        description="narration passes to use; pass 2 re-narrates the same video",
+    )
     half_window_s: float = Field(1.0, gt=0, description="clip = [t - w, t + w] around a point narration")
     strip_tags: bool = Field(True, description="drop '#C', '#O', '#unsure' tags from captions")
 
@@ -116,8 +119,9 @@ def _file_exists(root: str, folder: str) -> Callable[[str], bool]:
     def exists(rel: str) -> bool:
         if not listed:
             base = root.rstrip("/") + "/"
-            listed.append({u[len(base):] for u in storage.list_files(storage.join(root, folder), recursive=True)})
+            listed.append({u[len(base) :] for u in storage.list_files(storage.join(root, folder), recursive=True)})
         return _norm(rel) in listed[0]
+
     return exists
 
 
@@ -129,8 +133,9 @@ def _with_ext(exists: Callable[[str], bool], rel: str, exts: list[str]) -> str:
 
 
 @functools.lru_cache(maxsize=4)
-def _index(fmt: str, root: str, manifest: str, mtime_ns: int, size: int, opts_json: str
-           ) -> dict[str, tuple[mf.ClipRow, ...]]:
+def _index(
+    fmt: str, root: str, manifest: str, mtime_ns: int, size: int, opts_json: str
+) -> dict[str, tuple[mf.ClipRow, ...]]:
     cls = _READERS[fmt]
     rows = cls.parse(root, manifest, cls.Options.model_validate_json(opts_json))
     by_video: dict[str, list[mf.ClipRow]] = {}
@@ -165,8 +170,7 @@ class _EgoReader:
         return resolve_inside(root, self.opts.manifest)
 
     def _rows(self, root: str) -> dict[str, tuple[mf.ClipRow, ...]]:
-        is_dir = (storage.info(root).type == pafs.FileType.Directory if storage.is_remote(root)
-                  else os.path.isdir(root))
+        is_dir = storage.info(root).type == pafs.FileType.Directory if storage.is_remote(root) else os.path.isdir(root)
         if not is_dir:
             raise BadInput("missing_file", f"{root}: dataset root is not a folder", root)
         path = self.manifest_path(root)
@@ -194,7 +198,7 @@ class _EgoReader:
         if not pending:
             return
         try:
-            ref, info, times = self._open(root, rel)   # StorageError (cannot fetch) propagates: not bad data
+            ref, info, times = self._open(root, rel)  # StorageError (cannot fetch) propagates: not bad data
         except BadInput as bad:
             for r in pending:
                 yield BadInput(bad.reason, bad.message, bad.path, keys[r.clip_id])
@@ -203,8 +207,12 @@ class _EgoReader:
         for r in pending:
             key = keys[r.clip_id]
             if key in seen:
-                yield BadInput("duplicate_key", f"{self._manifest_or(root)}: clip id '{r.clip_id}' of {rel} "
-                               "appears twice", self._manifest_or(root), key)
+                yield BadInput(
+                    "duplicate_key",
+                    f"{self._manifest_or(root)}: clip id '{r.clip_id}' of {rel} appears twice",
+                    self._manifest_or(root),
+                    key,
+                )
                 continue
             seen.add(key)
             yield self._episode(r, key, rel, ref, info, times)
@@ -220,8 +228,9 @@ class _EgoReader:
         info = video.probe(uri, check_tail=self.opts.check_tail)
         return video_ref(root, uri), info, video.frame_times(uri)
 
-    def _episode(self, r: mf.ClipRow, key: str, rel: str, ref: VideoRef, info: video.VideoInfo, times: np.ndarray
-                 ) -> RawEpisode | BadInput:
+    def _episode(
+        self, r: mf.ClipRow, key: str, rel: str, ref: VideoRef, info: video.VideoInfo, times: np.ndarray
+    ) -> RawEpisode | BadInput:
         uri = ref.uri
         fps = float(info.fps)
         dur = float(times[-1]) + 1.0 / fps if len(times) else 0.0
@@ -229,26 +238,46 @@ class _EgoReader:
         if r.point_s is not None:
             w = self.opts.half_window_s
             if not 0.0 <= r.point_s <= dur + tol:
-                return BadInput("bad_range", f"{uri}: narration at {r.point_s} s lies outside the video "
-                                f"(0-{dur:.3f} s)", uri, key)
+                return BadInput(
+                    "bad_range", f"{uri}: narration at {r.point_s} s lies outside the video (0-{dur:.3f} s)", uri, key
+                )
             start, end = max(0.0, r.point_s - w), min(dur, r.point_s + w)
         else:
             start, end = (r.start_s or 0.0), r.end_s
         if start >= dur - 1e-6 or (end is not None and end > dur + tol):
-            return BadInput("bad_range", f"{uri}: clip [{start}, {end}) s lies outside the video (0-{dur:.3f} s)",
-                            uri, key)
+            return BadInput(
+                "bad_range", f"{uri}: clip [{start}, {end}) s lies outside the video (0-{dur:.3f} s)", uri, key
+            )
         a, b = video.clip_range(times, start, end)
         if b == a:
             return BadInput("bad_range", f"{uri}: clip [{start}, {end}) s holds no frame", uri, key)
         ts = np.asarray(times[a:b], dtype=np.float64) - float(times[a])
-        extra = dict(r.extra, clip_id=r.clip_id, video=rel, clip_start_s=start, clip_end_s=end,
-                     first_frame_s=float(times[a]), num_frames=int(b - a), video_fps=fps,
-                     video_num_frames=int(len(times)), video_duration_s=dur, width=info.width, height=info.height,
-                     codec=info.codec)
-        return RawEpisode(dataset_id=self.spec.dataset_id, source_key=key, source_uri=f"{uri}#{r.clip_id}",
-                          split=self.opts.split, language=r.caption, timestamps=ts,
-                          videos={self.camera: replace(ref, start_s=float(start), end_s=end)}, fps=fps,
-                          extra=extra)
+        extra = dict(
+            r.extra,
+            clip_id=r.clip_id,
+            video=rel,
+            clip_start_s=start,
+            clip_end_s=end,
+            first_frame_s=float(times[a]),
+            num_frames=int(b - a),
+            video_fps=fps,
+            video_num_frames=int(len(times)),
+            video_duration_s=dur,
+            width=info.width,
+            height=info.height,
+            codec=info.codec,
+        )
+        return RawEpisode(
+            dataset_id=self.spec.dataset_id,
+            source_key=key,
+            source_uri=f"{uri}#{r.clip_id}",
+            split=self.opts.split,
+            language=r.caption,
+            timestamps=ts,
+            videos={self.camera: replace(ref, start_s=float(start), end_s=end)},
+            fps=fps,
+            extra=extra,
+        )
 
 
 class Ego4DReader(_EgoReader):
@@ -260,9 +289,12 @@ class Ego4DReader(_EgoReader):
     @staticmethod
     def parse(root: str, manifest: str, opts: Ego4DOptions) -> list[mf.ClipRow]:
         exists = _file_exists(root, opts.video_dir)
-        return mf.parse_ego4d(manifest, list(opts.passes),
-                              lambda uid: _with_ext(exists, posixpath.join(opts.video_dir, uid), opts.video_exts),
-                              strip_tags=opts.strip_tags)
+        return mf.parse_ego4d(
+            manifest,
+            list(opts.passes),
+            lambda uid: _with_ext(exists, posixpath.join(opts.video_dir, uid), opts.video_exts),
+            strip_tags=opts.strip_tags,
+        )
 
 
 class EpicKitchensReader(_EgoReader):
@@ -274,8 +306,10 @@ class EpicKitchensReader(_EgoReader):
     @staticmethod
     def parse(root: str, manifest: str, opts: EpicOptions) -> list[mf.ClipRow]:
         exists = _file_exists(root, opts.video_dir)
-        return mf.parse_epic(manifest, lambda pid, vid: _with_ext(
-            exists, posixpath.join(opts.video_dir, pid, "videos", vid), opts.video_exts))
+        return mf.parse_epic(
+            manifest,
+            lambda pid, vid: _with_ext(exists, posixpath.join(opts.video_dir, pid, "videos", vid), opts.video_exts),
+        )
 
 
 class SSv2Reader(_EgoReader):
@@ -288,8 +322,9 @@ class SSv2Reader(_EgoReader):
     def parse(root: str, manifest: str, opts: SSv2Options) -> list[mf.ClipRow]:
         labels = resolve_inside(root, opts.labels) if opts.labels else None
         exists = _file_exists(root, opts.video_dir)
-        return mf.parse_ssv2(manifest, lambda vid: _with_ext(exists, posixpath.join(opts.video_dir, vid),
-                                                             opts.video_exts), labels)
+        return mf.parse_ssv2(
+            manifest, lambda vid: _with_ext(exists, posixpath.join(opts.video_dir, vid), opts.video_exts), labels
+        )
 
 
 class VideoManifestReader(_EgoReader):
@@ -311,10 +346,11 @@ class VideoManifestReader(_EgoReader):
         if storage.is_remote(root):
             prefix = root.rstrip("/") + "/"
 
-            def locate_uri(p: str) -> str:   # object stores: a URI under the root, else as written (escapes)
+            def locate_uri(p: str) -> str:  # object stores: a URI under the root, else as written (escapes)
                 if storage.is_remote(p):
-                    return _norm(p[len(prefix):]) if p.startswith(prefix) else p
+                    return _norm(p[len(prefix) :]) if p.startswith(prefix) else p
                 return p if p.startswith("/") else _norm(posixpath.join(opts.video_dir, p))
+
             return mf.parse_generic(manifest, locate_uri)
         real_root = os.path.realpath(root)
 
@@ -326,8 +362,10 @@ class VideoManifestReader(_EgoReader):
                 if os.path.commonpath([base, cand]) == base:
                     return _norm(os.path.relpath(cand, base))
             return ap  # outside the root: read_unit reports path_escape
+
         return mf.parse_generic(manifest, locate)
 
 
-_READERS: dict[str, type[_EgoReader]] = {c.format: c for c in (Ego4DReader, EpicKitchensReader, SSv2Reader,
-                                                                 VideoManifestReader)}
+_READERS: dict[str, type[_EgoReader]] = {
+    c.format: c for c in (Ego4DReader, EpicKitchensReader, SSv2Reader, VideoManifestReader)
+}

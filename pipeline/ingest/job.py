@@ -10,6 +10,7 @@ whole counts as one episode read and quarantined (the reader could not say how m
 storage failure is not a property of the data: it fails the unit (and the stage, with ``UnitFailed``
 naming the unit and the object), never becomes a quarantine row; a rerun redoes only that unit.
 """
+
 from __future__ import annotations
 
 import sys
@@ -32,14 +33,28 @@ STORE_FORMAT = 2
 
 
 def _quarantine_row(dataset_id: str, unit: str, bad: BadInput) -> dict[str, Any]:
-    return dict(dataset_id=dataset_id, stage="ingest", unit=unit, source_uri=bad.path or unit,
-                episode=bad.episode or "", reason=bad.reason, message=bad.message)
+    return dict(
+        dataset_id=dataset_id,
+        stage="ingest",
+        unit=unit,
+        source_uri=bad.path or unit,
+        episode=bad.episode or "",
+        reason=bad.reason,
+        message=bad.message,
+    )
 
 
 def _unexpected_row(dataset_id: str, unit: str, exc: Exception) -> dict[str, Any]:
     where = traceback.format_exc(limit=3).splitlines()[-2].strip()
-    return dict(dataset_id=dataset_id, stage="ingest", unit=unit, source_uri=unit, episode="",
-                reason="unexpected_error", message=f"{unit}: {type(exc).__name__}: {exc} | {where}")
+    return dict(
+        dataset_id=dataset_id,
+        stage="ingest",
+        unit=unit,
+        source_uri=unit,
+        episode="",
+        reason="unexpected_error",
+        message=f"{unit}: {type(exc).__name__}: {exc} | {where}",
+    )
 
 
 @dataclass(frozen=True)
@@ -85,15 +100,30 @@ class IngestWork:
         files["videos"] = sorted(writer.videos)
         if writer.media:
             files["media"] = sorted(writer.media)
-        details = dict(steps=len(writer.steps), frames=writer.frames_written,
-                       reasons=dict(Counter(q["reason"] for q in quarantine)))
-        return UnitOutcome(files=files, counts=Counts(read=read, written=len(writer.episodes),
-                                                      quarantined=len(quarantine)),
-                           details=details, items=writer.frames_written)
+        details = dict(
+            steps=len(writer.steps),
+            frames=writer.frames_written,
+            reasons=dict(Counter(q["reason"] for q in quarantine)),
+        )
+        return UnitOutcome(
+            files=files,
+            counts=Counts(read=read, written=len(writer.episodes), quarantined=len(quarantine)),
+            details=details,
+            items=writer.frames_written,
+        )
 
 
-def run_ingest(spec: DatasetSpec, source: str, root: str, ctx: RunContext, *, fmt: str | None = None, crf: int = 18,
-               preset: str = "veryfast", max_units: int | None = None) -> StageResult:
+def run_ingest(
+    spec: DatasetSpec,
+    source: str,
+    root: str,
+    ctx: RunContext,
+    *,
+    fmt: str | None = None,
+    crf: int = 18,
+    preset: str = "veryfast",
+    max_units: int | None = None,
+) -> StageResult:
     """Ingest ``source`` (a local folder or a URI) as dataset ``spec`` into the store at ``root``."""
     fmt = fmt or spec.source_format
     if not storage.exists(source):
@@ -105,18 +135,35 @@ def run_ingest(spec: DatasetSpec, source: str, root: str, ctx: RunContext, *, fm
     units = [WorkUnit(unit_id_for(k), k, settings) for k in keys]
     store = EpisodeStore(root)
     work = IngestWork(root, spec.model_dump_json(), fmt, crf, preset)
-    run = run_units(units, work, store.ledger(spec.dataset_id), ctx.tasks(num_cpus=1, local_source=source),
-                    description=f"ingest {spec.dataset_id}", item_name="frames", quiet=ctx.quiet,
-                    on_commit=warn_unexpected)
+    run = run_units(
+        units,
+        work,
+        store.ledger(spec.dataset_id),
+        ctx.tasks(num_cpus=1, local_source=source),
+        description=f"ingest {spec.dataset_id}",
+        item_name="frames",
+        quiet=ctx.quiet,
+        on_commit=warn_unexpected,
+    )
     reasons: Counter = Counter()
     for m in run.markers.values():
         reasons.update(m["details"]["reasons"])
     c = run.counts
-    return StageResult(count_in=c.read, count_out=c.written, count_quarantined=c.quarantined,
-                       throughput=run.rate, throughput_unit="frames/s",
-                       details=dict(dataset=spec.dataset_id, units=len(units), units_run=len(run.ran),
-                                    steps=sum(m["details"]["steps"] for m in run.markers.values()),
-                                    quarantine_reasons=dict(reasons), store=store.dataset_dir(spec.dataset_id)))
+    return StageResult(
+        count_in=c.read,
+        count_out=c.written,
+        count_quarantined=c.quarantined,
+        throughput=run.rate,
+        throughput_unit="frames/s",
+        details=dict(
+            dataset=spec.dataset_id,
+            units=len(units),
+            units_run=len(run.ran),
+            steps=sum(m["details"]["steps"] for m in run.markers.values()),
+            quarantine_reasons=dict(reasons),
+            store=store.dataset_dir(spec.dataset_id),
+        ),
+    )
 
 
 def warn_unexpected(unit: WorkUnit, marker: dict[str, Any]) -> None:

@@ -21,6 +21,7 @@ the parquet) are decoded into ``frames``. Every clip's frame count must equal th
 the clip must lie inside the file; v2: all the file's frames). AV1 video is left to
 :mod:`pipeline.video` (PyAV fallback); this reader never decodes video.
 """
+
 from __future__ import annotations
 
 import fnmatch
@@ -59,15 +60,11 @@ class LerobotOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    state_key: str | None = "observation.state"     # None: no states
-    action_key: str | None = "action"               # None: no actions
-    cameras: dict[str, str] = Field(default_factory=dict)   # camera name -> feature key ({}: every video feature)
-    max_frame_diff: int = Field(default=0, ge=0)    # tolerated |clip frames - episode length|
-    check_videos: bool = True                       # probe videos for frame counts
-
-
-
-
+    state_key: str | None = "observation.state"  # None: no states
+    action_key: str | None = "action"  # None: no actions
+    cameras: dict[str, str] = Field(default_factory=dict)  # camera name -> feature key ({}: every video feature)
+    max_frame_diff: int = Field(default=0, ge=0)  # tolerated |clip frames - episode length|
+    check_videos: bool = True  # probe videos for frame counts
 
 
 def column_matrix(col, name: str, where: str) -> np.ndarray:
@@ -78,8 +75,9 @@ def column_matrix(col, name: str, where: str) -> np.ndarray:
     if pa.types.is_fixed_size_list(arr.type) or pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type):
         lengths = pc.list_value_length(arr).to_numpy(zero_copy_only=False)
         if len(lengths) and (lengths != lengths[0]).any():
-            raise BadInput("length_mismatch",
-                           f"{where}: column '{name}' rows have {sorted(set(lengths.tolist()))} values", where)
+            raise BadInput(
+                "length_mismatch", f"{where}: column '{name}' rows have {sorted(set(lengths.tolist()))} values", where
+            )
         flat = arr.flatten()
         dim = int(lengths[0]) if len(lengths) else 0
         return flat.to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(arr), dim)
@@ -110,8 +108,9 @@ def _load_meta(root: str, signature: tuple) -> dict[str, Any]:
             raise BadInput("missing_key", f"{info_path}: key '{k}' not found", info_path)
     version = str(info["codebase_version"])
     if not re.match(r"^v(2\.[01]|3\.\d+)$", version):
-        raise BadInput("unsupported_version",
-                       f"{info_path}: codebase_version {version} (v2.0, v2.1, v3.x are read)", info_path)
+        raise BadInput(
+            "unsupported_version", f"{info_path}: codebase_version {version} (v2.0, v2.1, v3.x are read)", info_path
+        )
     v3 = version.startswith("v3")
     try:
         episodes, tasks = _episodes_v3(root) if v3 else _episodes_v2(root)
@@ -120,16 +119,20 @@ def _load_meta(root: str, signature: tuple) -> dict[str, Any]:
     except (OSError, ValueError, KeyError) as exc:
         if storage.is_infrastructure(exc):
             raise
-        raise BadInput("bad_metadata",
-                       f"{root}/meta: cannot read episode/task metadata ({type(exc).__name__}: {exc})", root) from None
+        raise BadInput(
+            "bad_metadata", f"{root}/meta: cannot read episode/task metadata ({type(exc).__name__}: {exc})", root
+        ) from None
     return dict(info=info, v3=v3, episodes=episodes, tasks=tasks, splits=_splits(info))
 
 
 def _episode_files_v3(root: str) -> list[str]:
     """meta/episodes/chunk-*/file-*.parquet, sorted (one LIST on object stores)."""
     base = storage.join(root, "meta", "episodes")
-    return [u for u in storage.list_files(base, ".parquet", recursive=True)
-            if fnmatch.fnmatchcase(u[len(base) + 1:], "chunk-*/file-*.parquet") and u[len(base) + 1:].count("/") == 1]
+    return [
+        u
+        for u in storage.list_files(base, ".parquet", recursive=True)
+        if fnmatch.fnmatchcase(u[len(base) + 1 :], "chunk-*/file-*.parquet") and u[len(base) + 1 :].count("/") == 1
+    ]
 
 
 def _episodes_v3(root: str) -> tuple[dict[int, dict], dict[int, str]]:
@@ -153,8 +156,10 @@ def _episodes_v3(root: str) -> tuple[dict[int, dict], dict[int, str]]:
 
 
 def _episodes_v2(root: str) -> tuple[dict[int, dict], dict[int, str]]:
-    episodes = {int(row["episode_index"]): row
-                for row in _jsonl(storage.read_text(storage.join(root, "meta", "episodes.jsonl")))}
+    episodes = {
+        int(row["episode_index"]): row
+        for row in _jsonl(storage.read_text(storage.join(root, "meta", "episodes.jsonl")))
+    }
     tasks: dict[int, str] = {}
     tpath = storage.join(root, "meta", "tasks.jsonl")
     if file_size(tpath) is not None:
@@ -181,8 +186,13 @@ def load_meta(root: str) -> dict[str, Any]:
     if storage.is_remote(root):
         return _load_meta(root, tuple(storage.list_sizes(storage.join(root, "meta"), recursive=True)))
     meta = Path(root, "meta")
-    files = [meta / "info.json", meta / "episodes.jsonl", meta / "tasks.jsonl", meta / "tasks.parquet",
-             *sorted(meta.glob("episodes/chunk-*/file-*.parquet"))]
+    files = [
+        meta / "info.json",
+        meta / "episodes.jsonl",
+        meta / "tasks.jsonl",
+        meta / "tasks.parquet",
+        *sorted(meta.glob("episodes/chunk-*/file-*.parquet")),
+    ]
     signature = tuple((str(f), st.st_mtime_ns, st.st_size) for f in files if (st := _stat(f)) is not None)
     return _load_meta(root, signature)
 
@@ -202,7 +212,7 @@ def _probe_cached(uri: str, mtime_ns: int, size: int) -> video.VideoInfo:
         raise
     except Exception as exc:
         if storage.is_infrastructure(exc):
-            raise   # could not be fetched: says nothing about the file
+            raise  # could not be fetched: says nothing about the file
         raise BadInput("undecodable_video", f"{uri}: cannot probe ({type(exc).__name__}: {exc})", uri) from None
 
 
@@ -231,13 +241,18 @@ class LerobotReader:
         if self.spec.cameras:
             missing = [c for c in self.spec.cameras if c not in cams]
             if missing:
-                raise BadInput("missing_key",
-                               f"{where}: cameras {missing} not among the visual features {sorted(visual)}", where, key)
+                raise BadInput(
+                    "missing_key",
+                    f"{where}: cameras {missing} not among the visual features {sorted(visual)}",
+                    where,
+                    key,
+                )
             cams = {c: cams[c] for c in self.spec.cameras}
         for cam, key in cams.items():
             if key not in visual:
-                raise BadInput("missing_key",
-                               f"{where}: feature '{key}' (camera '{cam}') is not a video/image feature", where, key)
+                raise BadInput(
+                    "missing_key", f"{where}: feature '{key}' (camera '{cam}') is not a video/image feature", where, key
+                )
         return cams
 
     # --- reading --------------------------------------------------------------------------------------
@@ -276,27 +291,47 @@ class LerobotReader:
         if not tasks and "task_index" in table.column_names and n:
             tasks = [meta["tasks"].get(int(t), "") for t in dict.fromkeys(table["task_index"].to_pylist())]
         split = next((name for a, b, name in meta["splits"] if a <= e < b), "train")
-        extra = dict(codebase_version=info["codebase_version"], robot_type=info.get("robot_type"), episode_index=e,
-                     tasks=tasks, state_names=self._names(features, self.opts.state_key),
-                     action_names=self._names(features, self.opts.action_key), camera_features=cams)
+        extra = dict(
+            codebase_version=info["codebase_version"],
+            robot_type=info.get("robot_type"),
+            episode_index=e,
+            tasks=tasks,
+            state_names=self._names(features, self.opts.state_key),
+            action_names=self._names(features, self.opts.action_key),
+            camera_features=cams,
+        )
         yield RawEpisode(
-            dataset_id=self.spec.dataset_id, source_key=key, source_uri=f"{data_path}#{e}", split=split,
-            language=" | ".join(t for t in tasks if t), timestamps=ts,
+            dataset_id=self.spec.dataset_id,
+            source_key=key,
+            source_uri=f"{data_path}#{e}",
+            split=split,
+            language=" | ".join(t for t in tasks if t),
+            timestamps=ts,
             states=None if states is None else states.astype(np.float32),
             actions=None if actions is None else actions.astype(np.float32),
-            is_terminal=True, frames=frames, videos=videos, control_hz=fps,
-            fps=video_fps if video_fps and abs(video_fps - fps) > 1e-3 else None, extra=extra)
+            is_terminal=True,
+            frames=frames,
+            videos=videos,
+            control_hz=fps,
+            fps=video_fps if video_fps and abs(video_fps - fps) > 1e-3 else None,
+            extra=extra,
+        )
 
-    def _data(self, root: str, meta: dict, row: dict, e: int, chunk: int, image_keys: list[str], key: str
-              ) -> tuple[str, pa.Table]:
+    def _data(
+        self, root: str, meta: dict, row: dict, e: int, chunk: int, image_keys: list[str], key: str
+    ) -> tuple[str, pa.Table]:
         """(data file, the episode's rows in frame order): one GET of the file per node (v3 files are shared)."""
         info, v3 = meta["info"], meta["v3"]
         try:
-            data_rel = (info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
-                        if v3 else info["data_path"].format(episode_chunk=chunk, episode_index=e))
+            data_rel = (
+                info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+                if v3
+                else info["data_path"].format(episode_chunk=chunk, episode_index=e)
+            )
         except (KeyError, IndexError, ValueError) as exc:
-            raise BadInput("missing_key",
-                           f"{root}: cannot build the data path of episode {e} ({exc})", root, key) from None
+            raise BadInput(
+                "missing_key", f"{root}: cannot build the data path of episode {e} ({exc})", root, key
+            ) from None
         data_path = inside_root(root, data_rel, key)
         if file_size(data_path) is None:
             raise BadInput("missing_file", f"{data_path}: data file not found", data_path, key)
@@ -309,32 +344,40 @@ class LerobotReader:
                 if missing:
                     raise BadInput("missing_key", f"{data_path}: column(s) {missing} not found", data_path, key)
                 extra_cols = ["task_index"] if "task_index" in pf.schema_arrow.names else []
-                table = pq.read_table(local, columns=want + extra_cols,
-                                      filters=[("episode_index", "=", e)] if v3 else None)
+                table = pq.read_table(
+                    local, columns=want + extra_cols, filters=[("episode_index", "=", e)] if v3 else None
+                )
             except BadInput:
                 raise
-            except Exception as exc:   # corrupt parquet
+            except Exception as exc:  # corrupt parquet
                 if storage.is_infrastructure(exc):
                     raise
-                raise BadInput("corrupt_parquet",
-                               f"{data_path}: cannot read ({type(exc).__name__}: {exc})", data_path, key) from None
+                raise BadInput(
+                    "corrupt_parquet", f"{data_path}: cannot read ({type(exc).__name__}: {exc})", data_path, key
+                ) from None
         if not v3:
             eps_in_file = set(table["episode_index"].to_pylist())
             if eps_in_file != {e}:
-                raise BadInput("bad_metadata",
-                               f"{data_path}: holds episodes {sorted(eps_in_file)}, expected {e}", data_path, key)
+                raise BadInput(
+                    "bad_metadata", f"{data_path}: holds episodes {sorted(eps_in_file)}, expected {e}", data_path, key
+                )
         table = table.take(np.argsort(table["frame_index"].to_numpy(), kind="stable"))
         n = table.num_rows
         length = int(row.get("length", n))
         frame_index = table["frame_index"].to_numpy()
         if n != length or not np.array_equal(frame_index, np.arange(n)):
-            raise BadInput("length_mismatch", f"{data_path}: episode {e} has {n} rows (frame_index "
-                           f"{frame_index[:1].tolist()}..{frame_index[-1:].tolist()}), metadata says length {length}",
-                           data_path, key)
+            raise BadInput(
+                "length_mismatch",
+                f"{data_path}: episode {e} has {n} rows (frame_index "
+                f"{frame_index[:1].tolist()}..{frame_index[-1:].tolist()}), metadata says length {length}",
+                data_path,
+                key,
+            )
         return data_path, table
 
-    def _lowdim(self, table: pa.Table, data_path: str, e: int, key: str
-                ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
+    def _lowdim(
+        self, table: pa.Table, data_path: str, e: int, key: str
+    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray]:
         """(states, actions, timestamps from 0) of the episode's rows, checked finite and increasing."""
         n = table.num_rows
         states = actions = None
@@ -345,13 +388,18 @@ class LerobotReader:
         for name, arr in ((self.opts.state_key, states), (self.opts.action_key, actions)):
             if arr is not None and not np.isfinite(arr).all():
                 i = int(np.argwhere(~np.isfinite(arr))[0][0])
-                raise BadInput("non_finite",
-                               f"{data_path}: NaN/Inf in '{name}' of episode {e} (frame {i})", data_path, key)
+                raise BadInput(
+                    "non_finite", f"{data_path}: NaN/Inf in '{name}' of episode {e} (frame {i})", data_path, key
+                )
         ts = table["timestamp"].to_numpy().astype(np.float64)
         if n > 1 and not (np.diff(ts) > 0).all():
             i = int(np.argmax(np.diff(ts) <= 0)) + 1
-            raise BadInput("non_monotonic_time",
-                           f"{data_path}: episode {e} timestamp does not increase at frame {i}", data_path, key)
+            raise BadInput(
+                "non_monotonic_time",
+                f"{data_path}: episode {e} timestamp does not increase at frame {i}",
+                data_path,
+                key,
+            )
         return states, actions, (ts - ts[0] if n else ts)
 
     @staticmethod
@@ -367,15 +415,19 @@ class LerobotReader:
             raise BadInput("missing_key", f"{root}/meta/info.json: no video_path for video feature '{fkey}'", root, key)
         try:
             if str(info["codebase_version"]).startswith("v3"):
-                rel = tmpl.format(video_key=fkey, chunk_index=row[f"videos/{fkey}/chunk_index"],
-                                  file_index=row[f"videos/{fkey}/file_index"])
+                rel = tmpl.format(
+                    video_key=fkey,
+                    chunk_index=row[f"videos/{fkey}/chunk_index"],
+                    file_index=row[f"videos/{fkey}/file_index"],
+                )
                 start, end = float(row[f"videos/{fkey}/from_timestamp"]), float(row[f"videos/{fkey}/to_timestamp"])
             else:
                 rel = tmpl.format(episode_chunk=chunk, video_key=fkey, episode_index=e)
                 start, end = 0.0, None
         except (KeyError, IndexError, ValueError, TypeError) as exc:
-            raise BadInput("missing_key",
-                           f"{root}/meta: episode {e} lacks video metadata for '{fkey}' ({exc})", root, key) from None
+            raise BadInput(
+                "missing_key", f"{root}/meta: episode {e} lacks video metadata for '{fkey}' ({exc})", root, key
+            ) from None
         uri = inside_root(root, rel, key)
         if file_size(uri) is None:
             raise BadInput("missing_file", f"{uri}: video of camera '{cam}' not found", uri, key)
@@ -390,14 +442,22 @@ class LerobotReader:
                 clip = int(vinfo.num_frames)
             else:
                 if start < 0 or end > vinfo.duration_s + 0.5 / vfps:
-                    raise BadInput("length_mismatch",
-                                   f"{uri}: episode {e} clip [{start:.3f}, {end:.3f}) s lies outside the "
-                                   f"file's {vinfo.duration_s:.3f} s", uri, key)
-                a, b = video.clip_range(video.frame_times(uri), start, end)   # the frames a decoder returns for it
+                    raise BadInput(
+                        "length_mismatch",
+                        f"{uri}: episode {e} clip [{start:.3f}, {end:.3f}) s lies outside the "
+                        f"file's {vinfo.duration_s:.3f} s",
+                        uri,
+                        key,
+                    )
+                a, b = video.clip_range(video.frame_times(uri), start, end)  # the frames a decoder returns for it
                 clip = b - a
             if abs(clip - n) > self.opts.max_frame_diff:
-                raise BadInput("length_mismatch",
-                               f"{uri}: camera '{cam}' clip has {clip} frames, episode {e} has {n} rows", uri, key)
+                raise BadInput(
+                    "length_mismatch",
+                    f"{uri}: camera '{cam}' clip has {clip} frames, episode {e} has {n} rows",
+                    uri,
+                    key,
+                )
         return video_ref(root, uri, start, end), vfps
 
     @staticmethod

@@ -11,6 +11,7 @@ parseable JSON/CSV at all (``bad_manifest``) or lacks a required column (``missi
 one mangled caption among millions should cost one clip, not the dataset; a file in the wrong
 encoding or syntax has no trustworthy rows.
 """
+
 from __future__ import annotations
 
 import csv
@@ -30,18 +31,19 @@ from pipeline.errors import BadInput
 
 @dataclass(frozen=True)
 class ClipRow:
-    video: str                       # video path relative to the dataset root ("" = row names no video)
-    clip_id: str                     # unique within the video: drives the stable source_key
-    start_s: float | None = None     # None: 0
-    end_s: float | None = None       # None: to the end of the video
-    point_s: float | None = None     # Ego4D point narration: the window is built around it
+    video: str  # video path relative to the dataset root ("" = row names no video)
+    clip_id: str  # unique within the video: drives the stable source_key
+    start_s: float | None = None  # None: 0
+    end_s: float | None = None  # None: to the end of the video
+    point_s: float | None = None  # Ego4D point narration: the window is built around it
     caption: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
-    error: tuple[str, str] | None = None   # (reason, message) found while parsing
-    order: int = 0                   # position in the manifest
+    error: tuple[str, str] | None = None  # (reason, message) found while parsing
+    order: int = 0  # position in the manifest
 
 
 # --- bytes, text and offsets -----------------------------------------------------------------------
+
 
 def read_text(path: str) -> tuple[str, bytes]:
     """(text, raw bytes) of a manifest (a local path or a URI: one GET); invalid UTF-8 bytes survive as lone
@@ -55,8 +57,9 @@ def read_text(path: str) -> tuple[str, bytes]:
     if not data:
         raise BadInput("zero_byte", f"{path}: manifest is empty (0 bytes)", path)
     if data[:2] in (b"\xff\xfe", b"\xfe\xff"):
-        raise BadInput("bad_encoding", f"{path}: UTF-16 byte-order mark at byte offset 0; manifests must be UTF-8",
-                       path)
+        raise BadInput(
+            "bad_encoding", f"{path}: UTF-16 byte-order mark at byte offset 0; manifests must be UTF-8", path
+        )
     text = data.decode("utf-8", errors="surrogateescape")
     return (text[1:] if text.startswith("\ufeff") else text), data
 
@@ -170,10 +173,17 @@ def parse_ego4d(path: str, passes: list[str], locate: Callable[[str], str], stri
                 cid = f"{p}/{ann if isinstance(ann, str) and ann else i}"
                 where = f"{uid} {cid}"
                 raw = n.get("narration_text", "")
-                err = encoding_error(path, data, where,
-                                     {"video_uid": uid, "narration_text": raw, "annotation_uid": ann})
-                extra = dict(video_uid=uid, narration_pass=p, annotation_uid=ann, narration_text=raw,
-                             timestamp_sec=n.get("timestamp_sec"), timestamp_frame=n.get("timestamp_frame"))
+                err = encoding_error(
+                    path, data, where, {"video_uid": uid, "narration_text": raw, "annotation_uid": ann}
+                )
+                extra = dict(
+                    video_uid=uid,
+                    narration_pass=p,
+                    annotation_uid=ann,
+                    narration_text=raw,
+                    timestamp_sec=n.get("timestamp_sec"),
+                    timestamp_frame=n.get("timestamp_frame"),
+                )
                 start = end = point = None
                 if err is None:
                     try:
@@ -194,8 +204,19 @@ def parse_ego4d(path: str, passes: list[str], locate: Callable[[str], str], stri
 
 
 _EPIC_REQUIRED = ("video_id", "start_timestamp", "stop_timestamp", "narration")
-_EPIC_EXTRA = ("narration_id", "participant_id", "narration_timestamp", "start_frame", "stop_frame", "verb",
-               "verb_class", "noun", "noun_class", "all_nouns", "all_noun_classes")
+_EPIC_EXTRA = (
+    "narration_id",
+    "participant_id",
+    "narration_timestamp",
+    "start_frame",
+    "stop_frame",
+    "verb",
+    "verb_class",
+    "noun",
+    "noun_class",
+    "all_nouns",
+    "all_noun_classes",
+)
 
 
 def _csv_rows(path: str, text: str, required: tuple[str, ...]):
@@ -234,8 +255,19 @@ def parse_epic(path: str, locate: Callable[[str, str], str]) -> list[ClipRow]:
             except ValueError as exc:
                 err = ("bad_value", f"{path}: {where}: {exc}")
         extra = {k: r.get(k) for k in _EPIC_EXTRA if k in r}
-        rows.append(ClipRow(locate(pid, vid) if vid else "", cid, start, end, None, (r.get("narration") or "").strip(),
-                            extra, err, len(rows)))
+        rows.append(
+            ClipRow(
+                locate(pid, vid) if vid else "",
+                cid,
+                start,
+                end,
+                None,
+                (r.get("narration") or "").strip(),
+                extra,
+                err,
+                len(rows),
+            )
+        )
     return rows
 
 
@@ -262,8 +294,19 @@ def parse_ssv2(path: str, locate: Callable[[str], str], labels_path: str | None 
         if classes and isinstance(template, str):
             key = template.replace("[", "").replace("]", "")
             extra["label_index"] = int(classes[key]) if key in classes else None
-        rows.append(ClipRow(locate(vid) if vid else "", vid or f"item{i}", 0.0, None, None,
-                            str(item.get("label", "")).strip(), extra, err, len(rows)))
+        rows.append(
+            ClipRow(
+                locate(vid) if vid else "",
+                vid or f"item{i}",
+                0.0,
+                None,
+                None,
+                str(item.get("label", "")).strip(),
+                extra,
+                err,
+                len(rows),
+            )
+        )
     return rows
 
 
@@ -317,9 +360,13 @@ def parse_generic(path: str, locate: Callable[[str], str]) -> list[ClipRow]:
                 err = time_error(path, f"{where} ({p})", start, end)
             except ValueError as exc:
                 err = ("bad_value", f"{path}: {where}: {exc}")
-        extra = {k2: v for k2, v in r.items() if k2 not in ("path", "start", "end", "caption", "id") and k2 is not None
-                 and not str(k2).startswith("__")}
+        extra = {
+            k2: v
+            for k2, v in r.items()
+            if k2 not in ("path", "start", "end", "caption", "id") and k2 is not None and not str(k2).startswith("__")
+        }
         caption = r.get("caption")
-        rows.append(ClipRow(rel, cid, start, end, None, "" if caption is None else str(caption).strip(), extra, err,
-                            len(rows)))
+        rows.append(
+            ClipRow(rel, cid, start, end, None, "" if caption is None else str(caption).strip(), extra, err, len(rows))
+        )
     return rows

@@ -23,6 +23,7 @@ which absorbs stamp jitter when a camera runs at the control rate.
 Only the image messages picked are decoded. ``language``: the MCAP metadata record
 ``reader.language_metadata`` (``name.key``, default ``episode.language``), else ``reader.language``.
 """
+
 from __future__ import annotations
 
 import math
@@ -55,15 +56,15 @@ class McapOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    cameras: dict[str, str] = Field(default_factory=dict)   # camera name -> image topic ({}: auto, one camera)
-    joint_state_topic: str | None = None                    # None: the only JointState topic
-    joint_names: list[str] | None = None                    # state order; None: names of the first message
-    action_topic: str | None = None                         # commanded JointState; None: next-step state delta
+    cameras: dict[str, str] = Field(default_factory=dict)  # camera name -> image topic ({}: auto, one camera)
+    joint_state_topic: str | None = None  # None: the only JointState topic
+    joint_names: list[str] | None = None  # state order; None: names of the first message
+    action_topic: str | None = None  # commanded JointState; None: next-step state delta
     time_source: Literal["header", "log_time"] = "header"
-    control_hz: float | Literal["infer"] | None = None      # None: the registry's control_hz
-    tolerance_s: float = Field(default=0.0, ge=0.0)          # a sample this much after a grid time counts as at it
-    language_metadata: str = "episode.language"             # MCAP metadata "name.key" holding the instruction
-    language: str = ""                                      # fallback instruction for every file
+    control_hz: float | Literal["infer"] | None = None  # None: the registry's control_hz
+    tolerance_s: float = Field(default=0.0, ge=0.0)  # a sample this much after a grid time counts as at it
+    language_metadata: str = "episode.language"  # MCAP metadata "name.key" holding the instruction
+    language: str = ""  # fallback instruction for every file
 
     @field_validator("control_hz")
     @classmethod
@@ -73,16 +74,12 @@ class McapOptions(BaseModel):
         return v
 
 
-
-
-
-
 @dataclass
 class _Stream:
     topic: str
     schema: str
     stamps: list[int] = field(default_factory=list)
-    payloads: list[Any] = field(default_factory=list)   # images: (fmt, h, w, step, bytes); joints: (names, pos)
+    payloads: list[Any] = field(default_factory=list)  # images: (fmt, h, w, step, bytes); joints: (names, pos)
 
 
 def _stamp_ns(msg: Any) -> int:
@@ -134,8 +131,11 @@ class McapReader:
         self.spec = spec
         self.opts: McapOptions = reader_options(spec, McapOptions)
         if self.opts.cameras and set(self.opts.cameras) != set(spec.cameras) and spec.cameras:
-            raise ConfigError(f"registry dataset '{spec.dataset_id}'", "reader.cameras",
-                              f"names {sorted(self.opts.cameras)} differ from the dataset's cameras {spec.cameras}")
+            raise ConfigError(
+                f"registry dataset '{spec.dataset_id}'",
+                "reader.cameras",
+                f"names {sorted(self.opts.cameras)} differ from the dataset's cameras {spec.cameras}",
+            )
 
     def list_units(self, source: str) -> list[str]:
         src = source.rstrip("/") if storage.is_remote(source) else os.path.abspath(source)
@@ -144,10 +144,10 @@ class McapReader:
             return [f"{storage.parent(src)}#{storage.basename(src)}"]
         if kind != pafs.FileType.Directory:
             raise BadInput("missing_file", f"{src}: no such file or folder", src)
-        if not storage.is_remote(src):   # as always locally: pathlib's walk (symlinked folders not followed)
+        if not storage.is_remote(src):  # as always locally: pathlib's walk (symlinked folders not followed)
             return [f"{src}#{p.relative_to(src).as_posix()}" for p in sorted(Path(src).rglob("*.mcap")) if p.is_file()]
-        rels = [u[len(src) + 1:] for u in storage.list_files(src, ".mcap", recursive=True)]
-        return [f"{src}#{r}" for r in sorted(rels, key=lambda r: r.split("/"))]   # pathlib's order
+        rels = [u[len(src) + 1 :] for u in storage.list_files(src, ".mcap", recursive=True)]
+        return [f"{src}#{r}" for r in sorted(rels, key=lambda r: r.split("/"))]  # pathlib's order
 
     # --- reading --------------------------------------------------------------------------------------
     def read_unit(self, unit: str) -> Iterator[RawEpisode | BadInput]:
@@ -160,7 +160,7 @@ class McapReader:
             raise BadInput("missing_file", f"{path}: MCAP file not found", path, rel)
         if size == 0:
             raise BadInput("zero_byte", f"{path}: MCAP file is empty", path, rel)
-        with storage.local_copy(path) as local:    # a remote log: one GET into the node's cache
+        with storage.local_copy(path) as local:  # a remote log: one GET into the node's cache
             streams, language = self._scan(local, path, rel)
         o = self.opts
         cam_topics, joint_topic = self._topics(streams, path, rel)
@@ -187,14 +187,27 @@ class McapReader:
             actions[:-1] = np.diff(state_src[idx[joint_topic]], axis=0).astype(np.float32)
         frames = {cam: self._frames(streams[t], idx[t], path, rel) for cam, t in cam_topics.items()}
         topics = {"state": joint_topic, "action": o.action_topic, **{f"camera.{c}": t for c, t in cam_topics.items()}}
-        extra = dict(topics=topics,
-                     joint_names=names, time_source=o.time_source,
-                     action="command" if o.action_topic else "next_state_delta",
-                     grid_start_ns=int(start), message_counts={t: len(streams[t].stamps) for t in wanted})
+        extra = dict(
+            topics=topics,
+            joint_names=names,
+            time_source=o.time_source,
+            action="command" if o.action_topic else "next_state_delta",
+            grid_start_ns=int(start),
+            message_counts={t: len(streams[t].stamps) for t in wanted},
+        )
         yield RawEpisode(
-            dataset_id=self.spec.dataset_id, source_key=rel, source_uri=path,
-            language=language or o.language, timestamps=(grid - start).astype(np.float64) / 1e9,
-            states=states, actions=actions, is_terminal=False, frames=frames, control_hz=hz_out, extra=extra)
+            dataset_id=self.spec.dataset_id,
+            source_key=rel,
+            source_uri=path,
+            language=language or o.language,
+            timestamps=(grid - start).astype(np.float64) / 1e9,
+            states=states,
+            actions=actions,
+            is_terminal=False,
+            frames=frames,
+            control_hz=hz_out,
+            extra=extra,
+        )
 
     def _topics(self, streams: dict[str, _Stream], path: str, rel: str) -> tuple[dict[str, str], str]:
         """(camera -> image topic, joint-state topic): as configured, else the file's only candidates."""
@@ -205,41 +218,69 @@ class McapReader:
             if len(self.spec.cameras) == 1 and len(image_topics) == 1:
                 cam_topics = {self.spec.cameras[0]: image_topics[0]}
             elif self.spec.cameras:
-                raise BadInput("missing_key", f"{path}: cannot match cameras {self.spec.cameras} to image topics "
-                               f"{image_topics}; set reader.cameras", path, rel)
+                raise BadInput(
+                    "missing_key",
+                    f"{path}: cannot match cameras {self.spec.cameras} to image topics "
+                    f"{image_topics}; set reader.cameras",
+                    path,
+                    rel,
+                )
         joint_topic = o.joint_state_topic
         if joint_topic is None:
             cands = sorted(t for t, s in streams.items() if s.schema == JOINT_STATE and t != o.action_topic)
             if len(cands) != 1:
-                raise BadInput("missing_key", f"{path}: expected one {JOINT_STATE} topic, found {cands}; "
-                               "set reader.joint_state_topic", path, rel)
+                raise BadInput(
+                    "missing_key",
+                    f"{path}: expected one {JOINT_STATE} topic, found {cands}; set reader.joint_state_topic",
+                    path,
+                    rel,
+                )
             joint_topic = cands[0]
         return cam_topics, joint_topic
 
-    def _check_stream(self, streams: dict[str, _Stream], topic: str, schemas: tuple[str, ...], path: str,
-                      rel: str) -> None:
+    def _check_stream(
+        self, streams: dict[str, _Stream], topic: str, schemas: tuple[str, ...], path: str, rel: str
+    ) -> None:
         """The topic exists with a wanted schema, has two or more messages, and its time moves forward."""
         o = self.opts
         if topic not in streams:
-            raise BadInput("missing_key", f"{path}: topic '{topic}' not found (topics with a supported schema: "
-                           f"{sorted(streams)})", path, rel)
+            raise BadInput(
+                "missing_key",
+                f"{path}: topic '{topic}' not found (topics with a supported schema: {sorted(streams)})",
+                path,
+                rel,
+            )
         if streams[topic].schema not in schemas:
-            raise BadInput("wrong_schema", f"{path}: topic '{topic}' has schema {streams[topic].schema}, "
-                           f"expected {' or '.join(schemas)}", path, rel)
+            raise BadInput(
+                "wrong_schema",
+                f"{path}: topic '{topic}' has schema {streams[topic].schema}, expected {' or '.join(schemas)}",
+                path,
+                rel,
+            )
         s = streams[topic]
         if len(s.stamps) < 2:
             raise BadInput("too_short", f"{path}: topic '{topic}' has {len(s.stamps)} message(s)", path, rel)
         d = np.diff(np.asarray(s.stamps, np.int64))
         if (d < 0).any():
             i = int(np.argmax(d < 0)) + 1
-            raise BadInput("non_monotonic_time", f"{path}: topic '{topic}' {o.time_source} time goes back at "
-                           f"message {i}", path, rel)
+            raise BadInput(
+                "non_monotonic_time",
+                f"{path}: topic '{topic}' {o.time_source} time goes back at message {i}",
+                path,
+                rel,
+            )
         if s.stamps[-1] == s.stamps[0]:
-            raise BadInput("non_monotonic_time", f"{path}: topic '{topic}' {o.time_source} time never advances "
-                           "(unset header stamps? try time_source: log_time)", path, rel)
+            raise BadInput(
+                "non_monotonic_time",
+                f"{path}: topic '{topic}' {o.time_source} time never advances "
+                "(unset header stamps? try time_source: log_time)",
+                path,
+                rel,
+            )
 
-    def _grid(self, stamps: dict[str, np.ndarray], first: str, path: str, rel: str
-              ) -> tuple[np.ndarray, int, float | None]:
+    def _grid(
+        self, stamps: dict[str, np.ndarray], first: str, path: str, rel: str
+    ) -> tuple[np.ndarray, int, float | None]:
         """(grid times ns, grid start ns, the rate to record or None): the control-rate grid over the overlap
         of all streams (module docstring); ``first`` is the stream an ``infer`` rate is measured on."""
         o = self.opts
@@ -265,7 +306,7 @@ class McapReader:
         schemas, plus the language metadata."""
         o = self.opts
         streams: dict[str, _Stream] = {}
-        decoders: dict[int, Any] = {}          # channel id -> decoder, or None to skip the channel
+        decoders: dict[int, Any] = {}  # channel id -> decoder, or None to skip the channel
         factory = DecoderFactory()
         md_name, _, md_key = o.language_metadata.partition(".")
         language = ""
@@ -280,7 +321,7 @@ class McapReader:
                         elif name == JOINT_STATE:
                             use = o.joint_state_topic is None or channel.topic in (o.joint_state_topic, o.action_topic)
                         else:
-                            use = False       # other schemas are never decoded
+                            use = False  # other schemas are never decoded
                         decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema) if use else None
                     dec = decoders[channel.id]
                     if dec is None:
@@ -301,11 +342,12 @@ class McapReader:
                         language = str(md.metadata[md_key])
         except BadInput:
             raise
-        except Exception as exc:   # mcap/CDR errors of every kind, truncated files, bad magic, ...
+        except Exception as exc:  # mcap/CDR errors of every kind, truncated files, bad magic, ...
             if storage.is_infrastructure(exc):
-                raise   # the disk failed (EIO, ...), not the log
-            raise BadInput("corrupt_mcap",
-                           f"{path}: cannot read MCAP ({type(exc).__name__}: {exc})", path, rel) from None
+                raise  # the disk failed (EIO, ...), not the log
+            raise BadInput(
+                "corrupt_mcap", f"{path}: cannot read MCAP ({type(exc).__name__}: {exc})", path, rel
+            ) from None
         return streams, language
 
     @staticmethod
@@ -317,13 +359,22 @@ class McapReader:
                 lookup = {nm: j for j, nm in enumerate(msg_names)}
                 missing = [nm for nm in names if nm not in lookup]
                 if missing or len(pos) != len(msg_names):
-                    raise BadInput("missing_key", f"{path}: topic '{s.topic}' message {i} lacks joints {missing}"
-                                   if missing else f"{path}: topic '{s.topic}' message {i}: {len(pos)} positions "
-                                   f"for {len(msg_names)} names", path, rel)
+                    raise BadInput(
+                        "missing_key",
+                        f"{path}: topic '{s.topic}' message {i} lacks joints {missing}"
+                        if missing
+                        else f"{path}: topic '{s.topic}' message {i}: {len(pos)} positions for {len(msg_names)} names",
+                        path,
+                        rel,
+                    )
                 pos = pos[[lookup[nm] for nm in names]]
             elif rows and len(pos) != len(rows[0]):
-                raise BadInput("length_mismatch", f"{path}: topic '{s.topic}' message {i} has {len(pos)} positions, "
-                               f"expected {len(rows[0])}", path, rel)
+                raise BadInput(
+                    "length_mismatch",
+                    f"{path}: topic '{s.topic}' message {i} has {len(pos)} positions, expected {len(rows[0])}",
+                    path,
+                    rel,
+                )
             rows.append(pos)
         mat = np.stack(rows) if rows else np.zeros((0, 0))
         if mat.size == 0:
@@ -344,7 +395,12 @@ class McapReader:
                 except ValueError as exc:
                     raise BadInput("bad_encoding", f"{path}: topic '{s.topic}' message {i}: {exc}", path, rel) from None
                 if out and cache[i].shape != out[0].shape:
-                    raise BadInput("length_mismatch", f"{path}: topic '{s.topic}' image size changes from "
-                                   f"{out[0].shape} to {cache[i].shape} at message {i}", path, rel)
+                    raise BadInput(
+                        "length_mismatch",
+                        f"{path}: topic '{s.topic}' image size changes from "
+                        f"{out[0].shape} to {cache[i].shape} at message {i}",
+                        path,
+                        rel,
+                    )
             out.append(cache[i])
         return np.stack(out)

@@ -12,6 +12,7 @@ LIST and a GET per metadata file.
 Per-dataset layout (state/action/gripper/language) comes from the registry's ``reader:`` options, see
 :mod:`pipeline.ingest.rlds_standardize`.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -45,12 +46,13 @@ from pipeline.registry import DatasetSpec
 
 # --- the reader -------------------------------------------------------------------------------------
 
+
 @dataclass
 class _VersionDir:
     name: str
-    features: Any                 # tfds FeaturesDict
-    parser: Any                   # ExampleParserNp
-    shards: dict[str, tuple[str, int | None]]   # file name -> (split, expected number of episodes)
+    features: Any  # tfds FeaturesDict
+    parser: Any  # ExampleParserNp
+    shards: dict[str, tuple[str, int | None]]  # file name -> (split, expected number of episodes)
 
 
 def _json_safe(v: Any) -> Any:
@@ -75,10 +77,13 @@ def _shard_names(meta: dict[str, Any], name: str) -> dict[str, tuple[str, int | 
         lengths = [int(x) for x in split.get("shardLengths", [])]
         template = split.get("filepathTemplate", "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}")
         for i, n in enumerate(lengths):
-            fname = (template.replace("{DATASET}", name).replace("{SPLIT}", split["name"])
-                     .replace("{FILEFORMAT}", suffix)
-                     .replace("{SHARD_X_OF_Y}", f"{i:05d}-of-{len(lengths):05d}")
-                     .replace("{SHARD_INDEX}", f"{i:05d}"))
+            fname = (
+                template.replace("{DATASET}", name)
+                .replace("{SPLIT}", split["name"])
+                .replace("{FILEFORMAT}", suffix)
+                .replace("{SHARD_X_OF_Y}", f"{i:05d}-of-{len(lengths):05d}")
+                .replace("{SHARD_INDEX}", f"{i:05d}")
+            )
             shards[fname] = (split["name"], n)
     return shards
 
@@ -141,8 +146,11 @@ class RldsReader:
         self.options: RldsOptions = parse_options(spec.dataset_id, spec.reader)
         unknown = sorted(set(self.options.image_keys) - set(spec.cameras))
         if unknown:
-            raise ConfigError("registry", f"{spec.dataset_id}.reader.image_keys",
-                              f"cameras {unknown} are not in the entry's cameras {spec.cameras}")
+            raise ConfigError(
+                "registry",
+                f"{spec.dataset_id}.reader.image_keys",
+                f"cameras {unknown} are not in the entry's cameras {spec.cameras}",
+            )
         self._dirs: dict[str, _VersionDir] = {}
 
     def __getstate__(self) -> dict:  # tfds objects stay out of pickles (Ray); rebuilt on demand
@@ -155,8 +163,11 @@ class RldsReader:
         if kind == pafs.FileType.NotFound:
             raise BadInput("missing_file", f"{root}: RLDS source does not exist", path=root)
         if kind != pafs.FileType.Directory:
-            raise ConfigError(root, "source", "is a file, not a TFDS version directory (<name>/<version>/ with "
-                              "dataset_info.json + features.json)")
+            raise ConfigError(
+                root,
+                "source",
+                "is a file, not a TFDS version directory (<name>/<version>/ with dataset_info.json + features.json)",
+            )
         if _is_version_dir(root):
             vdir = root
         else:
@@ -164,12 +175,19 @@ class RldsReader:
             found = sorted(d for d in level1 + [s for d in level1 for s in _subdirs(d)] if _is_version_dir(d))
             if len(found) != 1:
                 what = "no" if not found else f"{len(found)} ({', '.join(found[:5])})"
-                raise ConfigError(root, "source", f"holds {what} TFDS version directories "
-                                  "(<name>/<version>/ with dataset_info.json + features.json); point at exactly one")
+                raise ConfigError(
+                    root,
+                    "source",
+                    f"holds {what} TFDS version directories "
+                    "(<name>/<version>/ with dataset_info.json + features.json); point at exactly one",
+                )
             vdir = found[0]
         info = self._version_dir(vdir)
-        names = set(info.shards) | {n for n in map(storage.basename, storage.list_files(vdir))
-                                    if fnmatch.fnmatchcase(n, f"{info.name}-*.tfrecord*")}
+        names = set(info.shards) | {
+            n
+            for n in map(storage.basename, storage.list_files(vdir))
+            if fnmatch.fnmatchcase(n, f"{info.name}-*.tfrecord*")
+        }
         return sorted(storage.join(vdir, n) for n in names)
 
     def _version_dir(self, vdir: str) -> _VersionDir:
@@ -217,21 +235,35 @@ class RldsReader:
                     count += 1
                     yield self._episode(info, unit, split, index, data)
             except CorruptRecord as exc:
-                yield BadInput("corrupt_tfrecord", f"{unit}: {exc}; this episode and the rest of the shard are skipped",
-                               path=unit, episode=f"{split}/{name}#{exc.index}")
-                yield from self._lost(unit, split, exc.index + 1, expected,
-                                      f"follows the corrupt record at byte offset {exc.offset}")
+                yield BadInput(
+                    "corrupt_tfrecord",
+                    f"{unit}: {exc}; this episode and the rest of the shard are skipped",
+                    path=unit,
+                    episode=f"{split}/{name}#{exc.index}",
+                )
+                yield from self._lost(
+                    unit, split, exc.index + 1, expected, f"follows the corrupt record at byte offset {exc.offset}"
+                )
                 return
         if expected is not None and count < expected:
-            yield from self._lost(unit, split, count, expected, f"truncated shard: {count} of {expected} episodes "
-                                  f"(dataset_info.json) end at byte offset {size}")
+            yield from self._lost(
+                unit,
+                split,
+                count,
+                expected,
+                f"truncated shard: {count} of {expected} episodes (dataset_info.json) end at byte offset {size}",
+            )
 
     @staticmethod
     def _lost(path: str, split: str, start: int, expected: int | None, why: str) -> Iterator[BadInput]:
         """One quarantine row per episode that dataset_info.json promises but that cannot be read."""
         for i in range(start, expected or 0):
-            yield BadInput("corrupt_tfrecord", f"{path}: record {i} not read: {why}", path=path,
-                           episode=f"{split}/{storage.basename(path)}#{i}")
+            yield BadInput(
+                "corrupt_tfrecord",
+                f"{path}: record {i} not read: {why}",
+                path=path,
+                episode=f"{split}/{storage.basename(path)}#{i}",
+            )
 
     def _check_features(self, info: _VersionDir, path: str) -> None:
         steps = info.features["steps"].feature
@@ -239,8 +271,12 @@ class RldsReader:
         for cam in self.spec.cameras:
             key = self.options.image_keys.get(cam, cam)
             if key not in obs.keys():
-                raise BadInput("missing_key", f"{path}: camera '{cam}' -> observation/{key} not in features.json "
-                               f"(observation keys: {sorted(obs.keys())})", path=path)
+                raise BadInput(
+                    "missing_key",
+                    f"{path}: camera '{cam}' -> observation/{key} not in features.json "
+                    f"(observation keys: {sorted(obs.keys())})",
+                    path=path,
+                )
 
     def _episode(self, info: _VersionDir, path: str, split: str, index: int, data: bytes) -> RawEpisode | BadInput:
         key = f"{split}/{storage.basename(path)}#{index}"
@@ -285,7 +321,7 @@ class RldsReader:
             k = f"observation/{opts.image_keys.get(cam, cam)}"
             cams[cam] = self._decode(resolve(step_feats, k), resolve(raw_steps, k), num_raw, where, k)
         episode = {k: v for k, v in parsed.items() if k != "steps"}
-        language = episode_language(opts, steps, episode, where)      # from all raw steps, before any drop
+        language = episode_language(opts, steps, episode, where)  # from all raw steps, before any drop
         keep = np.arange(num_raw)
         if opts.drop_first_step:
             keep = keep[1:]
@@ -319,8 +355,15 @@ class RldsReader:
         extra["rlds"] = {"raw_num_steps": int(num_raw), "dropped_steps": int(num_raw - len(keep)), "record": index}
         hz = float(self.spec.control_hz)
         return RawEpisode(
-            dataset_id=self.spec.dataset_id, source_key=key, source_uri=f"{path}#{index}", split=split,
-            language=language, timestamps=(keep - keep[0]).astype(np.float64) / hz,
-            states=states, actions=actions, is_terminal=is_terminal,
-            frames=frames, extra=extra,
+            dataset_id=self.spec.dataset_id,
+            source_key=key,
+            source_uri=f"{path}#{index}",
+            split=split,
+            language=language,
+            timestamps=(keep - keep[0]).astype(np.float64) / hz,
+            states=states,
+            actions=actions,
+            is_terminal=is_terminal,
+            frames=frames,
+            extra=extra,
         )

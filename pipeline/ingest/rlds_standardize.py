@@ -14,6 +14,7 @@ Order of operations for one episode: (1) ``drop_first_step`` removes raw step 0 
 whole (remaining) sequence; (3) ``drop_zero_action_steps`` removes steps whose non-gripper, non-constant
 action dims are all exactly zero.
 """
+
 from __future__ import annotations
 
 import re
@@ -40,13 +41,16 @@ class GripperOptions(BaseModel):
 
     relative: Literal["close_positive", "open_positive"] | None = Field(
         default=None,
-        description="raw values are relative commands: >thr closes (close_positive) or opens; |x|<=thr keeps")
+        description="raw values are relative commands: >thr closes (close_positive) or opens; |x|<=thr keeps",
+    )
     relative_threshold: float = Field(default=0.1, ge=0)
     open_value: float = 1.0
     closed_value: float = 0.0
     clip: bool = False
-    binarize: bool = Field(default=False, description=(">= open_above -> 1, <= closed_below -> 0, values between "
-                                                        "take the next definite state"))
+    binarize: bool = Field(
+        default=False,
+        description=(">= open_above -> 1, <= closed_below -> 0, values between take the next definite state"),
+    )
     closed_below: float = 0.05
     open_above: float = 0.95
 
@@ -64,13 +68,14 @@ class Part(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    key: str | None = Field(default=None,
-                            description="step-relative path, e.g. observation/state or action/world_vector")
+    key: str | None = Field(
+        default=None, description="step-relative path, e.g. observation/state or action/world_vector"
+    )
     slice: tuple[int, int] | None = Field(default=None, description="[start, stop) on the last axis")
     convert: Literal["quat_to_euler"] | None = Field(default=None, description="quaternion xyzw -> roll, pitch, yaw")
     decode: Literal["zlib_float32"] | None = Field(
-        default=None,
-        description="values stored as zlib-compressed raw float32 bytes (kuka); passes float data through")
+        default=None, description="values stored as zlib-compressed raw float32 bytes (kuka); passes float data through"
+    )
     gripper: GripperOptions | None = None
     const: float | None = Field(default=None, description="a constant part (padding) instead of a key")
     size: int | None = Field(default=None, ge=1, description="width of a const part")
@@ -97,22 +102,29 @@ class RldsOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    image_keys: dict[str, str] = Field(default_factory=dict,
-                                       description="camera -> key under observation/ (default: the camera name)")
-    state: list[Part] = Field(default_factory=list,
-                              description="concatenated into the canonical state; empty: no state")
-    action: str | list[Part] | None = Field(default="action",
-                                            description="a step-level tensor path, or parts; null: no action")
-    language: str = Field(default="step:language_instruction",
-                          description="step:PATH | observation:KEY | observation_codepoints:KEY | episode:PATH | none")
+    image_keys: dict[str, str] = Field(
+        default_factory=dict, description="camera -> key under observation/ (default: the camera name)"
+    )
+    state: list[Part] = Field(
+        default_factory=list, description="concatenated into the canonical state; empty: no state"
+    )
+    action: str | list[Part] | None = Field(
+        default="action", description="a step-level tensor path, or parts; null: no action"
+    )
+    language: str = Field(
+        default="step:language_instruction",
+        description="step:PATH | observation:KEY | observation_codepoints:KEY | episode:PATH | none",
+    )
     drop_first_step: bool = False
     drop_zero_action_steps: bool = False
 
     @model_validator(mode="after")
     def _check(self) -> RldsOptions:
         if not _LANGUAGE.match(self.language):
-            raise ValueError(f"language '{self.language}' is not one of step:PATH, observation:KEY, "
-                             "observation_codepoints:KEY, episode:PATH, none")
+            raise ValueError(
+                f"language '{self.language}' is not one of step:PATH, observation:KEY, "
+                "observation_codepoints:KEY, episode:PATH, none"
+            )
         if self.drop_zero_action_steps and self.action is None:
             raise ValueError("drop_zero_action_steps needs an action")
         return self
@@ -164,6 +176,7 @@ def resolve(tree: Any, path: str) -> Any:
 
 
 # --- conversions -----------------------------------------------------------------------------------
+
 
 def quat_to_euler(q: np.ndarray) -> np.ndarray:
     """Quaternions [..., 4] as (x, y, z, w) -> Euler [..., 3] (roll, pitch, yaw), R = Rz(yaw) Ry(pitch) Rx(roll)."""
@@ -239,6 +252,7 @@ def normalize_gripper(x: np.ndarray, opt: GripperOptions) -> np.ndarray:
 
 # --- assembling canonical vectors ------------------------------------------------------------------
 
+
 def _part_values(part: Part, steps: dict[str, Any], num_steps: int, where: str) -> np.ndarray:
     try:
         raw = resolve(steps, part.key)
@@ -248,30 +262,34 @@ def _part_values(part: Part, steps: dict[str, Any], num_steps: int, where: str) 
         raw = decode_zlib_float32(raw, num_steps)
     arr = np.asarray(raw)
     if arr.dtype == object or arr.dtype.kind in "SU":
-        raise BadInput("bad_encoding",
-                       f"{where}: '{part.key}' holds bytes/strings, not numbers (set decode: zlib_float32?)")
+        raise BadInput(
+            "bad_encoding", f"{where}: '{part.key}' holds bytes/strings, not numbers (set decode: zlib_float32?)"
+        )
     arr = arr.astype(np.float64).reshape(num_steps, -1)
     if part.slice is not None:
         lo, hi = part.slice
         if hi > arr.shape[1]:
-            raise BadInput("length_mismatch",
-                           f"{where}: slice [{lo}, {hi}) of '{part.key}' exceeds its width {arr.shape[1]}")
+            raise BadInput(
+                "length_mismatch", f"{where}: slice [{lo}, {hi}) of '{part.key}' exceeds its width {arr.shape[1]}"
+            )
         arr = arr[:, lo:hi]
     if not np.all(np.isfinite(arr)):
         bad = int(np.argwhere(~np.isfinite(arr))[0][0])
         raise BadInput("non_finite", f"{where}: '{part.key}' has NaN/Inf at step {bad}")
     if part.convert == "quat_to_euler":
         if arr.shape[1] != 4:
-            raise BadInput("length_mismatch",
-                           f"{where}: quat_to_euler on '{part.key}' needs 4 values, got {arr.shape[1]}")
+            raise BadInput(
+                "length_mismatch", f"{where}: quat_to_euler on '{part.key}' needs 4 values, got {arr.shape[1]}"
+            )
         arr = quat_to_euler(arr)
     if part.gripper is not None:
         arr = normalize_gripper(arr, part.gripper)
     return arr
 
 
-def build_vector(parts: list[Part], steps: dict[str, Any], num_steps: int, where: str
-                 ) -> tuple[np.ndarray | None, np.ndarray]:
+def build_vector(
+    parts: list[Part], steps: dict[str, Any], num_steps: int, where: str
+) -> tuple[np.ndarray | None, np.ndarray]:
     """Concatenate ``parts`` -> ([T, D] float32 or None, bool mask [D] of 'motion' dims: not gripper, not const)."""
     if not parts:
         return None, np.zeros(0, bool)

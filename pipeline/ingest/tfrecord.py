@@ -2,6 +2,7 @@
 masked CRC32C of the data, per record (``iter_tfrecord``). CRC32C is computed with numpy, vectorised
 over 256-byte chunks (the pinned environment has no C CRC32C package).
 """
+
 from __future__ import annotations
 
 import os
@@ -54,7 +55,7 @@ def _shift_tables(nbytes: int) -> np.ndarray:
         bits = ((np.arange(256)[:, None] >> np.arange(8)[None, :]) & 1).astype(bool)
         tabs = np.zeros((4, 256), dtype=np.uint32)
         for lane in range(4):
-            img = basis[lane * 8:(lane + 1) * 8]
+            img = basis[lane * 8 : (lane + 1) * 8]
             tabs[lane] = np.bitwise_xor.reduce(np.where(bits, img[None, :], np.uint32(0)), axis=1)
         _SHIFT_CACHE[nbytes] = tabs
     return tabs
@@ -114,8 +115,9 @@ def iter_tfrecord(path: str | Path, check_crc: bool = True) -> Iterator[tuple[in
             if check_crc and masked_crc32c(header[:8]) != length_crc:
                 raise CorruptRecord(index, offset, "length CRC32C mismatch")
             if offset + 16 + length > size:
-                raise CorruptRecord(index, offset,
-                                    f"truncated record (needs {length + 16} bytes, {size - offset} left)")
+                raise CorruptRecord(
+                    index, offset, f"truncated record (needs {length + 16} bytes, {size - offset} left)"
+                )
             data = f.read(length)
             (data_crc,) = struct.unpack("<I", f.read(4))
             if check_crc and masked_crc32c(data) != data_crc:

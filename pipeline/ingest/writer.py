@@ -15,6 +15,7 @@ Where an episode's videos end up (``videos[].uri`` of its row):
   with the source's size and uploaded after the source's last change is reused (a rerun, or a LeRobot
   v3 file that many episodes share). A remote source is always referenced in place.
 """
+
 from __future__ import annotations
 
 import json
@@ -38,17 +39,27 @@ def check_episode(ep: RawEpisode) -> None:
     arrays = (("timestamps", ep.timestamps), ("states", ep.states), ("actions", ep.actions), *ep.frames.items())
     for name, arr in arrays:
         if arr is not None and len(arr) != n:
-            raise BadInput("length_mismatch", f"{ep.source_uri}: {name} has {len(arr)} rows, expected {n}",
-                           ep.source_uri, ep.source_key)
+            raise BadInput(
+                "length_mismatch",
+                f"{ep.source_uri}: {name} has {len(arr)} rows, expected {n}",
+                ep.source_uri,
+                ep.source_key,
+            )
     for name, arr in (("states", ep.states), ("actions", ep.actions)):
         if arr is not None and not np.isfinite(arr).all():
             bad = int((~np.isfinite(arr)).sum())
-            raise BadInput("non_finite", f"{ep.source_uri}: {bad} NaN/Inf value(s) in {name}", ep.source_uri,
-                           ep.source_key)
+            raise BadInput(
+                "non_finite", f"{ep.source_uri}: {bad} NaN/Inf value(s) in {name}", ep.source_uri, ep.source_key
+            )
     if ep.timestamps is not None and n > 1 and not (np.diff(ep.timestamps) > 0).all():
         i = int(np.argmax(np.diff(ep.timestamps) <= 0))
-        raise BadInput("non_monotonic_time", f"{ep.source_uri}: timestamp {i + 1} ({ep.timestamps[i + 1]:.6f}s) "
-                       f"does not increase after {ep.timestamps[i]:.6f}s", ep.source_uri, ep.source_key)
+        raise BadInput(
+            "non_monotonic_time",
+            f"{ep.source_uri}: timestamp {i + 1} ({ep.timestamps[i + 1]:.6f}s) "
+            f"does not increase after {ep.timestamps[i]:.6f}s",
+            ep.source_uri,
+            ep.source_key,
+        )
 
 
 class EpisodeWriter:
@@ -59,8 +70,8 @@ class EpisodeWriter:
         self.episodes: list[dict[str, Any]] = []
         self.steps: list[dict[str, Any]] = []
         self.frames_written = 0
-        self.videos: list[str] = []   # the MP4s this unit encoded (listed in its marker)
-        self.media: list[str] = []    # byte copies of local source videos under a remote root (ditto)
+        self.videos: list[str] = []  # the MP4s this unit encoded (listed in its marker)
+        self.media: list[str] = []  # byte copies of local source videos under a remote root (ditto)
         self._copy_media = storage.is_remote(store.root)
 
     def add(self, ep: RawEpisode) -> str:
@@ -82,26 +93,59 @@ class EpisodeWriter:
             self.frames_written += n
         for cam, ref in ep.videos.items():
             end = ref.end_s if ref.end_s is not None else float(ref.start_s + n / fps)
-            refs.append(dict(camera=cam, uri=self._placed(ref), start_s=float(ref.start_s), end_s=float(end),
-                             num_frames=n, encoded=False))
+            refs.append(
+                dict(
+                    camera=cam,
+                    uri=self._placed(ref),
+                    start_s=float(ref.start_s),
+                    end_s=float(end),
+                    num_frames=n,
+                    encoded=False,
+                )
+            )
             self.frames_written += n
-        self.episodes.append(dict(
-            dataset_id=self.spec.dataset_id, episode_id=eid, dataset_index=self.spec.index, kind=self.spec.kind,
-            source_uri=ep.source_uri, source_key=ep.source_key, split=ep.split, num_steps=n, control_hz=hz,
-            fps=fps if refs else hz, language=ep.language or "", cameras=[r["camera"] for r in refs],
-            has_state=ep.states is not None, has_action=ep.actions is not None,
-            state_dim=int(ep.states.shape[1]) if ep.states is not None else 0,
-            action_dim=int(ep.actions.shape[1]) if ep.actions is not None else 0,
-            is_terminal=bool(ep.is_terminal), videos=refs, extra_json=json.dumps(ep.extra, sort_keys=True, default=str),
-            ingest_unit=self.unit, ingest_version=__version__))
+        self.episodes.append(
+            dict(
+                dataset_id=self.spec.dataset_id,
+                episode_id=eid,
+                dataset_index=self.spec.index,
+                kind=self.spec.kind,
+                source_uri=ep.source_uri,
+                source_key=ep.source_key,
+                split=ep.split,
+                num_steps=n,
+                control_hz=hz,
+                fps=fps if refs else hz,
+                language=ep.language or "",
+                cameras=[r["camera"] for r in refs],
+                has_state=ep.states is not None,
+                has_action=ep.actions is not None,
+                state_dim=int(ep.states.shape[1]) if ep.states is not None else 0,
+                action_dim=int(ep.actions.shape[1]) if ep.actions is not None else 0,
+                is_terminal=bool(ep.is_terminal),
+                videos=refs,
+                extra_json=json.dumps(ep.extra, sort_keys=True, default=str),
+                ingest_unit=self.unit,
+                ingest_version=__version__,
+            )
+        )
         if ep.states is not None or ep.actions is not None:
             st = ep.states.astype(np.float32) if ep.states is not None else None
             ac = ep.actions.astype(np.float32) if ep.actions is not None else None
             for i in range(n):
-                self.steps.append(dict(
-                    dataset_id=self.spec.dataset_id, episode_id=eid, step_index=i, timestamp=float(ts[i]),
-                    state=st[i].tolist() if st is not None else None, action=ac[i].tolist() if ac is not None else None,
-                    is_first=i == 0, is_last=i == n - 1, is_terminal=bool(ep.is_terminal and i == n - 1)))
+                self.steps.append(
+                    dict(
+                        dataset_id=self.spec.dataset_id,
+                        episode_id=eid,
+                        step_index=i,
+                        timestamp=float(ts[i]),
+                        state=st[i].tolist() if st is not None else None,
+                        action=ac[i].tolist() if ac is not None else None,
+                        is_first=i == 0,
+                        is_last=i == n - 1,
+                        is_terminal=bool(ep.is_terminal and i == n - 1),
+                    )
+                )
         return eid
 
     def _placed(self, ref: VideoRef) -> str:

@@ -15,6 +15,7 @@ sample), ``decode`` (CPU decode tasks, window plans), ``infer`` (``IdmActor`` / 
 pruning), ``job`` (the Ray Data pipeline). This package is light to import: torch, Ray and the model load
 with ``job``. Stage: ``pipeline.stages.label``; command: ``pipeline.cli.label``.
 """
+
 from pipeline.labeling.labelset import label_files, quarantine_files
 from pipeline.labeling.manifest import expand_codes
 from pipeline.labeling.manifest import read as open_manifest

@@ -14,6 +14,7 @@ The hash (``checkpoint.hash`` in the manifest) = sha256 over the bytes of ``mode
 followed by the canonical JSON (sorted keys, no spaces) of ``model_config.json``'s ``config``: the same
 files give the same hash wherever they are stored.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -56,17 +57,17 @@ def checkpoint_hash(uri: str | Path) -> str:
 class LoadedCheckpoint:
     """A checkpoint as the driver loaded it."""
 
-    uri: str               # as given
-    path: str              # the folder holding model_config.json (the given one or its lam/), as a URI if remote
+    uri: str  # as given
+    path: str  # the folder holding model_config.json (the given one or its lam/), as a URI if remote
     hash: str
-    meta: dict[str, Any]   # model_config.json
+    meta: dict[str, Any]  # model_config.json
     model: LatentActionModel
 
 
 def _fail(uri: str, local: str, exc: BaseException) -> VillaxError:
     msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
     if local != uri:
-        msg = msg.replace(local, uri.rstrip("/"))   # name the URI, not the temporary copy
+        msg = msg.replace(local, uri.rstrip("/"))  # name the URI, not the temporary copy
     return VillaxError(f"checkpoint {uri}: does not load as a villa-X LAM: {msg}")
 
 
@@ -83,7 +84,7 @@ def load(uri: str) -> LoadedCheckpoint:
             except (CheckpointError, OSError, ValueError) as exc:
                 raise _fail(uri, local, exc) from None
             rel = os.path.relpath(d, local)
-    except FileNotFoundError as exc:   # a remote folder that does not exist (or is empty)
+    except FileNotFoundError as exc:  # a remote folder that does not exist (or is empty)
         raise _fail(uri, uri, exc) from None
     if storage.is_remote(uri):
         path = uri.rstrip("/") if rel == "." else storage.join(uri, rel)
@@ -99,7 +100,7 @@ class CheckpointSource:
 
     uri: str
     hash: str
-    files: Any = None   # ray.ObjectRef | None
+    files: Any = None  # ray.ObjectRef | None
 
     @classmethod
     def for_actors(cls, ckpt: LoadedCheckpoint) -> CheckpointSource:
@@ -130,6 +131,8 @@ def load_for_actor(source: CheckpointSource | str) -> LatentActionModel:
         model = LatentActionModel.from_pretrained(d)
         here = hash_folder(d) if isinstance(source, CheckpointSource) else None
     if here is not None and here != source.hash:
-        raise VillaxError(f"checkpoint {source.uri}: changed during the run (hash {here[:12]}... on this worker, "
-                          f"{source.hash[:12]}... in the driver); rerun the job")
+        raise VillaxError(
+            f"checkpoint {source.uri}: changed during the run (hash {here[:12]}... on this worker, "
+            f"{source.hash[:12]}... in the driver); rerun the job"
+        )
     return model

@@ -22,6 +22,7 @@ labeled + quarantined. A video that cannot be *fetched* (the object store or the
 the storage layer's retries) is not bad data: the task raises :class:`DecodeStorageError`, naming the
 unit and the object, and the job fails; a rerun after the outage redoes the unit.
 """
+
 from __future__ import annotations
 
 import pickle
@@ -41,21 +42,29 @@ from pipeline.labeling.plan import DecodeJob, LabelSequence, is_check_sample
 from villax_models.idm_windows import IdmWindow, idm_window_plan
 from villax_models.lam.preprocess import resize
 
-ROW_SCHEMA = pa.schema([
-    ("dataset_id", pa.string()), ("unit_id", pa.string()), ("episode_id", pa.string()),
-    ("segment_index", pa.int32()), ("phase", pa.int32()), ("stride", pa.int32()),
-    ("t0", pa.int64()),              # step of the sequence's first frame (segment start + phase)
-    ("lo", pa.int32()),              # sequence-local index of the chunk's first frame
-    ("n_frames", pa.int32()),        # frames in this chunk
-    ("seq_frames", pa.int32()),      # frames in the whole sequence
-    ("resolution", pa.int32()),
-    ("frames", pa.large_binary()),   # uint8 [n_frames, 3, res, res], C order
-    ("windows", pa.list_(pa.int32())),  # flat (start_local, length, keep_from, first_transition) per window
-    ("check", pa.bool_()),           # also run the exact plan and report agreement (fast mode)
-    ("transitions", pa.int64()),     # rows this chunk yields (or loses, when bad)
-    ("status", pa.string()),         # "ok" | "bad"
-    ("reason", pa.string()), ("message", pa.string()), ("source_uri", pa.string()),
-])
+ROW_SCHEMA = pa.schema(
+    [
+        ("dataset_id", pa.string()),
+        ("unit_id", pa.string()),
+        ("episode_id", pa.string()),
+        ("segment_index", pa.int32()),
+        ("phase", pa.int32()),
+        ("stride", pa.int32()),
+        ("t0", pa.int64()),  # step of the sequence's first frame (segment start + phase)
+        ("lo", pa.int32()),  # sequence-local index of the chunk's first frame
+        ("n_frames", pa.int32()),  # frames in this chunk
+        ("seq_frames", pa.int32()),  # frames in the whole sequence
+        ("resolution", pa.int32()),
+        ("frames", pa.large_binary()),  # uint8 [n_frames, 3, res, res], C order
+        ("windows", pa.list_(pa.int32())),  # flat (start_local, length, keep_from, first_transition) per window
+        ("check", pa.bool_()),  # also run the exact plan and report agreement (fast mode)
+        ("transitions", pa.int64()),  # rows this chunk yields (or loses, when bad)
+        ("status", pa.string()),  # "ok" | "bad"
+        ("reason", pa.string()),
+        ("message", pa.string()),
+        ("source_uri", pa.string()),
+    ]
+)
 
 
 def fast_window_plan(n: int, d_t: int) -> list[IdmWindow]:
@@ -127,27 +136,71 @@ class _Pending:
 
 
 def _row(dataset_id: str, resolution: int, unit_id: str, seq: LabelSequence, **kw: Any) -> dict[str, Any]:
-    base = dict(dataset_id=dataset_id, unit_id=unit_id, episode_id=seq.episode_id,
-                segment_index=seq.segment_index, phase=seq.phase, stride=seq.stride, t0=seq.start + seq.phase,
-                lo=0, n_frames=0, seq_frames=seq.n_frames, resolution=resolution, frames=b"", windows=[],
-                check=False, transitions=seq.transitions, status="ok", reason="", message="", source_uri="")
+    base = dict(
+        dataset_id=dataset_id,
+        unit_id=unit_id,
+        episode_id=seq.episode_id,
+        segment_index=seq.segment_index,
+        phase=seq.phase,
+        stride=seq.stride,
+        t0=seq.start + seq.phase,
+        lo=0,
+        n_frames=0,
+        seq_frames=seq.n_frames,
+        resolution=resolution,
+        frames=b"",
+        windows=[],
+        check=False,
+        transitions=seq.transitions,
+        status="ok",
+        reason="",
+        message="",
+        source_uri="",
+    )
     base.update(kw)
     return base
 
 
-def chunk_row(dataset_id: str, unit_id: str, seq: LabelSequence, lo: int, hi: int, wins: list[IdmWindow],
-              frames: np.ndarray, check: bool = False, uri: str = "") -> dict[str, Any]:
+def chunk_row(
+    dataset_id: str,
+    unit_id: str,
+    seq: LabelSequence,
+    lo: int,
+    hi: int,
+    wins: list[IdmWindow],
+    frames: np.ndarray,
+    check: bool = False,
+    uri: str = "",
+) -> dict[str, Any]:
     """The row for frames [lo, hi) of a sequence (``frames``: uint8 [hi-lo, 3, res, res]) and its windows."""
     if frames.shape[0] != hi - lo or frames.dtype != np.uint8:
         raise ValueError(f"chunk [{lo}, {hi}) needs uint8 [{hi - lo}, 3, res, res] frames, got {frames.shape}")
     flat = [v for w in wins for v in (w.start - lo, w.length, w.keep_from, w.first_transition)]
-    return _row(dataset_id, int(frames.shape[-1]), unit_id, seq, lo=lo, n_frames=hi - lo,
-                frames=np.ascontiguousarray(frames).tobytes(), windows=flat, check=check,
-                transitions=sum(w.count for w in wins), source_uri=uri)
+    return _row(
+        dataset_id,
+        int(frames.shape[-1]),
+        unit_id,
+        seq,
+        lo=lo,
+        n_frames=hi - lo,
+        frames=np.ascontiguousarray(frames).tobytes(),
+        windows=flat,
+        check=check,
+        transitions=sum(w.count for w in wins),
+        source_uri=uri,
+    )
 
 
-def rows_from_frames(dataset_id: str, unit_id: str, seq: LabelSequence, frames: np.ndarray, mode: str, d_t: int,
-                     max_chunk_frames: int = 256, check: bool = False) -> list[dict[str, Any]]:
+def rows_from_frames(
+    dataset_id: str,
+    unit_id: str,
+    seq: LabelSequence,
+    frames: np.ndarray,
+    mode: str,
+    d_t: int,
+    max_chunk_frames: int = 256,
+    check: bool = False,
+) -> list[dict[str, Any]]:
     """Rows for a sequence already decoded at model resolution (uint8 [n, 3, res, res]): tests, benchmarks."""
     plan = window_plan(mode, seq.n_frames, d_t)
     chunks = [(0, seq.n_frames, plan)] if check else chunk_plan(plan, max_chunk_frames)
@@ -155,8 +208,19 @@ def rows_from_frames(dataset_id: str, unit_id: str, seq: LabelSequence, frames: 
 
 
 def _bad_rows(job: DecodeJob, seqs: list[tuple[str, LabelSequence]], bad: BadInput, uri: str) -> list[dict]:
-    return [_row(job.dataset_id, job.resolution, uid, s, status="bad", reason=bad.reason, message=bad.message,
-                 source_uri=bad.path or uri) for uid, s in seqs]
+    return [
+        _row(
+            job.dataset_id,
+            job.resolution,
+            uid,
+            s,
+            status="bad",
+            reason=bad.reason,
+            message=bad.message,
+            source_uri=bad.path or uri,
+        )
+        for uid, s in seqs
+    ]
 
 
 def resize_frame(frame: np.ndarray, res: int) -> np.ndarray:
@@ -178,8 +242,9 @@ def _unit_keys(job: DecodeJob, seqs: list[tuple[str, LabelSequence]]) -> str:
     return ", ".join(u.key for u in job.units if u.unit_id in ids)
 
 
-def iter_job_rows(job: DecodeJob, mode: str, d_t: int, max_chunk_frames: int = 256,
-                  check_fraction: float = 0.0) -> Iterator[dict[str, Any]]:
+def iter_job_rows(
+    job: DecodeJob, mode: str, d_t: int, max_chunk_frames: int = 256, check_fraction: float = 0.0
+) -> Iterator[dict[str, Any]]:
     """Rows (schema ``ROW_SCHEMA``) for every pending sequence of the job, episode by episode.
 
     Raises :class:`DecodeStorageError` when a video cannot be fetched (never a bad row)."""
@@ -188,8 +253,17 @@ def iter_job_rows(job: DecodeJob, mode: str, d_t: int, max_chunk_frames: int = 2
     for eid, seqs in sorted(_by_episode(job).items()):
         ep = job.episodes.get(eid)
         if ep is None:
-            yield from _bad_rows(job, seqs, BadInput("missing_episode", f"episode {eid} of {job.dataset_id} is "
-                                                     "in the kept segments but not in the episode store", "", eid), "")
+            yield from _bad_rows(
+                job,
+                seqs,
+                BadInput(
+                    "missing_episode",
+                    f"episode {eid} of {job.dataset_id} is in the kept segments but not in the episode store",
+                    "",
+                    eid,
+                ),
+                "",
+            )
             continue
         uri = ""
         try:
@@ -201,7 +275,7 @@ def iter_job_rows(job: DecodeJob, mode: str, d_t: int, max_chunk_frames: int = 2
             yield from _bad_rows(job, seqs, bad, uri)
             continue
         except Exception as exc:
-            if storage.is_infrastructure(exc):   # the store failed, not the video: fail the job
+            if storage.is_infrastructure(exc):  # the store failed, not the video: fail the job
                 text = str(exc) if isinstance(exc, storage.StorageError) else f"{type(exc).__name__}: {exc}"
                 raise DecodeStorageError(_unit_keys(job, seqs), uri or eid, text) from exc
             # a decoder bug must not stop a multi-day run, but it must be visible
@@ -212,13 +286,20 @@ def iter_job_rows(job: DecodeJob, mode: str, d_t: int, max_chunk_frames: int = 2
         yield from out
 
 
-def _pending(job: DecodeJob, seqs: list[tuple[str, LabelSequence]], mode: str, d_t: int, max_chunk_frames: int,
-             check_fraction: float) -> dict[int, list[tuple[_Pending, int]]]:
+def _pending(
+    job: DecodeJob,
+    seqs: list[tuple[str, LabelSequence]],
+    mode: str,
+    d_t: int,
+    max_chunk_frames: int,
+    check_fraction: float,
+) -> dict[int, list[tuple[_Pending, int]]]:
     """step -> [(pending sequence, local frame index)]: one pass over the clip feeds every sequence."""
     need: dict[int, list[tuple[_Pending, int]]] = {}
     for uid, s in seqs:
-        check = mode == "fast" and (is_check_sample(s, job.dataset_id, check_fraction)
-                                    or (check_fraction > 0 and s.key() in job.always_check))
+        check = mode == "fast" and (
+            is_check_sample(s, job.dataset_id, check_fraction) or (check_fraction > 0 and s.key() in job.always_check)
+        )
         plan = window_plan(mode, s.n_frames, d_t)
         chunks = [(0, s.n_frames, plan)] if check else chunk_plan(plan, max_chunk_frames)
         p = _Pending(uid, s, chunks, check, {})
@@ -227,8 +308,15 @@ def _pending(job: DecodeJob, seqs: list[tuple[str, LabelSequence]], mode: str, d
     return need
 
 
-def _episode_rows(job: DecodeJob, ref: dict[str, Any], seqs: list[tuple[str, LabelSequence]], mode: str, d_t: int,
-                  max_chunk_frames: int, check_fraction: float) -> list[dict[str, Any]]:
+def _episode_rows(
+    job: DecodeJob,
+    ref: dict[str, Any],
+    seqs: list[tuple[str, LabelSequence]],
+    mode: str,
+    d_t: int,
+    max_chunk_frames: int,
+    check_fraction: float,
+) -> list[dict[str, Any]]:
     """Every chunk row of one episode's sequences (BadInput when its clip cannot serve them)."""
     uri = ref["uri"]
     need = _pending(job, seqs, mode, d_t, max_chunk_frames, check_fraction)
@@ -236,8 +324,11 @@ def _episode_rows(job: DecodeJob, ref: dict[str, Any], seqs: list[tuple[str, Lab
     times = video.frame_times(uri)
     a, b = video.clip_range(times, ref["start_s"], ref["end_s"])
     if last >= min(int(ref["num_frames"]), b - a):
-        raise BadInput("frame_count_mismatch", f"{uri}: the clip has {b - a} frames ({ref['num_frames']} "
-                       f"steps) but segment step {last} is needed", uri)
+        raise BadInput(
+            "frame_count_mismatch",
+            f"{uri}: the clip has {b - a} frames ({ref['num_frames']} steps) but segment step {last} is needed",
+            uri,
+        )
     out: list[dict[str, Any]] = []
     for f0, stop, every in _passes([s for _, s in seqs], need):
         start_s = float(times[a + f0])
@@ -246,8 +337,16 @@ def _episode_rows(job: DecodeJob, ref: dict[str, Any], seqs: list[tuple[str, Lab
     return out
 
 
-def _decode_pass(job: DecodeJob, uri: str, start_s: float, end_s: float | None, f0: int, stop: int, every: int,
-                 need: dict[int, list[tuple[_Pending, int]]]) -> list[dict[str, Any]]:
+def _decode_pass(
+    job: DecodeJob,
+    uri: str,
+    start_s: float,
+    end_s: float | None,
+    f0: int,
+    stop: int,
+    every: int,
+    need: dict[int, list[tuple[_Pending, int]]],
+) -> list[dict[str, Any]]:
     """Stream steps [f0, stop) keeping every ``every``-th frame; emit each chunk as soon as its last frame is in."""
     want = [st for st in range(f0, stop, every) if st in need]
     out: list[dict[str, Any]] = []
@@ -271,8 +370,11 @@ def _decode_pass(job: DecodeJob, uri: str, start_s: float, end_s: float | None, 
             if step >= want[-1]:
                 break
     if seen != len(want):
-        raise BadInput("frame_count_mismatch", f"{uri}: decoded {seen} of the {len(want)} frames needed "
-                       f"in steps [{f0}, {stop})", uri)
+        raise BadInput(
+            "frame_count_mismatch",
+            f"{uri}: decoded {seen} of the {len(want)} frames needed in steps [{f0}, {stop})",
+            uri,
+        )
     return out
 
 
@@ -287,8 +389,15 @@ def _passes(seqs: list[LabelSequence], need: dict[int, Any]) -> list[tuple[int, 
     return [(min(need), max(need) + 1, 1)]
 
 
-def decode_batch(batch: pa.Table, mode: str, d_t: int, max_chunk_frames: int = 256, check_fraction: float = 0.0,
-                 block_bytes: int = 8 << 20, block_rows: int = 8) -> Iterator[pa.Table]:
+def decode_batch(
+    batch: pa.Table,
+    mode: str,
+    d_t: int,
+    max_chunk_frames: int = 256,
+    check_fraction: float = 0.0,
+    block_bytes: int = 8 << 20,
+    block_rows: int = 8,
+) -> Iterator[pa.Table]:
     """Ray Data UDF: a batch of pickled ``DecodeJob``s -> tables of rows, flushed every ~block_bytes or
     block_rows rows (one actor batch), so the actors start before a whole job is decoded."""
     rows: list[dict[str, Any]] = []

@@ -12,6 +12,7 @@ size of the encoder and VQ passes differs, which moves pre-VQ tokens by float ro
 can flip a code only at a near-tie of two codebook distances. On CUDA, TF32 is switched off so GPU
 labels match CPU labels to the same tolerance.
 """
+
 from __future__ import annotations
 
 import os
@@ -25,24 +26,37 @@ from pipeline.labeling.checkpoint import CheckpointSource, load_for_actor
 from villax_models.idm_windows import idm_window_plan
 from villax_models.lam.preprocess import normalize
 
-OUT_SCHEMA = pa.schema([
-    ("dataset_id", pa.string()), ("unit_id", pa.string()), ("episode_id", pa.string()),
-    ("segment_index", pa.int32()), ("phase", pa.int32()), ("stride", pa.int32()),
-    ("status", pa.string()), ("reason", pa.string()), ("message", pa.string()), ("source_uri", pa.string()),
-    ("transitions", pa.int64()),
-    ("t", pa.list_(pa.int64())),               # step of each labelled frame (t_next = t + stride)
-    ("codes", pa.list_(pa.int16())),           # flat [transitions * n]
-    ("code_vectors", pa.list_(pa.float32())),  # flat [transitions * n * d] post-VQ, or null
-    ("tokens", pa.list_(pa.float32())),        # flat [transitions * n * d] pre-VQ, or null
-    # fast-mode agreement with exact mode on this chunk (zeros when not checked)
-    ("chk_transitions", pa.int64()), ("chk_transitions_agree", pa.int64()),
-    ("chk_tokens", pa.int64()), ("chk_tokens_agree", pa.int64()),
-    ("chk_ctx_transitions", pa.int64()), ("chk_ctx_transitions_agree", pa.int64()),
-])
+OUT_SCHEMA = pa.schema(
+    [
+        ("dataset_id", pa.string()),
+        ("unit_id", pa.string()),
+        ("episode_id", pa.string()),
+        ("segment_index", pa.int32()),
+        ("phase", pa.int32()),
+        ("stride", pa.int32()),
+        ("status", pa.string()),
+        ("reason", pa.string()),
+        ("message", pa.string()),
+        ("source_uri", pa.string()),
+        ("transitions", pa.int64()),
+        ("t", pa.list_(pa.int64())),  # step of each labelled frame (t_next = t + stride)
+        ("codes", pa.list_(pa.int16())),  # flat [transitions * n]
+        ("code_vectors", pa.list_(pa.float32())),  # flat [transitions * n * d] post-VQ, or null
+        ("tokens", pa.list_(pa.float32())),  # flat [transitions * n * d] pre-VQ, or null
+        # fast-mode agreement with exact mode on this chunk (zeros when not checked)
+        ("chk_transitions", pa.int64()),
+        ("chk_transitions_agree", pa.int64()),
+        ("chk_tokens", pa.int64()),
+        ("chk_tokens_agree", pa.int64()),
+        ("chk_ctx_transitions", pa.int64()),
+        ("chk_ctx_transitions_agree", pa.int64()),
+    ]
+)
 
 
-def _list_array(values: np.ndarray, lengths: list[int], typ: pa.DataType,
-                null_mask: list[bool] | None = None) -> pa.Array:
+def _list_array(
+    values: np.ndarray, lengths: list[int], typ: pa.DataType, null_mask: list[bool] | None = None
+) -> pa.Array:
     offsets = np.zeros(len(lengths) + 1, np.int32)
     np.cumsum(lengths, out=offsets[1:])
     mask = pa.array(null_mask) if null_mask is not None and any(null_mask) else None
@@ -52,8 +66,16 @@ def _list_array(values: np.ndarray, lengths: list[int], typ: pa.DataType,
 class IdmLabeler:
     """The model side of labelling, usable without Ray (tests, benchmarks): ``label(table) -> table``."""
 
-    def __init__(self, checkpoint: CheckpointSource | str, *, window_batch: int = 64, store_vectors: bool = False,
-                 store_tokens: bool = False, num_threads: int | None = None, device: str | None = None):
+    def __init__(
+        self,
+        checkpoint: CheckpointSource | str,
+        *,
+        window_batch: int = 64,
+        store_vectors: bool = False,
+        store_tokens: bool = False,
+        num_threads: int | None = None,
+        device: str | None = None,
+    ):
         """``checkpoint``: a local folder or URI, or the driver's :class:`CheckpointSource` (loaded here, on
         this worker's node: see :mod:`pipeline.labeling.checkpoint`)."""
         if num_threads:
@@ -79,8 +101,8 @@ class IdmLabeler:
             by_len.setdefault(length, []).append(i)
         for length, idx in by_len.items():
             for k in range(0, len(idx), self.window_batch):
-                part = idx[k:k + self.window_batch]
-                clips = torch.stack([items[i][0][items[i][1]:items[i][1] + length] for i in part])
+                part = idx[k : k + self.window_batch]
+                clips = torch.stack([items[i][0][items[i][1] : items[i][1] + length] for i in part])
                 tok = self.model.idm_windows(clips, preprocessed=True)["tokens"]  # [B, L-1, 1, n*d]
                 for j, i in enumerate(part):
                     outs[i] = tok[j]
@@ -100,7 +122,7 @@ class IdmLabeler:
             arr = np.frombuffer(r["frames"], np.uint8).reshape(r["n_frames"], cfg.in_channels, res, res)
             x = normalize(torch.from_numpy(arr.copy()).to(self.device))
             w = r["windows"]
-            wins = [tuple(w[k:k + 4]) for k in range(0, len(w), 4)]
+            wins = [tuple(w[k : k + 4]) for k in range(0, len(w), 4)]
             pieces = []
             for start, length, keep, _first_transition in wins:
                 items.append((x, start, length))
@@ -125,7 +147,7 @@ class IdmLabeler:
         off = 0
         for (r_i, kind, _), a in zip(jobs, assembled):
             m = a.shape[0]
-            per_row[(r_i, kind)] = (idx[off:off + m], vq[off:off + m], tokens[off:off + m])
+            per_row[(r_i, kind)] = (idx[off : off + m], vq[off : off + m], tokens[off : off + m])
             off += m
         return self._output(rows, per_row, res_n, dim)
 
@@ -135,16 +157,28 @@ class IdmLabeler:
         vec_vals, vec_len, tok_vals, tok_len, nulls = [], [], [], [], []
         d_t = self.cfg.d_t
         for r_i, r in enumerate(rows):
-            for k in ("dataset_id", "unit_id", "episode_id", "segment_index", "phase", "stride", "status", "reason",
-                      "message", "source_uri", "transitions"):
+            for k in (
+                "dataset_id",
+                "unit_id",
+                "episode_id",
+                "segment_index",
+                "phase",
+                "stride",
+                "status",
+                "reason",
+                "message",
+                "source_uri",
+                "transitions",
+            ):
                 cols[k].append(r[k])
             chk = [0] * 6
             if r["status"] == "ok":
                 codes, vecs, toks = per_row[(r_i, "main")]
                 m = codes.shape[0]
                 if m != r["transitions"]:
-                    raise AssertionError(f"chunk of {r['episode_id']} yielded {m} transitions, "
-                                         f"expected {r['transitions']}")
+                    raise AssertionError(
+                        f"chunk of {r['episode_id']} yielded {m} transitions, expected {r['transitions']}"
+                    )
                 w = r["windows"]
                 first = w[3]  # the chunk's first transition (sequence index): its first window's
                 j = np.arange(first, first + m, dtype=np.int64)
@@ -160,29 +194,49 @@ class IdmLabeler:
                 nulls.append(False)
                 if (r_i, "check") in per_row:
                     ref = per_row[(r_i, "check")][0]
-                    same_tok = (ref == codes)
+                    same_tok = ref == codes
                     same_tr = same_tok.all(dim=1)
                     ctx = j >= d_t - 1
-                    chk = [m, int(same_tr.sum()), m * n, int(same_tok.sum()), int(ctx.sum()),
-                           int(same_tr.cpu().numpy()[ctx].sum())]
+                    chk = [
+                        m,
+                        int(same_tr.sum()),
+                        m * n,
+                        int(same_tok.sum()),
+                        int(ctx.sum()),
+                        int(same_tr.cpu().numpy()[ctx].sum()),
+                    ]
             else:
                 for lst, ln in ((t_vals, t_len), (code_vals, code_len), (vec_vals, vec_len), (tok_vals, tok_len)):
                     lst.append(np.zeros(0))
                     ln.append(0)
                 nulls.append(True)
-            for name, v in zip(("chk_transitions", "chk_transitions_agree", "chk_tokens", "chk_tokens_agree",
-                                "chk_ctx_transitions", "chk_ctx_transitions_agree"), chk):
+            for name, v in zip(
+                (
+                    "chk_transitions",
+                    "chk_transitions_agree",
+                    "chk_tokens",
+                    "chk_tokens_agree",
+                    "chk_ctx_transitions",
+                    "chk_ctx_transitions_agree",
+                ),
+                chk,
+            ):
                 cols[name].append(v)
         cat = lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt)  # noqa: E731
-        arrays = {k: pa.array(v, type=OUT_SCHEMA.field(k).type) for k, v in cols.items()
-                  if k not in ("t", "codes", "code_vectors", "tokens")}
+        arrays = {
+            k: pa.array(v, type=OUT_SCHEMA.field(k).type)
+            for k, v in cols.items()
+            if k not in ("t", "codes", "code_vectors", "tokens")
+        }
         arrays["t"] = _list_array(cat(t_vals, np.int64), t_len, pa.int64(), nulls)
         arrays["codes"] = _list_array(cat(code_vals, np.int16), code_len, pa.int16(), nulls)
         all_null = [True] * len(rows)
-        arrays["code_vectors"] = _list_array(cat(vec_vals, np.float32), vec_len, pa.float32(),
-                                             nulls if self.store_vectors else all_null)
-        arrays["tokens"] = _list_array(cat(tok_vals, np.float32), tok_len, pa.float32(),
-                                       nulls if self.store_tokens else all_null)
+        arrays["code_vectors"] = _list_array(
+            cat(vec_vals, np.float32), vec_len, pa.float32(), nulls if self.store_vectors else all_null
+        )
+        arrays["tokens"] = _list_array(
+            cat(tok_vals, np.float32), tok_len, pa.float32(), nulls if self.store_tokens else all_null
+        )
         return pa.Table.from_arrays([arrays[f.name] for f in OUT_SCHEMA], schema=OUT_SCHEMA)
 
 

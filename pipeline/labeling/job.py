@@ -17,6 +17,7 @@ when the store itself is a local folder on a cluster of several nodes. A storage
 storage layer's retries) anywhere fails the job with :class:`~pipeline.engine.UnitFailed` naming the unit
 and the object; nothing is quarantined for it, and a rerun redoes exactly the units without a marker.
 """
+
 from __future__ import annotations
 
 import pickle
@@ -58,10 +59,10 @@ class LabelWork:
     """The plan of one run: every dataset's plan, the markers of reused units, what is left to do."""
 
     plans: dict[str, LabelPlan] = field(default_factory=dict)
-    done: dict[str, dict[str, Any]] = field(default_factory=dict)   # unit id -> marker
+    done: dict[str, dict[str, Any]] = field(default_factory=dict)  # unit id -> marker
     pending: list[LabelUnit] = field(default_factory=list)
     jobs: list[DecodeJob] = field(default_factory=list)
-    stale: dict[str, int] = field(default_factory=dict)             # dataset -> units pruned
+    stale: dict[str, int] = field(default_factory=dict)  # dataset -> units pruned
 
 
 @dataclass
@@ -78,7 +79,7 @@ def run_label(cfg: Any, ctx: RunContext) -> StageResult:
     ckpt = checkpoint.load(cfg.checkpoint)
     man = open_label_set(cfg, ckpt)
     lam = ckpt.model.config
-    ckpt.model = None   # the driver needs only its config from here on; the actors load their own
+    ckpt.model = None  # the driver needs only its config from here on; the actors load their own
     work = plan_work(cfg, ctx, ckpt.hash, lam)
     run = execute(cfg, ctx, lam, ckpt, work) if work.jobs else RunStats()
     work.done.update(run.markers)
@@ -104,21 +105,32 @@ def plan_work(cfg: Any, ctx: RunContext, ckpt_hash: str, lam: Any) -> LabelWork:
     registry = ctx.registry()
     datasets = list(cfg.datasets) if cfg.datasets else quality.datasets(cfg.root)
     if not datasets:
-        raise VillaxError(f"{cfg.root}: no dataset with a completed quality run to label "
-                          "(run the quality stage first, or name --datasets)")
+        raise VillaxError(
+            f"{cfg.root}: no dataset with a completed quality run to label "
+            "(run the quality stage first, or name --datasets)"
+        )
     store = EpisodeStore(cfg.root)
-    extra = dict(mode=cfg.mode, checkpoint=ckpt_hash, camera=cfg.camera, vectors=cfg.store_vectors,
-                 tokens=cfg.store_tokens, d_t=lam.d_t, resolution=lam.resolution)
+    extra = dict(
+        mode=cfg.mode,
+        checkpoint=ckpt_hash,
+        camera=cfg.camera,
+        vectors=cfg.store_vectors,
+        tokens=cfg.store_tokens,
+        d_t=lam.d_t,
+        resolution=lam.resolution,
+    )
     markers = labelset.ledger(cfg.root, cfg.label_set).markers()
     work = LabelWork()
     for ds in datasets:
         t = store.episodes(ds)
         eps = t.select([c for c in PLAN_EPISODE_COLUMNS if c in t.column_names]).to_pylist()
-        segs = quality.kept_segments(cfg.root, ds).select(["episode_id", "segment_index", "start_step",
-                                                           "end_step"]).to_pylist()
+        segs = (
+            quality.kept_segments(cfg.root, ds)
+            .select(["episode_id", "segment_index", "start_step", "end_step"])
+            .to_pylist()
+        )
         try:
-            plan = plan_dataset(ds, segs, eps, registry.get(ds).frame_stride, cfg.phases, cfg.episodes_per_unit,
-                                extra)
+            plan = plan_dataset(ds, segs, eps, registry.get(ds).frame_stride, cfg.phases, cfg.episodes_per_unit, extra)
         except ValueError as exc:
             raise ConfigError("label", "phases", str(exc)) from None
         work.plans[ds] = plan
@@ -174,25 +186,45 @@ def _pipeline(cfg: Any, lam: Any, source: checkpoint.CheckpointSource, jobs: lis
     decode_args, actor_args = _worker_args(cfg, jobs)
     items = [{"job": pickle.dumps(j)} for j in jobs]
     ds = ray.data.from_items(items, override_num_blocks=len(items))
-    ds = ds.map_batches(decode_batch, batch_size=1, batch_format="pyarrow", num_cpus=cfg.decode_num_cpus,
-                        compute=TaskPoolStrategy(size=decode_tasks),
-                        fn_kwargs=dict(mode=cfg.mode, d_t=lam.d_t, max_chunk_frames=cfg.max_chunk_frames,
-                                       check_fraction=cfg.agreement_fraction if cfg.mode == "fast" else 0.0,
-                                       block_rows=cfg.chunks_per_batch), **decode_args)
+    ds = ds.map_batches(
+        decode_batch,
+        batch_size=1,
+        batch_format="pyarrow",
+        num_cpus=cfg.decode_num_cpus,
+        compute=TaskPoolStrategy(size=decode_tasks),
+        fn_kwargs=dict(
+            mode=cfg.mode,
+            d_t=lam.d_t,
+            max_chunk_frames=cfg.max_chunk_frames,
+            check_fraction=cfg.agreement_fraction if cfg.mode == "fast" else 0.0,
+            block_rows=cfg.chunks_per_batch,
+        ),
+        **decode_args,
+    )
     if gpus >= 1:
         actor_args["num_gpus"] = 1
-    ds = ds.map_batches(IdmActor, batch_size=cfg.chunks_per_batch, batch_format="pyarrow",
-                        compute=ActorPoolStrategy(size=actors), num_cpus=cfg.actor_num_cpus,
-                        fn_constructor_kwargs=dict(checkpoint=source, window_batch=cfg.window_batch,
-                                                   store_vectors=cfg.store_vectors, store_tokens=cfg.store_tokens,
-                                                   num_threads=cfg.model_threads), **actor_args)
+    ds = ds.map_batches(
+        IdmActor,
+        batch_size=cfg.chunks_per_batch,
+        batch_format="pyarrow",
+        compute=ActorPoolStrategy(size=actors),
+        num_cpus=cfg.actor_num_cpus,
+        fn_constructor_kwargs=dict(
+            checkpoint=source,
+            window_batch=cfg.window_batch,
+            store_vectors=cfg.store_vectors,
+            store_tokens=cfg.store_tokens,
+            num_threads=cfg.model_threads,
+        ),
+        **actor_args,
+    )
     return ds, dict(device="cuda" if gpus >= 1 else "cpu", actors=actors, decode_tasks=decode_tasks)
 
 
 def execute(cfg: Any, ctx: RunContext, lam: Any, ckpt: checkpoint.LoadedCheckpoint, work: LabelWork) -> RunStats:
     """Stream the pending units through Ray Data and commit each as soon as all of its rows are in."""
     ctx.ensure_ray()
-    source = checkpoint.CheckpointSource.for_actors(ckpt)   # held here: its object lives while the job runs
+    source = checkpoint.CheckpointSource.for_actors(ckpt)  # held here: its object lives while the job runs
     ds, timing = _pipeline(cfg, lam, source, work.jobs)
     writer = LabelWriter(cfg.root, cfg.label_set, ckpt.hash, cfg.mode, lam.num_learned_tokens, lam.latent_dim)
     buffers = {u.unit_id: UnitBuffer(u) for u in work.pending}
@@ -223,12 +255,14 @@ def execute(cfg: Any, ctx: RunContext, lam: Any, ckpt: checkpoint.LoadedCheckpoi
             raise failure from exc
         finally:
             close = getattr(batches, "close", None)
-            if close is not None:   # stops the Ray Data executor (its tasks and actors) on a failure
+            if close is not None:  # stops the Ray Data executor (its tasks and actors) on a failure
                 close()
         stats.run_s = bar.elapsed
     if buffers:
-        raise VillaxError(f"label {cfg.label_set}: {len(buffers)} unit(s) did not receive all their rows "
-                          f"(e.g. {[buffers[u].unit.key for u in sorted(buffers)[:5]]}); rerun to redo them")
+        raise VillaxError(
+            f"label {cfg.label_set}: {len(buffers)} unit(s) did not receive all their rows "
+            f"(e.g. {[buffers[u].unit.key for u in sorted(buffers)[:5]]}); rerun to redo them"
+        )
     stats.timing = dict(timing, run_s=stats.run_s, first_output_s=first_s, first_output_rows=first_rows)
     return stats
 
@@ -270,20 +304,31 @@ def _dataset_summary(cfg: Any, plan: LabelPlan, work: LabelWork, ran: set[str]) 
     ms = [work.done[u.unit_id] for u in plan.units]
     eligible, labeled, quarantined = (sum(m["counts"][k] for m in ms) for k in ("read", "written", "quarantined"))
     if labeled + quarantined != eligible or eligible != plan.eligible:
-        raise AssertionError(f"label {plan.dataset_id}: labeled {labeled} + quarantined {quarantined} != "
-                             f"eligible {plan.eligible}")
+        raise AssertionError(
+            f"label {plan.dataset_id}: labeled {labeled} + quarantined {quarantined} != eligible {plan.eligible}"
+        )
     reasons: Counter = Counter()
     agree: Counter = Counter()
     for m in ms:
         reasons.update(m["details"].get("reasons", {}))
         agree.update({k: int((m["details"].get("agreement") or {}).get(k, 0)) for k in AGREEMENT_KEYS})
-    entry = dict(stride=plan.stride, phases=plan.phases, phases_skipped=plan.phases_skipped, segments=plan.segments,
-                 units=len(plan.units), units_run=sum(1 for u in plan.units if u.unit_id in ran), eligible=eligible,
-                 labeled=labeled, quarantined=quarantined,
-                 quarantined_episodes=sum(m["details"].get("quarantined_episodes", 0) for m in ms),
-                 quarantine_reasons=dict(reasons), not_eligible=dict(plan.not_eligible),
-                 missing_episodes=len(plan.missing_episodes), stale_parts_removed=work.stale.get(plan.dataset_id, 0),
-                 output=StoreLayout(cfg.root).label_dataset_dir(cfg.label_set, plan.dataset_id))
+    entry = dict(
+        stride=plan.stride,
+        phases=plan.phases,
+        phases_skipped=plan.phases_skipped,
+        segments=plan.segments,
+        units=len(plan.units),
+        units_run=sum(1 for u in plan.units if u.unit_id in ran),
+        eligible=eligible,
+        labeled=labeled,
+        quarantined=quarantined,
+        quarantined_episodes=sum(m["details"].get("quarantined_episodes", 0) for m in ms),
+        quarantine_reasons=dict(reasons),
+        not_eligible=dict(plan.not_eligible),
+        missing_episodes=len(plan.missing_episodes),
+        stale_parts_removed=work.stale.get(plan.dataset_id, 0),
+        output=StoreLayout(cfg.root).label_dataset_dir(cfg.label_set, plan.dataset_id),
+    )
     return entry, agree
 
 
@@ -300,30 +345,53 @@ def _result(cfg: Any, work: LabelWork, ckpt_hash: str, run: RunStats, wall: floa
     count_in, count_out, count_q = (sum(p[k] for p in per.values()) for k in ("eligible", "labeled", "quarantined"))
     layout = StoreLayout(cfg.root)
     details: dict[str, Any] = dict(
-        label_set=cfg.label_set, mode=cfg.mode, checkpoint=cfg.checkpoint, checkpoint_hash=ckpt_hash,
-        output=layout.label_set_dir(cfg.label_set), manifest=layout.label_manifest(cfg.label_set),
-        datasets=per, frames_eligible=count_in, frames_labeled=count_out, frames_quarantined=count_q,
-        reconciles=count_in == count_out + count_q, not_eligible=dict(not_eligible),
-        quarantine_reasons=dict(reasons), rows_this_run=run.rows, run_s=round(run.run_s, 3), wall_s=round(wall, 3),
-        rows_per_s=round(run.rows / run.run_s, 3) if run.run_s else None, device=run.timing.get("device"),
-        units=sum(len(p.units) for p in work.plans.values()), units_run=sum(p["units_run"] for p in per.values()),
-        timing=_steady(run.timing, run.rows))
+        label_set=cfg.label_set,
+        mode=cfg.mode,
+        checkpoint=cfg.checkpoint,
+        checkpoint_hash=ckpt_hash,
+        output=layout.label_set_dir(cfg.label_set),
+        manifest=layout.label_manifest(cfg.label_set),
+        datasets=per,
+        frames_eligible=count_in,
+        frames_labeled=count_out,
+        frames_quarantined=count_q,
+        reconciles=count_in == count_out + count_q,
+        not_eligible=dict(not_eligible),
+        quarantine_reasons=dict(reasons),
+        rows_this_run=run.rows,
+        run_s=round(run.run_s, 3),
+        wall_s=round(wall, 3),
+        rows_per_s=round(run.rows / run.run_s, 3) if run.run_s else None,
+        device=run.timing.get("device"),
+        units=sum(len(p.units) for p in work.plans.values()),
+        units_run=sum(p["units_run"] for p in per.values()),
+        timing=_steady(run.timing, run.rows),
+    )
     if cfg.mode == "fast":
         details["agreement"] = _agreement(dict(agree), cfg.agreement_fraction)
-    return StageResult(count_in=count_in, count_out=count_out, count_quarantined=count_q,
-                       throughput=run.rows / run.run_s if run.run_s else None, throughput_unit="frames/s",
-                       details=details)
+    return StageResult(
+        count_in=count_in,
+        count_out=count_out,
+        count_quarantined=count_q,
+        throughput=run.rows / run.run_s if run.run_s else None,
+        throughput_unit="frames/s",
+        details=details,
+    )
 
 
 def _agreement(totals: dict[str, int], fraction: float) -> dict[str, Any]:
     def rate(a: str, b: str) -> float | None:
         return round(totals[a] / totals[b], 6) if totals.get(b) else None
 
-    return dict(totals, sample_fraction=fraction, transition_agreement=rate("transitions_agree", "transitions"),
-                token_agreement=rate("tokens_agree", "tokens"),
-                ctx_transition_agreement=rate("ctx_transitions_agree", "ctx_transitions"),
-                note="fast vs exact codes on the sampled sequences; 'ctx' = transitions j >= d_t-1, the only "
-                     "ones whose windows differ (the first d_t-1 transitions use the same window in both modes)")
+    return dict(
+        totals,
+        sample_fraction=fraction,
+        transition_agreement=rate("transitions_agree", "transitions"),
+        token_agreement=rate("tokens_agree", "tokens"),
+        ctx_transition_agreement=rate("ctx_transitions_agree", "ctx_transitions"),
+        note="fast vs exact codes on the sampled sequences; 'ctx' = transitions j >= d_t-1, the only "
+        "ones whose windows differ (the first d_t-1 transitions use the same window in both modes)",
+    )
 
 
 def _steady(timing: dict[str, Any], rows: int) -> dict[str, Any]:
@@ -343,17 +411,28 @@ def _update_manifest(cfg: Any, man: dict[str, Any], work: LabelWork, result: Sta
         entry["stride"] = plan.stride
         for p in plan.phases:
             cs = [work.done[u.unit_id]["counts"] for u in plan.units if u.phase == p]
-            entry["phases"][str(p)] = dict(units=len(cs), eligible=sum(c["read"] for c in cs),
-                                           labeled=sum(c["written"] for c in cs),
-                                           quarantined=sum(c["quarantined"] for c in cs))
+            entry["phases"][str(p)] = dict(
+                units=len(cs),
+                eligible=sum(c["read"] for c in cs),
+                labeled=sum(c["written"] for c in cs),
+                quarantined=sum(c["quarantined"] for c in cs),
+            )
         ph = entry["phases"].values()
-        entry.update(eligible=sum(x["eligible"] for x in ph), labeled=sum(x["labeled"] for x in ph),
-                     quarantined=sum(x["quarantined"] for x in ph), units=sum(x["units"] for x in ph),
-                     not_eligible=dict(plan.not_eligible))
+        entry.update(
+            eligible=sum(x["eligible"] for x in ph),
+            labeled=sum(x["labeled"] for x in ph),
+            quarantined=sum(x["quarantined"] for x in ph),
+            units=sum(x["units"] for x in ph),
+            not_eligible=dict(plan.not_eligible),
+        )
     if "agreement" in result.details:
         current["agreement"] = result.details["agreement"]
     current["columns"] = dict(code_vectors=cfg.store_vectors, tokens=cfg.store_tokens)  # of the latest run
     current["updated_at"] = datetime.now(UTC).isoformat(timespec="seconds")
-    current["last_run"] = dict(rows=result.details["rows_this_run"], run_s=result.details["run_s"],
-                               rows_per_s=result.details["rows_per_s"], device=result.details["device"])
+    current["last_run"] = dict(
+        rows=result.details["rows_this_run"],
+        run_s=result.details["run_s"],
+        rows_per_s=result.details["rows_per_s"],
+        device=result.details["device"],
+    )
     manifest.write(cfg.root, cfg.label_set, current)

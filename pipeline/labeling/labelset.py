@@ -13,6 +13,7 @@ episodes, reasons, fast-mode agreement. Readers take files from the markers (:fu
 never from a listing: a part that a killed job wrote before its marker is invisible, and the rerun
 overwrites it.
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterable
@@ -22,7 +23,7 @@ from pipeline import storage
 from pipeline.engine import UnitLedger
 from pipeline.layout import StoreLayout, unit_id_of
 
-LABELS, QUARANTINE = "labels", "quarantine"   # the tables a unit's marker lists
+LABELS, QUARANTINE = "labels", "quarantine"  # the tables a unit's marker lists
 
 
 def ledger(root: str, label_set: str) -> UnitLedger:
@@ -57,8 +58,9 @@ def quarantine_files(root: str, label_set: str, datasets: Iterable[str] | None =
     return led.files(QUARANTINE, _select(led.markers(), datasets))
 
 
-def prune(root: str, label_set: str, planned: dict[str, tuple[set[str], set[int]]],
-          markers: dict[str, dict[str, Any]]) -> dict[str, int]:
+def prune(
+    root: str, label_set: str, planned: dict[str, tuple[set[str], set[int]]], markers: dict[str, dict[str, Any]]
+) -> dict[str, int]:
     """Remove units the plan no longer has, for the datasets and phases being run; returns removals per dataset.
 
     ``planned``: dataset -> (unit ids of its plan, phases being run). A committed unit of such a dataset
@@ -83,6 +85,6 @@ def prune(root: str, label_set: str, planned: dict[str, tuple[set[str], set[int]
                 continue
             storage.delete(part)
             storage.delete(layout.label_quarantine(label_set, uid))
-            storage.delete(led.marker_uri(uid))   # a marker of an older format, if any
+            storage.delete(led.marker_uri(uid))  # a marker of an older format, if any
             removed[ds] += 1
     return removed

@@ -8,6 +8,7 @@ so ``codes`` expand to vectors without loading the model), per-dataset/per-phase
 mode, the measured agreement with exact mode. Written atomically; the identity part first (before any
 label is written), the counts after each run.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,7 +24,7 @@ from pipeline.errors import VillaxError
 from pipeline.labeling.plan import LABEL_FORMAT
 from pipeline.layout import StoreLayout
 
-if TYPE_CHECKING:   # the checkpoint module loads torch; readers of a manifest need none of it
+if TYPE_CHECKING:  # the checkpoint module loads torch; readers of a manifest need none of it
     from pipeline.labeling.checkpoint import LoadedCheckpoint
 
 MANIFEST_VERSION = 1
@@ -37,8 +38,12 @@ def code_info() -> dict[str, Any]:
     out: dict[str, Any] = {"villax_pipeline": __version__, "label_format": LABEL_FORMAT}
     try:
         here = Path(__file__).resolve().parent
-        out["git_commit"] = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
-                                           timeout=5).stdout.strip() or None
+        out["git_commit"] = (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5
+            ).stdout.strip()
+            or None
+        )
     except (OSError, subprocess.SubprocessError):
         out["git_commit"] = None
     return out
@@ -75,24 +80,36 @@ def write(root: str, label_set: str, manifest: dict[str, Any]) -> None:
     storage.write_text(StoreLayout(root).label_manifest(label_set), text)
 
 
-def identity(label_set: str, ckpt: LoadedCheckpoint, mode: str, store_vectors: bool,
-             store_tokens: bool) -> dict[str, Any]:
+def identity(
+    label_set: str, ckpt: LoadedCheckpoint, mode: str, store_vectors: bool, store_tokens: bool
+) -> dict[str, Any]:
     """The part of the manifest fixed at creation: checkpoint, config, codebook, mode."""
     cfg = ckpt.model.config
     book = ckpt.model.vq.embedding.weight.detach().float().cpu().numpy()
     return dict(
-        manifest_version=MANIFEST_VERSION, label_set=label_set, mode=mode,
-        checkpoint=dict(path=ckpt.path, hash=ckpt.hash, architecture=ckpt.meta.get("architecture"),
-                        version=ckpt.meta.get("version"), description=ckpt.meta.get("description", "")),
+        manifest_version=MANIFEST_VERSION,
+        label_set=label_set,
+        mode=mode,
+        checkpoint=dict(
+            path=ckpt.path,
+            hash=ckpt.hash,
+            architecture=ckpt.meta.get("architecture"),
+            version=ckpt.meta.get("version"),
+            description=ckpt.meta.get("description", ""),
+        ),
         lam_config=cfg.model_dump(mode="json"),
-        n_tokens=cfg.num_learned_tokens, code_dim=cfg.action_latent_dim, d_t=cfg.d_t,
-        codebook=dict(n_codes=int(book.shape[0]), dim=int(book.shape[1]),
-                      vectors=[[float(v) for v in row] for row in book]),
+        n_tokens=cfg.num_learned_tokens,
+        code_dim=cfg.action_latent_dim,
+        d_t=cfg.d_t,
+        codebook=dict(
+            n_codes=int(book.shape[0]), dim=int(book.shape[1]), vectors=[[float(v) for v in row] for row in book]
+        ),
         schema=dict(id="latent_label", version=schema.load("latent_label").version),
         columns=dict(code_vectors=store_vectors, tokens=store_tokens),
         code_version=code_info(),
         created_at=datetime.now(UTC).isoformat(timespec="seconds"),
-        datasets={}, agreement=None,
+        datasets={},
+        agreement=None,
     )
 
 
@@ -103,10 +120,13 @@ def check_compatible(existing: dict[str, Any], ckpt_hash: str, mode: str, root: 
         raise LabelSetMismatch(
             f"{uri}: label set '{label_set}' was made by checkpoint {have[:12] if have else '?'}... "
             f"({(existing.get('checkpoint') or {}).get('path', '?')}); this checkpoint hashes to {ckpt_hash[:12]}... "
-            f"Refusing to mix labels of two models: choose another --label-set")
+            f"Refusing to mix labels of two models: choose another --label-set"
+        )
     if existing.get("mode") != mode:
-        raise LabelSetMismatch(f"{uri}: label set '{label_set}' holds mode '{existing.get('mode')}' labels; "
-                               f"refusing to add mode '{mode}' labels to it: choose another --label-set")
+        raise LabelSetMismatch(
+            f"{uri}: label set '{label_set}' holds mode '{existing.get('mode')}' labels; "
+            f"refusing to add mode '{mode}' labels to it: choose another --label-set"
+        )
 
 
 def codebook(manifest: dict[str, Any]) -> np.ndarray:

@@ -19,6 +19,7 @@ Agreement sample (fast mode). A deterministic score per sequence (:func:`check_s
 sequences that are also run in exact mode: those below ``agreement_fraction``, plus the dataset's
 lowest-scoring one (:func:`first_check_key`), so even a small run reports an agreement.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -151,14 +152,21 @@ def unit_id_for(dataset_id: str, group: str, phase: int) -> str:
 
 
 def _fingerprint(unit: LabelUnit, extra: dict[str, Any]) -> str:
-    return fingerprint(LABEL_FORMAT, unit.dataset_id, unit.group, unit.phase, unit.stride,
-                       [(s.episode_id, s.segment_index, s.start, s.end) for s in unit.sequences], extra)
+    return fingerprint(
+        LABEL_FORMAT,
+        unit.dataset_id,
+        unit.group,
+        unit.phase,
+        unit.stride,
+        [(s.episode_id, s.segment_index, s.start, s.end) for s in unit.sequences],
+        extra,
+    )
 
 
 def check_score(seq: LabelSequence, dataset_id: str) -> float:
     """A deterministic uniform [0, 1) score per sequence: the agreement sample is the lowest scores."""
     h = hashlib.sha1(f"{dataset_id}|{seq.episode_id}|{seq.segment_index}|{seq.phase}".encode()).digest()
-    return int.from_bytes(h[:8], "little") / 2 ** 64
+    return int.from_bytes(h[:8], "little") / 2**64
 
 
 def is_check_sample(seq: LabelSequence, dataset_id: str, fraction: float) -> bool:
@@ -168,9 +176,15 @@ def is_check_sample(seq: LabelSequence, dataset_id: str, fraction: float) -> boo
     return fraction >= 1 or check_score(seq, dataset_id) < fraction
 
 
-def plan_dataset(dataset_id: str, segments: Iterable[dict[str, Any]], episodes: Iterable[dict[str, Any]],
-                 stride: int, phases: Phases = None, episodes_per_unit: int = 32,
-                 fingerprint_extra: dict[str, Any] | None = None) -> LabelPlan:
+def plan_dataset(
+    dataset_id: str,
+    segments: Iterable[dict[str, Any]],
+    episodes: Iterable[dict[str, Any]],
+    stride: int,
+    phases: Phases = None,
+    episodes_per_unit: int = 32,
+    fingerprint_extra: dict[str, Any] | None = None,
+) -> LabelPlan:
     """Plan one dataset. ``segments``: rows of schema segment; ``episodes``: rows of schema episode
     (at least episode_id and ingest_unit). Deterministic: same inputs, same units in the same order."""
     if stride < 1:
@@ -191,7 +205,7 @@ def plan_dataset(dataset_id: str, segments: Iterable[dict[str, Any]], episodes: 
     for iu in sorted(by_iu):
         eids = sorted(by_iu[iu])
         for k in range(0, len(eids), episodes_per_unit):
-            groups[f"{iu}#{k // episodes_per_unit}"] = eids[k:k + episodes_per_unit]
+            groups[f"{iu}#{k // episodes_per_unit}"] = eids[k : k + episodes_per_unit]
     not_eligible: Counter = Counter()
     units: list[LabelUnit] = []
     for group, eids in groups.items():
@@ -199,8 +213,9 @@ def plan_dataset(dataset_id: str, segments: Iterable[dict[str, Any]], episodes: 
             seqs = []
             for eid in eids:
                 for s in sorted(segs_by_ep[eid], key=lambda r: r["segment_index"]):
-                    seq = LabelSequence(eid, int(s["segment_index"]), int(s["start_step"]), int(s["end_step"]),
-                                        phase, stride)
+                    seq = LabelSequence(
+                        eid, int(s["segment_index"]), int(s["start_step"]), int(s["end_step"]), phase, stride
+                    )
                     if seq.transitions == 0:
                         not_eligible[NOT_ELIGIBLE_SHORT] += 1
                         continue
@@ -213,8 +228,14 @@ def plan_dataset(dataset_id: str, segments: Iterable[dict[str, Any]], episodes: 
     return LabelPlan(dataset_id, stride, use, skipped, units, groups, n_segments, not_eligible, missing)
 
 
-def decode_jobs(plan: LabelPlan, units: Sequence[LabelUnit], episodes: dict[str, dict[str, Any]],
-                camera: str | None, resolution: int, always_check: frozenset = frozenset()) -> list[DecodeJob]:
+def decode_jobs(
+    plan: LabelPlan,
+    units: Sequence[LabelUnit],
+    episodes: dict[str, dict[str, Any]],
+    camera: str | None,
+    resolution: int,
+    always_check: frozenset = frozenset(),
+) -> list[DecodeJob]:
     """Group the pending ``units`` of a plan into one decode job per episode group (plan order)."""
     by_group: dict[str, list[LabelUnit]] = {}
     for u in units:
@@ -224,8 +245,17 @@ def decode_jobs(plan: LabelPlan, units: Sequence[LabelUnit], episodes: dict[str,
         if group not in by_group:
             continue
         eids = sorted({e for u in by_group[group] for e in u.episodes})
-        jobs.append(DecodeJob(plan.dataset_id, group, camera, resolution,
-                              {e: _slim(episodes.get(e)) for e in eids}, by_group[group], always_check))
+        jobs.append(
+            DecodeJob(
+                plan.dataset_id,
+                group,
+                camera,
+                resolution,
+                {e: _slim(episodes.get(e)) for e in eids},
+                by_group[group],
+                always_check,
+            )
+        )
     return jobs
 
 

@@ -7,6 +7,7 @@ whose fingerprint differs is redone on the next run and overwrites its own part 
 unit id), so a kill at any point leaves no visible duplicate and, after a rerun, no gap. ``LabelWriter``
 re-reads the manifest before the first commit and refuses a set made by another checkpoint.
 """
+
 from __future__ import annotations
 
 import os
@@ -25,8 +26,14 @@ from pipeline.layout import StoreLayout
 
 # Test hook: seconds to sleep between a unit's part and its marker (the kill test lands a SIGKILL there).
 COMMIT_DELAY_ENV = "VILLAX_LABEL_COMMIT_DELAY_S"
-AGREEMENT_KEYS = ("transitions", "transitions_agree", "tokens", "tokens_agree", "ctx_transitions",
-                  "ctx_transitions_agree")
+AGREEMENT_KEYS = (
+    "transitions",
+    "transitions_agree",
+    "tokens",
+    "tokens_agree",
+    "ctx_transitions",
+    "ctx_transitions_agree",
+)
 
 
 def _list(values: np.ndarray, width: int, typ: pa.DataType) -> pa.Array:
@@ -56,15 +63,29 @@ class UnitBuffer:
                 ok_n += r["transitions"]
             else:
                 self.quarantined += r["transitions"]
-                self.bad.setdefault(r["episode_id"], dict(
-                    dataset_id=self.unit.dataset_id, stage="label", unit=self.unit.unit_id,
-                    source_uri=r["source_uri"] or "", episode=r["episode_id"], reason=r["reason"],
-                    message=r["message"]))
+                self.bad.setdefault(
+                    r["episode_id"],
+                    dict(
+                        dataset_id=self.unit.dataset_id,
+                        stage="label",
+                        unit=self.unit.unit_id,
+                        source_uri=r["source_uri"] or "",
+                        episode=r["episode_id"],
+                        reason=r["reason"],
+                        message=r["message"],
+                    ),
+                )
         ok = rows.filter(pc.equal(rows["status"], "ok"))
         if len(ok):
             self.parts.append(ok)
-        chk_cols = ["chk_transitions", "chk_transitions_agree", "chk_tokens", "chk_tokens_agree",
-                    "chk_ctx_transitions", "chk_ctx_transitions_agree"]
+        chk_cols = [
+            "chk_transitions",
+            "chk_transitions_agree",
+            "chk_tokens",
+            "chk_tokens_agree",
+            "chk_ctx_transitions",
+            "chk_ctx_transitions_agree",
+        ]
         self.chk += np.array([pc.sum(rows[c]).as_py() or 0 for c in chk_cols], np.int64)
         return n, ok_n
 
@@ -89,7 +110,8 @@ def label_table(buf: UnitBuffer, label_set: str, ckpt_hash: str, n_tokens: int, 
         dataset_id=pa.array([unit.dataset_id] * total, pa.string()),
         episode_id=pc.take(out["episode_id"], pa.array(rep)),
         segment_index=pc.take(out["segment_index"], pa.array(rep)),
-        t=pa.array(t), t_next=pa.array(t + stride),
+        t=pa.array(t),
+        t_next=pa.array(t + stride),
         stride=pa.array(stride.astype(np.int32)),
         phase=pc.take(out["phase"], pa.array(rep)),
         codes=_list(np.asarray(pc.list_flatten(out["codes"]).to_numpy(), np.int16), n_tokens, pa.int16()),
@@ -118,8 +140,9 @@ class LabelWriter:
     def _check_owner(self) -> None:
         m = manifest.read(self.root, self.label_set)
         if m is None:
-            raise RuntimeError(f"{self.layout.label_manifest(self.label_set)}: missing; the manifest is written "
-                               "before any label")
+            raise RuntimeError(
+                f"{self.layout.label_manifest(self.label_set)}: missing; the manifest is written before any label"
+            )
         manifest.check_compatible(m, self.ckpt_hash, self.mode, self.root, self.label_set)
         self._checked = True
 
@@ -147,16 +170,28 @@ class LabelWriter:
             schema.write(schema.table_from_rows(qrows, "quarantine", q_uri), q_uri, "quarantine")
             files[labelset.QUARANTINE] = [q_uri]
         else:
-            storage.delete(q_uri)   # of an earlier attempt of this unit: not listed, but nobody should find it
+            storage.delete(q_uri)  # of an earlier attempt of this unit: not listed, but nobody should find it
         if self._delay:
             time.sleep(self._delay)
-        details = dict(dataset_id=unit.dataset_id, group=unit.group, phase=unit.phase, stride=unit.stride,
-                       checkpoint_hash=self.ckpt_hash, mode=self.mode, sequences=len(unit.sequences),
-                       episodes=len(unit.episodes), quarantined_episodes=len(qrows), reasons=_reasons(qrows),
-                       agreement=dict(zip(AGREEMENT_KEYS, buf.chk.tolist())))
-        return UnitOutcome(files=files, counts=Counts(read=unit.eligible, written=buf.labeled,
-                                                      quarantined=buf.quarantined),
-                           details=details, items=buf.labeled)
+        details = dict(
+            dataset_id=unit.dataset_id,
+            group=unit.group,
+            phase=unit.phase,
+            stride=unit.stride,
+            checkpoint_hash=self.ckpt_hash,
+            mode=self.mode,
+            sequences=len(unit.sequences),
+            episodes=len(unit.episodes),
+            quarantined_episodes=len(qrows),
+            reasons=_reasons(qrows),
+            agreement=dict(zip(AGREEMENT_KEYS, buf.chk.tolist())),
+        )
+        return UnitOutcome(
+            files=files,
+            counts=Counts(read=unit.eligible, written=buf.labeled, quarantined=buf.quarantined),
+            details=details,
+            items=buf.labeled,
+        )
 
 
 def _reasons(rows: list[dict[str, Any]]) -> dict[str, int]:

@@ -14,6 +14,7 @@ mixture's largest dims, ``max_stride`` below its largest K) are raised to fit an
 Rerun after a kill: it resumes from the newest checkpoint (same result as an uninterrupted run);
 rerun when complete: returns at once.
 """
+
 from __future__ import annotations
 
 import time
@@ -40,13 +41,22 @@ def training_data(root: str, mixture: str, settings: TrainConfig) -> tuple[Train
     clips = ShardIndex(shards)
     expected = sum(s["num_samples"] for s in manifest["shards"] if s["split"] == "train")
     if len(clips) != expected:
-        raise ConfigError(layout.manifest, "shards", f"the train shards hold {len(clips)} samples, the manifest "
-                          f"says {expected}")
+        raise ConfigError(
+            layout.manifest, "shards", f"the train shards hold {len(clips)} samples, the manifest says {expected}"
+        )
     extra = data_overrides(settings, manifest, layout.manifest)
     settings = settings.model_copy(update={"overrides": {**settings.overrides, **extra}})
     data = TrainData(clips=clips, stats=stats, names=tuple(storage.basename(s) for s in shards))
-    return settings, data, dict(train_samples=len(clips), data_overrides=extra, clip_frames=manifest["clip_frames"],
-                                datasets={d["dataset_id"]: d["clips_train"] for d in manifest["datasets"]})
+    return (
+        settings,
+        data,
+        dict(
+            train_samples=len(clips),
+            data_overrides=extra,
+            clip_frames=manifest["clip_frames"],
+            datasets={d["dataset_id"]: d["clips_train"] for d in manifest["datasets"]},
+        ),
+    )
 
 
 def data_overrides(settings: TrainConfig, manifest: dict[str, Any], where: str) -> dict[str, Any]:
@@ -67,16 +77,18 @@ def data_overrides(settings: TrainConfig, manifest: dict[str, Any], where: str) 
         if value <= have:
             continue
         if name in settings.overrides:
-            raise ConfigError(where, f"overrides.{name}", f"{have} is too small for mixture "
-                              f"'{manifest['name']}', which needs {value}")
+            raise ConfigError(
+                where, f"overrides.{name}", f"{have} is too small for mixture '{manifest['name']}', which needs {value}"
+            )
         out[name] = value
     if manifest["clip_frames"] < 2:
         raise ConfigError(where, "clip_frames", f"clip_frames {manifest['clip_frames']} < 2: no transitions")
     return out
 
 
-def run_training(settings: TrainConfig, *, root: str, mixture: str, out: str,
-                 ray_address: str | None = None) -> StageResult:
+def run_training(
+    settings: TrainConfig, *, root: str, mixture: str, out: str, ray_address: str | None = None
+) -> StageResult:
     """Build the training data, join/start Ray, train (or resume) into ``out``, summarise."""
     settings, data, facts = training_data(root, mixture, settings)
     fs = storage.filesystem(out)[0] if storage.is_remote(out) else None  # the pipeline's S3 settings
@@ -90,10 +102,22 @@ def run_training(settings: TrainConfig, *, root: str, mixture: str, out: str,
     clips = max(settings.steps - start, 0) * settings.batch_size * settings.num_workers
     first, last = (rows[0], rows[-1]) if rows else ({}, {})
     return StageResult(
-        count_in=facts["train_samples"], count_out=1, throughput=clips / wall if clips and wall else None,
+        count_in=facts["train_samples"],
+        count_out=1,
+        throughput=clips / wall if clips and wall else None,
         throughput_unit="clips/s",
-        details=dict(checkpoint=final, metrics=storage.join(storage.parent(final), METRICS_FILE), steps=len(rows),
-                     samples_seen=last.get("samples", 0), first_loss=first.get("loss"),
-                     final_loss=last.get("loss"), final_image_loss=last.get("image_loss"),
-                     final_proprio_loss=last.get("proprio_loss"), codes_used=last.get("codes_used"),
-                     resumed_from_step=start, wall_s=round(wall, 2), **facts))
+        details=dict(
+            checkpoint=final,
+            metrics=storage.join(storage.parent(final), METRICS_FILE),
+            steps=len(rows),
+            samples_seen=last.get("samples", 0),
+            first_loss=first.get("loss"),
+            final_loss=last.get("loss"),
+            final_image_loss=last.get("image_loss"),
+            final_proprio_loss=last.get("proprio_loss"),
+            codes_used=last.get("codes_used"),
+            resumed_from_step=start,
+            wall_s=round(wall, 2),
+            **facts,
+        ),
+    )

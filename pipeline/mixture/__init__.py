@@ -15,9 +15,18 @@
 Layout of a built mixture: :mod:`pipeline.mixture.build`. Stage: ``pipeline.stages.mixture``; commands
 (``villax mixture validate | show | diff | set-weight | add | remove | build``): ``pipeline.cli.mixture``.
 """
+
 from pipeline.mixture.build import BuildReport, build_mixture
 from pipeline.mixture.manifest import read_manifest, shard_urls, train_inputs
 from pipeline.mixture.spec import MixtureSpec, load_spec, parse_spec
 
-__all__ = ["BuildReport", "build_mixture", "read_manifest", "shard_urls", "train_inputs", "MixtureSpec", "load_spec",
-           "parse_spec"]
+__all__ = [
+    "BuildReport",
+    "build_mixture",
+    "read_manifest",
+    "shard_urls",
+    "train_inputs",
+    "MixtureSpec",
+    "load_spec",
+    "parse_spec",
+]

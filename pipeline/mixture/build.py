@@ -22,6 +22,7 @@ are there with their sizes. Editing a weight therefore rebuilds no clip index an
 rewrites the shards (the draws change). Adding a dataset builds that dataset's index and statistics
 only. A killed build resumes shard by shard.
 """
+
 from __future__ import annotations
 
 import json
@@ -48,8 +49,10 @@ from pipeline.mixture.spec import MixtureSpec
 # How a build gets an executor for units of a given CPU size (e.g. RunContext.tasks, or in process).
 Executors = Callable[[float], Executor]
 PREPARE_CPUS, SHARD_CPUS = 0.5, 1.0
-STATS_ACCURACY = ("mean/std/min/max exact (float64); q01/q99 within one bin, (max-min)/2048, of the order statistic "
-                  "at rank floor(q(n-1)) (pipeline/mixture/stats.py)")
+STATS_ACCURACY = (
+    "mean/std/min/max exact (float64); q01/q99 within one bin, (max-min)/2048, of the order statistic "
+    "at rank floor(q(n-1)) (pipeline/mixture/stats.py)"
+)
 
 
 def in_process(num_cpus: float) -> Executor:
@@ -74,13 +77,22 @@ class BuildReport:
     samples_written: int
     wall_s: float
     shard_wall_s: float
-    shard_cpu_s: float = 0.0      # CPU time of this process in the shard phase (all of it when in process)
+    shard_cpu_s: float = 0.0  # CPU time of this process in the shard phase (all of it when in process)
     plan: MixturePlan | None = field(default=None, repr=False)
 
 
-def build_mixture(spec: MixtureSpec, registry, root: str, out: str | None = None, *, executors: Executors = in_process,
-                  strict: bool = False, force: bool = False, quiet: bool = True,
-                  log: Callable[[str], None] = lambda m: print(m, file=sys.stderr)) -> BuildReport:
+def build_mixture(
+    spec: MixtureSpec,
+    registry,
+    root: str,
+    out: str | None = None,
+    *,
+    executors: Executors = in_process,
+    strict: bool = False,
+    force: bool = False,
+    quiet: bool = True,
+    log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+) -> BuildReport:
     """Build ``spec`` from the store at ``root``; see the module docstring for the order and what is reused."""
     t_start = time.monotonic()
     layout = mixture_layout(spec, root, out)
@@ -103,8 +115,9 @@ def build_mixture(spec: MixtureSpec, registry, root: str, out: str | None = None
         log(f"note: mixture {spec.name}: {n}")
     details = _details(spec, plan, prepared, shards, run, deleted, notes, manifest_uri, layout, len(errors))
     written = sum(run.markers[i]["details"]["num_samples"] for i in run.ran)
-    return BuildReport(manifest_uri, record, details, notes, written, time.monotonic() - t_start, shard_wall,
-                       shard_cpu, plan)
+    return BuildReport(
+        manifest_uri, record, details, notes, written, time.monotonic() - t_start, shard_wall, shard_cpu, plan
+    )
 
 
 def _checked_notes(spec: MixtureSpec, plan: MixturePlan, strict: bool) -> list[str]:
@@ -113,29 +126,55 @@ def _checked_notes(spec: MixtureSpec, plan: MixturePlan, strict: bool) -> list[s
     if strict:
         bad = [d for d in plan.datasets if d.entry.weight > 0 and d.status != "ok"]
         if bad:
-            raise ConfigError(spec.name, f"datasets ({', '.join(d.dataset_id for d in bad)})",
-                              "strict build: " + " | ".join(n for d in bad for n in d.notes))
-    if plan.totals["train"] == 0:   # an empty mixture is never what was meant
+            raise ConfigError(
+                spec.name,
+                f"datasets ({', '.join(d.dataset_id for d in bad)})",
+                "strict build: " + " | ".join(n for d in bad for n in d.notes),
+            )
+    if plan.totals["train"] == 0:  # an empty mixture is never what was meant
         raise ConfigError(spec.name, "datasets", "no train samples to draw: " + " | ".join(notes))
     return notes
 
 
-def _write_shards(spec: MixtureSpec, plan: MixturePlan, prepared: dict[str, Prepared], root: str,
-                  layout: MixtureLayout, executor: Executor, *, force: bool,
-                  quiet: bool) -> tuple[UnitRun, list[WorkUnit]]:
+def _write_shards(
+    spec: MixtureSpec,
+    plan: MixturePlan,
+    prepared: dict[str, Prepared],
+    root: str,
+    layout: MixtureLayout,
+    executor: Executor,
+    *,
+    force: bool,
+    quiet: bool,
+) -> tuple[UnitRun, list[WorkUnit]]:
     """One unit per shard (fingerprinted by its exact samples); the old manifest goes before any shard is rewritten."""
     image = dict(size=list(spec.image.size), encoding=spec.image.encoding, quality=spec.image.quality)
     episodes = {k: p.episodes for k, p in prepared.items() if p.episodes is not None}
     shards = {split: SplitShards(plan, split, episodes) for split in SPLITS}
-    units = [WorkUnit(shard_name(split, k), shard_name(split, k),
-                      shard_fingerprint(ss.samples(k), image, spec.name, split), (split, k))
-             for split, ss in shards.items() for k in range(len(ss))]
+    units = [
+        WorkUnit(
+            shard_name(split, k),
+            shard_name(split, k),
+            shard_fingerprint(ss.samples(k), image, spec.name, split),
+            (split, k),
+        )
+        for split, ss in shards.items()
+        for k in range(len(ss))
+    ]
     ledger = shard_ledger(layout)
     _forget_damaged(ledger, layout, [u.id for u in units])
     mf.delete_manifest(layout.dir)
     work = ShardWork(root, layout.dir, image, spec.name, shards)
-    run = run_units(units, work, ledger, executor, description=f"mixture {spec.name}: shards", item_name="clips",
-                    quiet=quiet, force=force)
+    run = run_units(
+        units,
+        work,
+        ledger,
+        executor,
+        description=f"mixture {spec.name}: shards",
+        item_name="clips",
+        quiet=quiet,
+        force=force,
+    )
     return run, units
 
 
@@ -159,8 +198,15 @@ def _forget_damaged(ledger: UnitLedger, layout: MixtureLayout, unit_ids: list[st
 def _shard_row(ledger: UnitLedger, marker: dict[str, Any]) -> dict[str, Any]:
     """A shard as the manifest lists it (path relative to the mixture folder), from its marker."""
     d = marker["details"]
-    return dict(split=d["split"], path=marker["files"]["shards"][0]["path"], num_samples=d["num_samples"],
-                bytes=d["bytes"], sha256=d["sha256"], per_dataset=d["per_dataset"], errors=d["errors"])
+    return dict(
+        split=d["split"],
+        path=marker["files"]["shards"][0]["path"],
+        num_samples=d["num_samples"],
+        bytes=d["bytes"],
+        sha256=d["sha256"],
+        per_dataset=d["per_dataset"],
+        errors=d["errors"],
+    )
 
 
 def _max_dims(plan: MixturePlan, prepared: dict[str, Prepared]) -> tuple[int, int]:
@@ -177,22 +223,46 @@ def _max_dims(plan: MixturePlan, prepared: dict[str, Prepared]) -> tuple[int, in
 
 def _write_stats(layout: MixtureLayout, plan: MixturePlan, prepared: dict[str, Prepared]) -> None:
     stats = {d.dataset_id: prepared[d.dataset_id].stats for d in plan.datasets if prepared[d.dataset_id].stats}
-    storage.write_text(layout.stats, json.dumps(dict(
-        version=STATS_VERSION, accuracy=STATS_ACCURACY,
-        steps="kept-segment steps of the train-split episodes selected by fraction", datasets=stats),
-        indent=1, sort_keys=True) + "\n")
+    storage.write_text(
+        layout.stats,
+        json.dumps(
+            dict(
+                version=STATS_VERSION,
+                accuracy=STATS_ACCURACY,
+                steps="kept-segment steps of the train-split episodes selected by fraction",
+                datasets=stats,
+            ),
+            indent=1,
+            sort_keys=True,
+        )
+        + "\n",
+    )
 
 
-def _manifest(spec: MixtureSpec, plan: MixturePlan, prepared: dict[str, Prepared], shards: list[dict[str, Any]],
-              notes: list[str], layout: MixtureLayout) -> dict[str, Any]:
+def _manifest(
+    spec: MixtureSpec,
+    plan: MixturePlan,
+    prepared: dict[str, Prepared],
+    shards: list[dict[str, Any]],
+    notes: list[str],
+    layout: MixtureLayout,
+) -> dict[str, Any]:
     spec_json = json.dumps(spec.to_json_dict(), sort_keys=True)
     clip_files = [storage.basename(prepared[d.dataset_id].clip_index_uri) for d in plan.datasets]
     unique = {(s, d.dataset_id): min(d.draws[s], d.pool_size(s)) for s in SPLITS for d in plan.datasets}
     max_state, max_action = _max_dims(plan, prepared)
-    return mf.manifest_record(plan=plan, fingerprint=fingerprint(spec_json, [s["sha256"] for s in shards], clip_files,
-                                                                 length=32),
-                              shards=shards, unique=unique, notes=notes, spec_json=spec_json, code_version=__version__,
-                              max_state_dim=max_state, max_action_dim=max_action, stats_path=layout.rel(layout.stats))
+    return mf.manifest_record(
+        plan=plan,
+        fingerprint=fingerprint(spec_json, [s["sha256"] for s in shards], clip_files, length=32),
+        shards=shards,
+        unique=unique,
+        notes=notes,
+        spec_json=spec_json,
+        code_version=__version__,
+        max_state_dim=max_state,
+        max_action_dim=max_action,
+        stats_path=layout.rel(layout.stats),
+    )
 
 
 def _delete_unlisted(layout: MixtureLayout, ledger: UnitLedger, run: UnitRun, keep: set[str]) -> list[str]:
@@ -204,26 +274,44 @@ def _delete_unlisted(layout: MixtureLayout, ledger: UnitLedger, run: UnitRun, ke
     ledger.prune(keep, stale)
     owned = {storage.basename(f["path"]) for m in run.markers.values() for fs in m["files"].values() for f in fs}
     listed = _listed(layout)
-    for name in sorted(set(listed) - owned):      # every file a shard's unit writes lies in the shard folder
+    for name in sorted(set(listed) - owned):  # every file a shard's unit writes lies in the shard folder
         storage.delete(listed[name][0])
         deleted.add(storage.join(layout.rel(layout.shards_dir), name))
     return sorted(deleted)
 
 
-def _details(spec: MixtureSpec, plan: MixturePlan, prepared: dict[str, Prepared], shards: list[dict[str, Any]],
-             run: UnitRun, deleted: list[str], notes: list[str], manifest_uri: str, layout: MixtureLayout,
-             sample_errors: int) -> dict[str, Any]:
+def _details(
+    spec: MixtureSpec,
+    plan: MixturePlan,
+    prepared: dict[str, Prepared],
+    shards: list[dict[str, Any]],
+    run: UnitRun,
+    deleted: list[str],
+    notes: list[str],
+    manifest_uri: str,
+    layout: MixtureLayout,
+    sample_errors: int,
+) -> dict[str, Any]:
     """What the stage reports (the run record's details)."""
+
     def which(attr: str, value: bool) -> list[str]:
         return sorted(k for k, p in prepared.items() if getattr(p, attr) is value)
 
     return dict(
-        mixture=spec.name, manifest=manifest_uri, out=layout.dir, notes=notes,
+        mixture=spec.name,
+        manifest=manifest_uri,
+        out=layout.dir,
+        notes=notes,
         clip_index=dict(reused=which("clip_reused", True), built=which("clip_reused", False)),
         stats=dict(reused=which("stats_reused", True), computed=which("stats_reused", False)),
         shards=dict(written=sorted(run.ran), reused=sorted(run.skipped), deleted=deleted),
         samples={s: sum(sh["num_samples"] for sh in shards if sh["split"] == s) for s in SPLITS},
-        counts=run.counts.to_dict(),      # samples drawn = written + dropped (unreadable), over every shard
-        datasets={d.dataset_id: dict(status=d.status, clips_available=d.clips_available, train=d.draws["train"],
-                                     val=d.draws["val"]) for d in plan.datasets},
-        sample_errors=sample_errors)
+        counts=run.counts.to_dict(),  # samples drawn = written + dropped (unreadable), over every shard
+        datasets={
+            d.dataset_id: dict(
+                status=d.status, clips_available=d.clips_available, train=d.draws["train"], val=d.draws["val"]
+            )
+            for d in plan.datasets
+        },
+        sample_errors=sample_errors,
+    )

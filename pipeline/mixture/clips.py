@@ -10,6 +10,7 @@ The index depends only on (kept segments, episode lengths, K, d_t, hop), so it i
 mixture folder (``MixtureLayout.clip_index``: ``clip_index/<dataset_id>-<fp>.parquet``) and reused by
 every edit that keeps those.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -29,18 +30,20 @@ from pipeline.quality import kept_segments
 
 CLIP_INDEX_VERSION = "1"
 _VERSION_KEY, _REPORT_KEY = b"villax.clip_index_version", b"villax.report"
-CLIP_SCHEMA = pa.schema([
-    pa.field("dataset_id", pa.string(), nullable=False),
-    pa.field("episode_id", pa.string(), nullable=False),
-    pa.field("segment_index", pa.int32(), nullable=False),
-    pa.field("t0", pa.int64(), nullable=False),
-])
+CLIP_SCHEMA = pa.schema(
+    [
+        pa.field("dataset_id", pa.string(), nullable=False),
+        pa.field("episode_id", pa.string(), nullable=False),
+        pa.field("segment_index", pa.int32(), nullable=False),
+        pa.field("t0", pa.int64(), nullable=False),
+    ]
+)
 
 
 @dataclass(frozen=True)
 class ClipParams:
-    clip_frames: int     # d_t
-    stride: int          # K
+    clip_frames: int  # d_t
+    stride: int  # K
     hop: int | None = None
 
     @property
@@ -78,16 +81,22 @@ def load_segments(root: str, dataset_id: str, episodes: pa.Table, source: str = 
     nothing about the dataset."""
     if source == "whole_episodes":
         n = len(episodes)
-        t = pa.table({"dataset_id": pa.array([dataset_id] * n, pa.string()), "episode_id": episodes["episode_id"],
-                      "segment_index": pa.array(np.zeros(n, np.int32)), "start_step": pa.array(np.zeros(n, np.int64)),
-                      "end_step": episodes["num_steps"].cast(pa.int64()),
-                      "reason": pa.array(["whole"] * n, pa.string())})
+        t = pa.table(
+            {
+                "dataset_id": pa.array([dataset_id] * n, pa.string()),
+                "episode_id": episodes["episode_id"],
+                "segment_index": pa.array(np.zeros(n, np.int32)),
+                "start_step": pa.array(np.zeros(n, np.int64)),
+                "end_step": episodes["num_steps"].cast(pa.int64()),
+                "reason": pa.array(["whole"] * n, pa.string()),
+            }
+        )
         return SegmentSource(schema.validate(t, "segment", "whole_episodes"))
     try:
         return SegmentSource(kept_segments(root, dataset_id))
     except storage.StorageError:
         raise
-    except VillaxError as exc:   # no completed quality run: never read a half-written result
+    except VillaxError as exc:  # no completed quality run: never read a half-written result
         return SegmentSource(None, f"{exc}; run the quality stage (or set `segments: whole_episodes` in the spec)")
 
 
@@ -117,8 +126,9 @@ def index_fingerprint(segments_fp: str, params: ClipParams) -> str:
     return fingerprint(segments_fp, params.clip_frames, params.stride, params.step, CLIP_INDEX_VERSION)
 
 
-def build_clips(dataset_id: str, segments: pa.Table, episodes: pa.Table,
-                params: ClipParams) -> tuple[pa.Table, dict[str, Any]]:
+def build_clips(
+    dataset_id: str, segments: pa.Table, episodes: pa.Table, params: ClipParams
+) -> tuple[pa.Table, dict[str, Any]]:
     """The clip table (sorted by episode, segment, t0) and a report of what yielded no clips and why."""
     lengths = dict(zip(episodes["episode_id"].to_pylist(), episodes["num_steps"].to_pylist()))
     s = segments.sort_by([("episode_id", "ascending"), ("segment_index", "ascending")])
@@ -136,24 +146,40 @@ def build_clips(dataset_id: str, segments: pa.Table, episodes: pa.Table,
     rep = np.repeat(np.arange(len(eids)), n_clips)
     offs = np.arange(int(n_clips.sum())) - np.repeat(np.cumsum(n_clips) - n_clips, n_clips)
     t0 = np.maximum(start, 0)[rep] + offs * params.step
-    table = pa.table({"dataset_id": pa.array([dataset_id] * len(rep), pa.string()),
-                      "episode_id": pa.array([eids[i] for i in rep], pa.string()),
-                      "segment_index": pa.array(seg[rep], pa.int32()), "t0": pa.array(t0, pa.int64())},
-                     schema=CLIP_SCHEMA)
+    table = pa.table(
+        {
+            "dataset_id": pa.array([dataset_id] * len(rep), pa.string()),
+            "episode_id": pa.array([eids[i] for i in rep], pa.string()),
+            "segment_index": pa.array(seg[rep], pa.int32()),
+            "t0": pa.array(t0, pa.int64()),
+        },
+        schema=CLIP_SCHEMA,
+    )
     eps_with_segments = {e for e, k in zip(eids, known) if k}
     eps_with_clips = {eids[i] for i in np.unique(rep)} if len(rep) else set()
     short = sorted(eps_with_segments - eps_with_clips)
-    report = dict(episodes=len(lengths), episodes_with_segments=len(eps_with_segments),
-                  episodes_without_segments=len(set(lengths) - eps_with_segments), segments=int(known.sum()),
-                  segments_too_short=int((known & (n_clips == 0)).sum()), episodes_too_short=len(short),
-                  too_short_examples=short[:3], segments_unknown_episode=int((~known).sum()),
-                  segments_clamped=int(clamped.sum()), clips=len(rep), clip_span=params.span,
-                  stride=params.stride, clip_frames=params.clip_frames, hop=params.step)
+    report = dict(
+        episodes=len(lengths),
+        episodes_with_segments=len(eps_with_segments),
+        episodes_without_segments=len(set(lengths) - eps_with_segments),
+        segments=int(known.sum()),
+        segments_too_short=int((known & (n_clips == 0)).sum()),
+        episodes_too_short=len(short),
+        too_short_examples=short[:3],
+        segments_unknown_episode=int((~known).sum()),
+        segments_clamped=int(clamped.sum()),
+        clips=len(rep),
+        clip_span=params.span,
+        stride=params.stride,
+        clip_frames=params.clip_frames,
+        hop=params.step,
+    )
     return table, report
 
 
-def ensure_clip_index(mixture_dir: str, dataset_id: str, segments: pa.Table, episodes: pa.Table, params: ClipParams,
-                      write: bool = True) -> ClipIndex:
+def ensure_clip_index(
+    mixture_dir: str, dataset_id: str, segments: pa.Table, episodes: pa.Table, params: ClipParams, write: bool = True
+) -> ClipIndex:
     """Reuse the mixture's clip index file for these inputs when it exists, else build (and write) it."""
     seg_fp = fingerprint_inputs(segments, episodes)
     fp = index_fingerprint(seg_fp, params)
@@ -163,8 +189,9 @@ def ensure_clip_index(mixture_dir: str, dataset_id: str, segments: pa.Table, epi
         return ClipIndex(dataset_id, cached[0], uri, fp, seg_fp, True, cached[1])
     table, report = build_clips(dataset_id, segments, episodes, params)
     if write:
-        t = table.replace_schema_metadata({_VERSION_KEY: CLIP_INDEX_VERSION.encode(),
-                                           _REPORT_KEY: json.dumps(report, sort_keys=True).encode()})
+        t = table.replace_schema_metadata(
+            {_VERSION_KEY: CLIP_INDEX_VERSION.encode(), _REPORT_KEY: json.dumps(report, sort_keys=True).encode()}
+        )
         storage.write_with(uri, lambda fs, path: pq.write_table(t, path, filesystem=fs))
     return ClipIndex(dataset_id, table, uri, fp, seg_fp, False, report)
 

@@ -17,6 +17,7 @@ shard's size and sha256, and per sample its key and each member's byte offset an
 access on an object store needs no scan of the tar: :class:`ShardIndex` reads the index and then one
 byte range per sample.
 """
+
 from __future__ import annotations
 
 import io
@@ -60,8 +61,15 @@ def encode_image(frame: np.ndarray, encoding: str, quality: int) -> bytes:
     return buf.tobytes()
 
 
-def encode_members(key: str, frames: np.ndarray, state: np.ndarray, action: np.ndarray, record: dict[str, Any],
-                   encoding: str, quality: int) -> dict[str, bytes | str]:
+def encode_members(
+    key: str,
+    frames: np.ndarray,
+    state: np.ndarray,
+    action: np.ndarray,
+    record: dict[str, Any],
+    encoding: str,
+    quality: int,
+) -> dict[str, bytes | str]:
     """The tar members of one sample (``__key__`` first, as ``webdataset.TarWriter`` takes them)."""
     ext = "jpg" if encoding == "jpeg" else "png"
     out: dict[str, bytes | str] = {"__key__": key}
@@ -129,7 +137,7 @@ def decode_members(members: dict[str, bytes], where: str) -> dict[str, Any]:
         elif ext in ("state.npy", "action.npy"):
             try:
                 out[ext[:-4]] = np.load(io.BytesIO(data), allow_pickle=False).astype(np.float32, copy=False)
-            except (ValueError, EOFError) as exc:   # not an npy array (EOFError: empty or cut short)
+            except (ValueError, EOFError) as exc:  # not an npy array (EOFError: empty or cut short)
                 raise ShardDataError(f"{where}: {ext}: {exc}") from exc
         elif ext == "json":
             try:
@@ -151,15 +159,15 @@ def decode_members(members: dict[str, bytes], where: str) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------ random access
 INDEX_FORMAT = 1
-_INDEX_THREADS = 16   # member indices are small: reading them is latency-bound on object stores
+_INDEX_THREADS = 16  # member indices are small: reading them is latency-bound on object stores
 
 
 @dataclass(frozen=True)
 class _Sample:
     path: str
     key: str
-    offset: int                                 # first byte of the sample's first member
-    members: tuple[tuple[str, int, int], ...]   # (ext, offset, size) in tar order
+    offset: int  # first byte of the sample's first member
+    members: tuple[tuple[str, int, int], ...]  # (ext, offset, size) in tar order
 
 
 class ShardIndex:
@@ -191,7 +199,7 @@ class ShardIndex:
         start = min(m[1] for m in picked)
         end = max(m[1] + m[2] for m in picked)
         blob = storage.read_range(s.path, start, end - start)
-        return {ext: blob[off - start: off - start + size] for ext, off, size in picked}
+        return {ext: blob[off - start : off - start + size] for ext, off, size in picked}
 
     def meta(self, i: int) -> dict[str, Any]:
         """Only the JSON metadata of sample i (no image decoding)."""
@@ -207,8 +215,12 @@ class ShardIndex:
 def member_index(local_tar: str, where: str, nbytes: int, sha256: str) -> str:
     """The member index of a finished tar (a local file), as the JSON text written beside the shard."""
     samples = _scan_local(local_tar, where)
-    doc = dict(format=INDEX_FORMAT, bytes=int(nbytes), sha256=sha256,
-               samples=[[s.key, s.offset, [list(m) for m in s.members]] for s in samples])
+    doc = dict(
+        format=INDEX_FORMAT,
+        bytes=int(nbytes),
+        sha256=sha256,
+        samples=[[s.key, s.offset, [list(m) for m in s.members]] for s in samples],
+    )
     return json.dumps(doc, separators=(",", ":"))
 
 
@@ -227,8 +239,10 @@ def _index_of(path: str) -> list[_Sample]:
             raise FileNotFoundError(f"{path}: no such shard (its index exists)")
         if size != doc["bytes"]:
             raise ValueError(f"the index describes {doc['bytes']} bytes, the shard has {size}")
-        return [_Sample(path, key, int(offset), tuple((str(e), int(o), int(n)) for e, o, n in members))
-                for key, offset, members in doc["samples"]]
+        return [
+            _Sample(path, key, int(offset), tuple((str(e), int(o), int(n)) for e, o, n in members))
+            for key, offset, members in doc["samples"]
+        ]
     except (ValueError, KeyError, TypeError) as exc:
         raise ShardDataError(f"{shard_index_of(path)}: not a usable member index ({exc})") from exc
 

@@ -17,6 +17,7 @@ episode rows); no I/O.
   near-equal size, so datasets mix within and across shards (:class:`SplitShards` turns shard k's
   draws into its sample dicts).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -33,14 +34,27 @@ from pipeline.mixture.spec import DatasetEntry, MixtureSpec
 SPLITS = ("train", "val")
 _SPLIT_CODE = {"train": 1, "val": 2}
 # The episode columns planning and the shard samples read (the rest of an episode row is not needed).
-SAMPLE_EPISODE_COLUMNS = ["episode_id", "dataset_id", "source_uri", "num_steps", "control_hz", "language", "cameras",
-                          "has_state", "has_action", "state_dim", "action_dim", "videos", "ingest_unit"]
+SAMPLE_EPISODE_COLUMNS = [
+    "episode_id",
+    "dataset_id",
+    "source_uri",
+    "num_steps",
+    "control_hz",
+    "language",
+    "cameras",
+    "has_state",
+    "has_action",
+    "state_dim",
+    "action_dim",
+    "videos",
+    "ingest_unit",
+]
 
 
 def unit_hash(seed: int, tag: str, key: str) -> float:
     """A uniform number in [0, 1) from (seed, tag, key); stable across runs, machines and Python versions."""
     d = hashlib.blake2b(f"{seed}|{tag}|{key}".encode(), digest_size=8).digest()
-    return int.from_bytes(d, "big") / 2.0 ** 64
+    return int.from_bytes(d, "big") / 2.0**64
 
 
 def split_of(episode_id: str, seed: int, val_ratio: float) -> str:
@@ -72,8 +86,8 @@ def rng_for(seed: int, *keys: int) -> np.random.Generator:
 class DatasetInputs:
     """What planning needs from the store for one dataset (any of it may be missing: that is a status)."""
 
-    episodes: pa.Table | None = None         # episode rows (schema: episode), None: not ingested
-    clips: pa.Table | None = None            # clip index rows, None: no kept segments
+    episodes: pa.Table | None = None  # episode rows (schema: episode), None: not ingested
+    clips: pa.Table | None = None  # clip index rows, None: no kept segments
     report: dict[str, Any] = field(default_factory=dict)
     segments_note: str = ""
     clip_index_uri: str = ""
@@ -89,12 +103,12 @@ class MixtureDatasetPlan:
     control_hz: float
     params: ClipParams
     cameras: list[str]
-    status: str = "ok"           # ok | zero_weight | not_ingested | no_segments | no_clips
+    status: str = "ok"  # ok | zero_weight | not_ingested | no_segments | no_clips
     episodes: int = 0
     clips_indexed: int = 0
     clips_available: int = 0
-    share: float = 0.0           # the spec's share (by_size: weight x clips available)
-    pools: dict[str, pa.Table] = field(default_factory=dict)   # split -> clip rows (+ camera)
+    share: float = 0.0  # the spec's share (by_size: weight x clips available)
+    pools: dict[str, pa.Table] = field(default_factory=dict)  # split -> clip rows (+ camera)
     draws: dict[str, int] = field(default_factory=lambda: {s: 0 for s in SPLITS})
     notes: list[str] = field(default_factory=list)
     report: dict[str, Any] = field(default_factory=dict)
@@ -141,8 +155,10 @@ def _pools(dp: MixtureDatasetPlan, inputs: DatasetInputs, spec: MixtureSpec) -> 
     camera = _choose_cameras(eps, dp.cameras)
     no_cam = sorted(k for k, v in camera.items() if v is None)
     if no_cam:
-        dp.notes.append(f"{e.dataset_id}: {len(no_cam)} episode(s) have none of the cameras {dp.cameras} "
-                        f"(e.g. {no_cam[0]}): skipped")
+        dp.notes.append(
+            f"{e.dataset_id}: {len(no_cam)} episode(s) have none of the cameras {dp.cameras} "
+            f"(e.g. {no_cam[0]}): skipped"
+        )
     eids = clips["episode_id"].to_pylist()
     uniq = sorted(set(eids))
     use = {u: camera.get(u) is not None and episode_selected(u, spec.seed, e.fraction) for u in uniq}
@@ -162,8 +178,9 @@ def _pools(dp: MixtureDatasetPlan, inputs: DatasetInputs, spec: MixtureSpec) -> 
     dp.clips_available = len(sel)
     n_ep = {s: len({x for x in sel_eids if split[x] == s}) for s in SPLITS}
     if dp.clips_available and spec.split.val > 0 and n_ep["val"] == 0:
-        dp.notes.append(f"{e.dataset_id}: none of its {n_ep['train']} used episode(s) fell in the val split: "
-                        "no val clips from it")
+        dp.notes.append(
+            f"{e.dataset_id}: none of its {n_ep['train']} used episode(s) fell in the val split: no val clips from it"
+        )
 
 
 def _plan_dataset(e: DatasetEntry, registry, inp: DatasetInputs, spec: MixtureSpec) -> MixtureDatasetPlan:
@@ -175,8 +192,9 @@ def _plan_dataset(e: DatasetEntry, registry, inp: DatasetInputs, spec: MixtureSp
     dp.report = inp.report
     if inp.episodes is None or len(inp.episodes) == 0:
         dp.status = "not_ingested"
-        dp.notes.append(f"{e.dataset_id}: not ingested (no episodes in the store): "
-                        f"its weight {e.weight:g} is not drawn")
+        dp.notes.append(
+            f"{e.dataset_id}: not ingested (no episodes in the store): its weight {e.weight:g} is not drawn"
+        )
     elif inp.clips is None:
         dp.status = "no_segments"
         dp.episodes = len(inp.episodes)
@@ -189,19 +207,25 @@ def _plan_dataset(e: DatasetEntry, registry, inp: DatasetInputs, spec: MixtureSp
             dp.notes.append(f"{e.dataset_id}: the quality stage kept no segment of its {dp.episodes} episode(s)")
         if r.get("episodes_too_short"):
             ex = ", ".join(r.get("too_short_examples", []))
-            dp.notes.append(f"{e.dataset_id}: {r['episodes_too_short']} episode(s) shorter than one clip "
-                            f"({params.span} steps = {spec.clip_frames} frames at K={stride}) give no clips "
-                            f"(e.g. {ex})")
+            dp.notes.append(
+                f"{e.dataset_id}: {r['episodes_too_short']} episode(s) shorter than one clip "
+                f"({params.span} steps = {spec.clip_frames} frames at K={stride}) give no clips "
+                f"(e.g. {ex})"
+            )
         if r.get("segments_unknown_episode"):
-            dp.notes.append(f"{e.dataset_id}: {r['segments_unknown_episode']} kept segment(s) name episodes "
-                            "not in the store (stale quality output?): ignored")
+            dp.notes.append(
+                f"{e.dataset_id}: {r['segments_unknown_episode']} kept segment(s) name episodes "
+                "not in the store (stale quality output?): ignored"
+            )
         if r.get("segments_clamped"):
             dp.notes.append(f"{e.dataset_id}: {r['segments_clamped']} segment(s) end past their episode: clamped")
         _pools(dp, inp, spec)
         if dp.clips_available == 0:
             dp.status = "no_clips"
-            dp.notes.append(f"{e.dataset_id}: 0 usable clips (indexed {dp.clips_indexed}, fraction {e.fraction:g}): "
-                            "its weight is not drawn")
+            dp.notes.append(
+                f"{e.dataset_id}: 0 usable clips (indexed {dp.clips_indexed}, fraction {e.fraction:g}): "
+                "its weight is not drawn"
+            )
     if e.weight == 0 and dp.status == "ok":
         dp.status = "zero_weight"
     return dp
@@ -218,8 +242,10 @@ def _shares(plans: list[MixtureDatasetPlan], spec: MixtureSpec) -> list[str]:
         return ["no weighted dataset of the mixture gives clips: nothing to draw"]
     if missing:
         lost = sum(d.entry.weight for d in missing) / sum(d.entry.weight for d in plans)
-        return [f"{len(missing)} weighted dataset(s) give no clips ({', '.join(d.dataset_id for d in missing)}; "
-                f"{lost:.2%} of the weight): the other shares are renormalised"]
+        return [
+            f"{len(missing)} weighted dataset(s) give no clips ({', '.join(d.dataset_id for d in missing)}; "
+            f"{lost:.2%} of the weight): the other shares are renormalised"
+        ]
     return []
 
 
@@ -235,8 +261,9 @@ def _apportion_split(plans: list[MixtureDatasetPlan], spec: MixtureSpec, s: str,
             notes.append(f"{s}: no dataset has clips in this split: 0 of {n} {s} draws made")
             n = 0
     # by_size: in proportion to the clips each dataset has in this split (auto: each clip once)
-    counts = apportion(n, [d.entry.weight * d.pool_size(s) if spec.weighting == "by_size" else d.share
-                           for d in eligible])
+    counts = apportion(
+        n, [d.entry.weight * d.pool_size(s) if spec.weighting == "by_size" else d.share for d in eligible]
+    )
     for d, c in zip(eligible, counts):
         d.draws[s] = c
         p = d.pool_size(s)
@@ -302,8 +329,12 @@ def shard_name(split: str, k: int) -> str:
 
 
 def _slim_episode(row: dict[str, Any], camera: str) -> dict[str, Any]:
-    return dict(episode_id=row["episode_id"], dataset_id=row["dataset_id"], source_uri=row["source_uri"],
-                videos=[v for v in row["videos"] if v["camera"] == camera])
+    return dict(
+        episode_id=row["episode_id"],
+        dataset_id=row["dataset_id"],
+        source_uri=row["source_uri"],
+        videos=[v for v in row["videos"] if v["camera"] == camera],
+    )
 
 
 class SplitShards:
@@ -322,7 +353,7 @@ class SplitShards:
         return len(self.bounds)
 
     def __getstate__(self) -> dict[str, Any]:
-        return dict(self.__dict__, _index={})   # the row lookup is rebuilt where it is used
+        return dict(self.__dict__, _index={})  # the row lookup is rebuilt where it is used
 
     def _episode_rows(self, dataset_id: str, eids: list[str]) -> list[dict[str, Any]]:
         t = self.episodes[dataset_id]
@@ -343,11 +374,23 @@ class SplitShards:
             eps = self._episode_rows(d.dataset_id, [c["episode_id"] for c in clips])
             for p, clip, ep, rep in zip(pos, clips, eps, reps[pos]):
                 out[p] = dict(
-                    key=f"{d.index:04d}_{clip['episode_id']}_{clip['t0']:07d}_r{int(rep)}", dataset_id=d.dataset_id,
-                    dataset_index=d.index, control_hz=float(ep["control_hz"]), stride=d.params.stride,
-                    clip_frames=spec.clip_frames, episode_id=clip["episode_id"],
-                    segment_index=int(clip["segment_index"]), t0=int(clip["t0"]), camera=clip["camera"], rep=int(rep),
-                    language=ep["language"], has_state=bool(ep["has_state"]), has_action=bool(ep["has_action"]),
-                    state_dim=int(ep["state_dim"]), action_dim=int(ep["action_dim"]), ingest_unit=ep["ingest_unit"],
-                    episode=_slim_episode(ep, clip["camera"]))
+                    key=f"{d.index:04d}_{clip['episode_id']}_{clip['t0']:07d}_r{int(rep)}",
+                    dataset_id=d.dataset_id,
+                    dataset_index=d.index,
+                    control_hz=float(ep["control_hz"]),
+                    stride=d.params.stride,
+                    clip_frames=spec.clip_frames,
+                    episode_id=clip["episode_id"],
+                    segment_index=int(clip["segment_index"]),
+                    t0=int(clip["t0"]),
+                    camera=clip["camera"],
+                    rep=int(rep),
+                    language=ep["language"],
+                    has_state=bool(ep["has_state"]),
+                    has_action=bool(ep["has_action"]),
+                    state_dim=int(ep["state_dim"]),
+                    action_dim=int(ep["action_dim"]),
+                    ingest_unit=ep["ingest_unit"],
+                    episode=_slim_episode(ep, clip["camera"]),
+                )
         return out  # type: ignore[return-value]

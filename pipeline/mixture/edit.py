@@ -9,6 +9,7 @@ left in place when the item is removed (it may head a group of items).
 Every edit is validated (:func:`pipeline.mixture.spec.parse_spec`) before anything is written; with
 a declared ``weights_sum``, ``renormalize=True`` rescales the other weights so the sum still holds.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -116,8 +117,9 @@ def set_weight(text: str, dataset_id: str, weight: float, renormalize: bool = Fa
     if renormalize:
         total = _weights_sum(root)
         if total is None:
-            raise ConfigError(path, "weights_sum",
-                              "--renormalize needs a declared weights_sum (weights are relative otherwise)")
+            raise ConfigError(
+                path, "weights_sum", "--renormalize needs a declared weights_sum (weights are relative otherwise)"
+            )
         spans += _rescale_spans(items, dataset_id, total - weight, path)
     return _replace_spans(text, spans)
 
@@ -135,7 +137,7 @@ def remove_dataset(text: str, dataset_id: str, renormalize: bool = False, path: 
         _, item = _find(_items(root, path), dataset_id, path)
     lines = text.splitlines(keepends=True)
     first, last = item.start_mark.line, _last_line(item)
-    return "".join(lines[:first] + lines[last + 1:])
+    return "".join(lines[:first] + lines[last + 1 :])
 
 
 def _flow_value(v: Any) -> str:
@@ -146,8 +148,9 @@ def _flow_value(v: Any) -> str:
     return str(v)
 
 
-def add_dataset(text: str, dataset_id: str, weight: float, renormalize: bool = False, path: str = "<spec>",
-                **fields: Any) -> str:
+def add_dataset(
+    text: str, dataset_id: str, weight: float, renormalize: bool = False, path: str = "<spec>", **fields: Any
+) -> str:
     """Append ``{dataset_id, weight, **fields}`` (None fields omitted) after the last item, in its style."""
     root = _compose(text, path)
     items = _items(root, path)

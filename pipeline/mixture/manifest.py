@@ -9,6 +9,7 @@ manifest's sizes, on a local disk or an object store. ``realised_share`` is each
 the written train samples; the ``per_split`` rows give the same for every split, with the number of
 distinct clips behind the draws.
 """
+
 from __future__ import annotations
 
 import json
@@ -19,9 +20,19 @@ from pipeline.errors import ConfigError
 from pipeline.layout import MixtureLayout
 
 
-def manifest_record(*, plan, fingerprint: str, shards: list[dict[str, Any]], unique: dict[tuple[str, str], int],
-                    notes: list[str], spec_json: str, code_version: str, max_state_dim: int,
-                    max_action_dim: int, stats_path: str) -> dict[str, Any]:
+def manifest_record(
+    *,
+    plan,
+    fingerprint: str,
+    shards: list[dict[str, Any]],
+    unique: dict[tuple[str, str], int],
+    notes: list[str],
+    spec_json: str,
+    code_version: str,
+    max_state_dim: int,
+    max_action_dim: int,
+    stats_path: str,
+) -> dict[str, Any]:
     spec = plan.spec
     written: dict[tuple[str, str], int] = {}
     for sh in shards:
@@ -31,28 +42,59 @@ def manifest_record(*, plan, fingerprint: str, shards: list[dict[str, Any]], uni
     datasets = []
     for d in plan.datasets:
         w_train = written.get(("train", d.dataset_id), 0)
-        datasets.append(dict(
-            dataset_id=d.dataset_id, dataset_index=d.index, weight=float(d.entry.weight), share=float(d.share),
-            fraction=float(d.entry.fraction), control_hz=float(d.control_hz), stride=d.params.stride,
-            clips_available=d.clips_available, clips_train=written.get(("train", d.dataset_id), 0),
-            clips_val=written.get(("val", d.dataset_id), 0),
-            realised_share=w_train / split_total["train"] if split_total["train"] else 0.0,
-            note="; ".join([d.status] * (d.status not in ("ok",)) + [n.split(": ", 1)[-1] for n in d.notes])))
-    per_split = [dict(split=s, dataset_id=d.dataset_id, samples=written.get((s, d.dataset_id), 0),
-                      unique_clips=unique.get((s, d.dataset_id), 0),
-                      realised_share=written.get((s, d.dataset_id), 0) / split_total[s] if split_total[s] else 0.0)
-                 for s in ("train", "val") for d in plan.datasets]
+        datasets.append(
+            dict(
+                dataset_id=d.dataset_id,
+                dataset_index=d.index,
+                weight=float(d.entry.weight),
+                share=float(d.share),
+                fraction=float(d.entry.fraction),
+                control_hz=float(d.control_hz),
+                stride=d.params.stride,
+                clips_available=d.clips_available,
+                clips_train=written.get(("train", d.dataset_id), 0),
+                clips_val=written.get(("val", d.dataset_id), 0),
+                realised_share=w_train / split_total["train"] if split_total["train"] else 0.0,
+                note="; ".join([d.status] * (d.status not in ("ok",)) + [n.split(": ", 1)[-1] for n in d.notes]),
+            )
+        )
+    per_split = [
+        dict(
+            split=s,
+            dataset_id=d.dataset_id,
+            samples=written.get((s, d.dataset_id), 0),
+            unique_clips=unique.get((s, d.dataset_id), 0),
+            realised_share=written.get((s, d.dataset_id), 0) / split_total[s] if split_total[s] else 0.0,
+        )
+        for s in ("train", "val")
+        for d in plan.datasets
+    ]
     rec = dict(
-        name=spec.name, fingerprint=fingerprint, seed=spec.seed, clip_frames=spec.clip_frames, datasets=datasets,
+        name=spec.name,
+        fingerprint=fingerprint,
+        seed=spec.seed,
+        clip_frames=spec.clip_frames,
+        datasets=datasets,
         shards=[{k: sh[k] for k in ("split", "path", "num_samples", "bytes", "sha256")} for sh in shards],
-        stats_path=stats_path, notes=notes,
-        splits=[dict(split=s, num_samples=split_total[s], num_shards=sum(1 for sh in shards if sh["split"] == s))
-                for s in ("train", "val")],
+        stats_path=stats_path,
+        notes=notes,
+        splits=[
+            dict(split=s, num_samples=split_total[s], num_shards=sum(1 for sh in shards if sh["split"] == s))
+            for s in ("train", "val")
+        ],
         per_split=per_split,
-        image=dict(height=spec.image.size[0], width=spec.image.size[1], encoding=spec.image.encoding,
-                   quality=spec.image.quality),
-        max_stride=max([d.params.stride for d in plan.datasets] or [1]), max_state_dim=max_state_dim,
-        max_action_dim=max_action_dim, spec_json=spec_json, code_version=code_version)
+        image=dict(
+            height=spec.image.size[0],
+            width=spec.image.size[1],
+            encoding=spec.image.encoding,
+            quality=spec.image.quality,
+        ),
+        max_stride=max([d.params.stride for d in plan.datasets] or [1]),
+        max_state_dim=max_state_dim,
+        max_action_dim=max_action_dim,
+        spec_json=spec_json,
+        code_version=code_version,
+    )
     return schema.validate_record(rec, "mixture_manifest", f"mixture {spec.name}: manifest")
 
 
@@ -115,8 +157,9 @@ def train_inputs(mixture_dir: str) -> tuple[list[str], dict[str, Any], dict[str,
     try:
         stats = json.loads(storage.read_text(stats_uri))
     except FileNotFoundError:
-        raise ConfigError(stats_uri, "<file>", "the mixture's statistics file is missing (named by "
-                                               "manifest.json's stats_path)") from None
+        raise ConfigError(
+            stats_uri, "<file>", "the mixture's statistics file is missing (named by manifest.json's stats_path)"
+        ) from None
     if not isinstance(stats.get("datasets"), dict):
         raise ConfigError(stats_uri, "datasets", "stats.json has no 'datasets' object")
     return shards, stats["datasets"], manifest

@@ -12,6 +12,7 @@ and reused when it exists; the statistics are reused from the unit's previous ma
 (the same segments fingerprint plus seed, split and fraction) matches. So a weight edit recomputes
 neither, and a build killed after preparation does not redo the statistics.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
@@ -79,8 +80,10 @@ class PrepareSettings:
 
 
 def dataset_params(spec: MixtureSpec, registry) -> list[DatasetParams]:
-    return [DatasetParams(e.dataset_id, e.stride or registry.get(e.dataset_id).frame_stride, e.hop, e.fraction)
-            for e in spec.datasets]
+    return [
+        DatasetParams(e.dataset_id, e.stride or registry.get(e.dataset_id).frame_stride, e.hop, e.fraction)
+        for e in spec.datasets
+    ]
 
 
 def settings_of(spec: MixtureSpec, root: str, mixture_dir: str) -> PrepareSettings:
@@ -98,16 +101,20 @@ def prepare_dataset(s: PrepareSettings, p: DatasetParams, *, write: bool = True,
     if src.table is None:
         res.segments_note = src.note
         return res
-    ci = ensure_clip_index(s.mixture_dir, p.dataset_id, src.table, episodes, ClipParams(s.clip_frames, p.stride, p.hop),
-                           write=write)
+    ci = ensure_clip_index(
+        s.mixture_dir, p.dataset_id, src.table, episodes, ClipParams(s.clip_frames, p.stride, p.hop), write=write
+    )
     res.clips, res.report, res.clip_index_uri, res.clip_reused = ci.table, ci.report, ci.uri, ci.reused
     if with_stats:
         key = stats_key(ci.segments_fingerprint, s.seed, s.val_ratio, p.fraction)
         if p.prev_stats and p.prev_stats.get("key") == key:
             res.stats, res.stats_reused = p.prev_stats, True
         else:
-            eids = {e for e in episodes["episode_id"].to_pylist()
-                    if split_of(e, s.seed, s.val_ratio) == "train" and episode_selected(e, s.seed, p.fraction)}
+            eids = {
+                e
+                for e in episodes["episode_id"].to_pylist()
+                if split_of(e, s.seed, s.val_ratio) == "train" and episode_selected(e, s.seed, p.fraction)
+            }
             res.stats = dict(key=key, episodes=len(eids), **dataset_stats(s.root, p.dataset_id, src.table, eids))
             res.stats_reused = False
     return res
@@ -123,10 +130,20 @@ class PrepareWork:
         r = prepare_dataset(self.settings, unit.payload)
         n = len(r.episodes) if r.episodes is not None else 0
         with_clips = r.report.get("episodes_with_segments", 0) - r.report.get("episodes_too_short", 0)
-        details = dict(report=r.report, segments_note=r.segments_note, clip_reused=r.clip_reused, stats=r.stats,
-                       stats_reused=r.stats_reused, clips=len(r.clips) if r.clips is not None else None)
-        return UnitOutcome(files={"clip_index": [r.clip_index_uri]} if r.clip_index_uri else {},
-                           counts=Counts(read=n, written=with_clips, dropped=n - with_clips), details=details, items=n)
+        details = dict(
+            report=r.report,
+            segments_note=r.segments_note,
+            clip_reused=r.clip_reused,
+            stats=r.stats,
+            stats_reused=r.stats_reused,
+            clips=len(r.clips) if r.clips is not None else None,
+        )
+        return UnitOutcome(
+            files={"clip_index": [r.clip_index_uri]} if r.clip_index_uri else {},
+            counts=Counts(read=n, written=with_clips, dropped=n - with_clips),
+            details=details,
+            items=n,
+        )
 
 
 def dataset_ledger(mixture_dir: str) -> UnitLedger:
@@ -134,8 +151,9 @@ def dataset_ledger(mixture_dir: str) -> UnitLedger:
     return UnitLedger(layout.dataset_units, base=layout.dir)
 
 
-def prepare_datasets(spec: MixtureSpec, registry, root: str, mixture_dir: str, executor: Executor, *,
-                     quiet: bool = True) -> dict[str, Prepared]:
+def prepare_datasets(
+    spec: MixtureSpec, registry, root: str, mixture_dir: str, executor: Executor, *, quiet: bool = True
+) -> dict[str, Prepared]:
     """Every dataset's preparation as work units (always run: see the module docstring), then what
     planning needs, read from their markers and files (and the store's episode rows)."""
     ledger = dataset_ledger(mixture_dir)
@@ -147,15 +165,29 @@ def prepare_datasets(spec: MixtureSpec, registry, root: str, mixture_dir: str, e
         prev = (before.get(p.dataset_id) or {}).get("details", {}).get("stats")
         fp = fingerprint(asdict(settings), p.dataset_id, p.stride, p.hop, p.fraction)
         units.append(WorkUnit(p.dataset_id, p.dataset_id, fp, replace(p, prev_stats=prev)))
-    run = run_units(units, PrepareWork(settings), ledger, executor, description=f"mixture {spec.name}: datasets",
-                    item_name="episodes", quiet=quiet, force=True)
+    run = run_units(
+        units,
+        PrepareWork(settings),
+        ledger,
+        executor,
+        description=f"mixture {spec.name}: datasets",
+        item_name="episodes",
+        quiet=quiet,
+        force=True,
+    )
     return {p.dataset_id: _from_marker(root, p.dataset_id, run.markers[p.dataset_id], ledger) for p in params}
 
 
 def _from_marker(root: str, dataset_id: str, marker: dict[str, Any], ledger: UnitLedger) -> Prepared:
     d = marker["details"]
-    res = Prepared(dataset_id, report=d["report"], segments_note=d["segments_note"], clip_reused=d["clip_reused"],
-                   stats=d["stats"], stats_reused=d["stats_reused"])
+    res = Prepared(
+        dataset_id,
+        report=d["report"],
+        segments_note=d["segments_note"],
+        clip_reused=d["clip_reused"],
+        stats=d["stats"],
+        stats_reused=d["stats_reused"],
+    )
     if marker["counts"]["read"]:
         res.episodes = EpisodeStore(root).episodes(dataset_id, columns=SAMPLE_EPISODE_COLUMNS)
     clip_files = ledger.files("clip_index", {dataset_id: marker})
@@ -169,5 +201,7 @@ def prepare_in_memory(spec: MixtureSpec, registry, root: str, mixture_dir: str) 
     """What planning needs, computed in this process without writing anything (``villax mixture show``);
     cached clip indices are reused."""
     settings = settings_of(spec, root, mixture_dir)
-    return {p.dataset_id: prepare_dataset(settings, p, write=False, with_stats=False)
-            for p in dataset_params(spec, registry)}
+    return {
+        p.dataset_id: prepare_dataset(settings, p, write=False, with_stats=False)
+        for p in dataset_params(spec, registry)
+    }

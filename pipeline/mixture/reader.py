@@ -37,6 +37,7 @@ largest state/action dims; padding is zeros):
 With ``stats`` (the mixture's stats.json ``datasets``), states and actions are normalised per dataset
 as (x - mean) / max(std, 1e-6) before padding.
 """
+
 from __future__ import annotations
 
 import json
@@ -59,8 +60,14 @@ __all__ = ["SampleDecoder", "mixture_dataset", "open_shards", "shard_urls"]
 class SampleDecoder:
     """A picklable ``map`` function for ``webdataset.WebDataset``: raw sample -> dict of tensors."""
 
-    def __init__(self, clip_frames: int, max_stride: int, max_state_dim: int, max_action_dim: int,
-                 stats: dict[str, Any] | None = None):
+    def __init__(
+        self,
+        clip_frames: int,
+        max_stride: int,
+        max_state_dim: int,
+        max_action_dim: int,
+        stats: dict[str, Any] | None = None,
+    ):
         self.d, self.kmax, self.ds, self.da = clip_frames, max_stride, max_state_dim, max_action_dim
         self.stats = stats or {}
 
@@ -94,14 +101,14 @@ class SampleDecoder:
         S = (self.d - 1) * self.kmax + 1
         states = np.zeros((S, self.ds), np.float32)
         actions = np.zeros((S - 1, self.da), np.float32)
-        states[:len(state), :ds_] = state
-        actions[:len(action), :da_] = action
+        states[: len(state), :ds_] = state
+        actions[: len(action), :da_] = action
         j = np.arange(self.d - 1)[:, None]
         k = np.arange(self.kmax)[None, :]
         valid = np.broadcast_to(k < K, (self.d - 1, self.kmax))
         fs = np.zeros((self.d - 1, self.kmax, self.ds), np.float32)
         fa = np.zeros((self.d - 1, self.kmax, self.da), np.float32)
-        rows = (j * K + k)[valid]                      # step offsets from t0 of the valid (j, k)
+        rows = (j * K + k)[valid]  # step offsets from t0 of the valid (j, k)
         if ds_:
             fs[valid, :ds_] = state[rows + 1]
         if da_:
@@ -111,16 +118,25 @@ class SampleDecoder:
             frame_states[:, :ds_] = state[np.arange(self.d) * K]
         has = bool(meta["has_proprio"])
         return dict(
-            video=torch.from_numpy(frames), states=torch.from_numpy(states),
-            actions=torch.from_numpy(actions), frame_states=torch.from_numpy(frame_states),
-            future_states=torch.from_numpy(fs), future_actions=torch.from_numpy(fa),
+            video=torch.from_numpy(frames),
+            states=torch.from_numpy(states),
+            actions=torch.from_numpy(actions),
+            frame_states=torch.from_numpy(frame_states),
+            future_states=torch.from_numpy(fs),
+            future_actions=torch.from_numpy(fa),
             future_mask=torch.from_numpy(np.ascontiguousarray(valid & has)),
-            state_dim=torch.tensor(ds_), action_dim=torch.tensor(da_), stride=torch.tensor(K),
+            state_dim=torch.tensor(ds_),
+            action_dim=torch.tensor(da_),
+            stride=torch.tensor(K),
             dataset_index=torch.tensor(int(meta["dataset_index"])),
             control_hz=torch.tensor(float(meta["control_hz"]), dtype=torch.float32),
-            has_proprio=torch.tensor(has), frame_indices=torch.tensor(meta["frame_indices"], dtype=torch.int64),
-            key=meta["sample_key"], dataset_id=meta["dataset_id"], episode_id=meta["episode_id"],
-            language=meta["language"])
+            has_proprio=torch.tensor(has),
+            frame_indices=torch.tensor(meta["frame_indices"], dtype=torch.int64),
+            key=meta["sample_key"],
+            dataset_id=meta["dataset_id"],
+            episode_id=meta["episode_id"],
+            language=meta["language"],
+        )
 
 
 def open_shards(items: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
@@ -137,8 +153,9 @@ def shard_samples(items: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
     return group_by_keys(tar_file_expander(open_shards(items)))
 
 
-def mixture_dataset(mixture_dir: str, split: str = "train", normalise: bool = False, *, shardshuffle: int = 0,
-                    seed: int = 0) -> wds.DataPipeline:
+def mixture_dataset(
+    mixture_dir: str, split: str = "train", normalise: bool = False, *, shardshuffle: int = 0, seed: int = 0
+) -> wds.DataPipeline:
     """A split's samples, decoded (an IterableDataset for a torch DataLoader): shards in manifest order
     (``shardshuffle`` > 0: shuffled with a buffer of that many, seeded), split by node (torch.distributed)
     and by DataLoader worker."""

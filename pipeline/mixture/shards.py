@@ -15,6 +15,7 @@ upload each. Memory: one
 sample's frames at a time plus the shard's step rows. A sample whose steps or video are bad (content)
 is left out and reported; a storage failure fails the shard (and the build) loudly.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -82,8 +83,12 @@ def load_steps(root: str, samples: list[dict[str, Any]]) -> Steps:
     for (ds, unit), eids in sorted(need.items()):
         uri = store.part_uri(ds, "steps", unit)
         try:
-            t = schema.read(uri, "step", columns=["episode_id", "step_index", "state", "action"],
-                            filters=pc.field("episode_id").isin(sorted(eids)))
+            t = schema.read(
+                uri,
+                "step",
+                columns=["episode_id", "step_index", "state", "action"],
+                filters=pc.field("episode_id").isin(sorted(eids)),
+            )
         except (SchemaError, FileNotFoundError) as exc:
             for e in eids:
                 out[(ds, e)] = BadInput("unreadable_steps", f"{uri}: {exc}", uri, e)
@@ -122,7 +127,7 @@ class _ShardVideos:
 
     def __init__(self):
         self.held: OrderedDict[str, tuple[contextlib.ExitStack, int]] = OrderedDict()
-        self.local: dict[str, str | BadInput] = {}     # every video seen: its local path, or why it has none
+        self.local: dict[str, str | BadInput] = {}  # every video seen: its local path, or why it has none
         self.budget = cache_budget() // 2
 
     def _fetch(self, uri: str, episode_id: str) -> str:
@@ -132,7 +137,7 @@ class _ShardVideos:
             stack = contextlib.ExitStack()
             try:
                 path = stack.enter_context(storage.local_copy(uri))
-            except FileNotFoundError:    # a missing video is bad data; one that cannot be fetched is not
+            except FileNotFoundError:  # a missing video is bad data; one that cannot be fetched is not
                 self.local[uri] = BadInput("missing_file", f"{uri}: video file not found", uri, episode_id)
             else:
                 self.local[uri] = path
@@ -163,18 +168,30 @@ class _ShardVideos:
 # ------------------------------------------------------------------------------------------ one sample
 def sample_record(s: dict[str, Any], mixture: str, split: str) -> dict[str, Any]:
     """The JSON metadata of a sample, validated against the shard_sample schema."""
-    rec = dict(sample_key=s["key"], mixture=mixture, split=split, dataset_id=s["dataset_id"],
-               dataset_index=s["dataset_index"], control_hz=float(s["control_hz"]), stride=s["stride"],
-               language=s["language"], has_proprio=bool(s["state_dim"] or s["action_dim"]),
-               episode_id=s["episode_id"], segment_index=s["segment_index"],
-               frame_indices=frame_indices(s["t0"], s["clip_frames"], s["stride"]),
-               state_dim=s["state_dim"], action_dim=s["action_dim"], camera=s["camera"],
-               t0=int(s["t0"]))
+    rec = dict(
+        sample_key=s["key"],
+        mixture=mixture,
+        split=split,
+        dataset_id=s["dataset_id"],
+        dataset_index=s["dataset_index"],
+        control_hz=float(s["control_hz"]),
+        stride=s["stride"],
+        language=s["language"],
+        has_proprio=bool(s["state_dim"] or s["action_dim"]),
+        episode_id=s["episode_id"],
+        segment_index=s["segment_index"],
+        frame_indices=frame_indices(s["t0"], s["clip_frames"], s["stride"]),
+        state_dim=s["state_dim"],
+        action_dim=s["action_dim"],
+        camera=s["camera"],
+        t0=int(s["t0"]),
+    )
     return schema.validate_record(rec, "shard_sample", f"sample {s['key']}")
 
 
-def sample_members(s: dict[str, Any], steps: Steps, image: dict[str, Any], mixture: str,
-                   split: str) -> dict[str, bytes | str]:
+def sample_members(
+    s: dict[str, Any], steps: Steps, image: dict[str, Any], mixture: str, split: str
+) -> dict[str, bytes | str]:
     """One sample's tar members (frames decoded from its episode's video at the spec's size)."""
     d, K, t0 = s["clip_frames"], s["stride"], int(s["t0"])
     frames = read_episode_frames(s["episode"], frame_indices(t0, d, K), camera=s["camera"], size=tuple(image["size"]))
@@ -183,25 +200,38 @@ def sample_members(s: dict[str, Any], steps: Steps, image: dict[str, Any], mixtu
     if isinstance(got, BadInput):
         raise got
     if got is None and (s["has_state"] or s["has_action"]):
-        raise BadInput("missing_steps", f"episode {s['episode_id']} has state/action but no step rows", "",
-                       s["episode_id"])
+        raise BadInput(
+            "missing_steps", f"episode {s['episode_id']} has state/action but no step rows", "", s["episode_id"]
+        )
     st, ac = got if got is not None else (None, None)
-    state = st[t0:t0 + span] if st is not None else np.zeros((span, 0), np.float32)
-    action = ac[t0:t0 + span - 1] if ac is not None else np.zeros((span - 1, 0), np.float32)
+    state = st[t0 : t0 + span] if st is not None else np.zeros((span, 0), np.float32)
+    action = ac[t0 : t0 + span - 1] if ac is not None else np.zeros((span - 1, 0), np.float32)
     if len(state) != span or len(action) != span - 1:
         rows = len(st) if st is not None else 0
-        raise BadInput("short_steps", f"episode {s['episode_id']}: step table has {rows} rows, "
-                       f"clip needs steps {t0}..{t0 + span - 1}", "", s["episode_id"])
+        raise BadInput(
+            "short_steps",
+            f"episode {s['episode_id']}: step table has {rows} rows, clip needs steps {t0}..{t0 + span - 1}",
+            "",
+            s["episode_id"],
+        )
     rec = sample_record(dict(s, state_dim=int(state.shape[1]), action_dim=int(action.shape[1])), mixture, split)
     try:
         return codec.encode_members(s["key"], frames, state, action, rec, image["encoding"], image["quality"])
-    except ValueError as exc:   # a frame the encoder refuses
+    except ValueError as exc:  # a frame the encoder refuses
         raise BadInput("encode_failed", str(exc), "", s["episode_id"]) from exc
 
 
 # ------------------------------------------------------------------------------------------ one shard
-def write_shard(uri: str, index_uri: str, samples: list[dict[str, Any]], *, root: str, image: dict[str, Any],
-                mixture: str, split: str) -> dict[str, Any]:
+def write_shard(
+    uri: str,
+    index_uri: str,
+    samples: list[dict[str, Any]],
+    *,
+    root: str,
+    image: dict[str, Any],
+    mixture: str,
+    split: str,
+) -> dict[str, Any]:
     """Write one tar and its member index; a sample that cannot be read is left out and reported (never a
     half-written tar). Returns the shard's facts (samples, bytes, sha256, per-dataset counts, errors)."""
     steps = load_steps(root, samples)
@@ -215,8 +245,9 @@ def write_shard(uri: str, index_uri: str, samples: list[dict[str, Any]], *, root
                 tw = codec.ShardTarWriter(hw, user=TAR_USER)
                 for s in samples:
                     try:
-                        member = sample_members(dict(s, episode=videos.episode(s["episode"])), steps, image, mixture,
-                                                split)
+                        member = sample_members(
+                            dict(s, episode=videos.episode(s["episode"])), steps, image, mixture, split
+                        )
                     except (BadInput, IndexError) as exc:
                         errors.append(f"{s['dataset_id']}/{s['episode_id']}@{s['t0']}: {videos.named(str(exc))}")
                         continue
@@ -226,8 +257,13 @@ def write_shard(uri: str, index_uri: str, samples: list[dict[str, Any]], *, root
             sha256 = hw.sha.hexdigest()
             index = codec.member_index(tmp, uri, hw.bytes, sha256)
     storage.write_text(index_uri, index)
-    return dict(num_samples=sum(per_dataset.values()), bytes=hw.bytes, sha256=sha256, per_dataset=dict(per_dataset),
-                errors=errors)
+    return dict(
+        num_samples=sum(per_dataset.values()),
+        bytes=hw.bytes,
+        sha256=sha256,
+        per_dataset=dict(per_dataset),
+        errors=errors,
+    )
 
 
 @lru_cache(maxsize=1)
@@ -262,6 +298,9 @@ class ShardWork:
         uri, index_uri = layout.shard(unit.id), layout.shard_index(unit.id)
         info = write_shard(uri, index_uri, samples, root=self.root, image=self.image, mixture=self.mixture, split=split)
         n = info["num_samples"]
-        return UnitOutcome(files={"shards": [uri], "index": [index_uri]},
-                           counts=Counts(read=len(samples), written=n, dropped=len(samples) - n),
-                           details=dict(info, split=split), items=n)
+        return UnitOutcome(
+            files={"shards": [uri], "index": [index_uri]},
+            counts=Counts(read=len(samples), written=n, dropped=len(samples) - n),
+            details=dict(info, split=split),
+            items=n,
+        )

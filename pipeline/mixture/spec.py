@@ -24,6 +24,7 @@
 Every problem is a :class:`ConfigError` naming the file and the field (``datasets[2] (kuka).weight``).
 ``builtin:<name>`` names a spec shipped in ``pipeline/data/mixtures/``.
 """
+
 from __future__ import annotations
 
 import math
@@ -80,8 +81,9 @@ class DatasetEntry(BaseModel):
     weight: float = Field(ge=0, description="relative weight (percent when weights_sum is 100)")
     fraction: float = Field(default=1.0, gt=0, le=1, description="fraction of the dataset's episodes to use")
     stride: int | None = Field(default=None, ge=1, description="frame stride K; default: the registry's")
-    hop: int | None = Field(default=None, ge=1,
-                            description="steps between clip starts; default: the clip span (d_t-1)K")
+    hop: int | None = Field(
+        default=None, ge=1, description="steps between clip starts; default: the clip span (d_t-1)K"
+    )
     cameras: list[str] | None = Field(default=None, description="camera preference; default: the registry's")
     max_clips: int | None = Field(default=None, ge=1, description="cap on the clips taken from this dataset")
 
@@ -102,12 +104,14 @@ class MixtureSpec(BaseModel):
     clip_frames: int = Field(default=8, ge=2, le=64, description="d_t")
     weighting: Literal["explicit", "by_size"] = "explicit"
     weights_sum: float | None = Field(default=None, gt=0)
-    weights_tolerance: float | None = Field(default=None, ge=0,
-                                            description="allowed |sum - weights_sum|; default 1e-6 x weights_sum")
+    weights_tolerance: float | None = Field(
+        default=None, ge=0, description="allowed |sum - weights_sum|; default 1e-6 x weights_sum"
+    )
     total_clips: int | Literal["auto"] = "auto"
     shard_samples: int = Field(default=1000, ge=1, description="samples per shard (at most)")
     segments: Literal["quality", "whole_episodes"] = Field(
-        default="quality", description="quality: the quality stage's kept segments; whole_episodes: every stored step")
+        default="quality", description="quality: the quality stage's kept segments; whole_episodes: every stored step"
+    )
     image: ImageSpec = ImageSpec()
     split: SplitSpec = SplitSpec()
     datasets: list[DatasetEntry]
@@ -138,11 +142,14 @@ def resolve_path(path: str | Path) -> str:
     """``builtin:<name>`` -> the packaged file; anything else is a path."""
     p = str(path)
     if p.startswith(BUILTIN_PREFIX):
-        name = p[len(BUILTIN_PREFIX):]
+        name = p[len(BUILTIN_PREFIX) :]
         ref = resources.files("pipeline").joinpath(f"data/mixtures/{name}.yaml")
         if not ref.is_file():
-            known = sorted(x.name[:-5] for x in resources.files("pipeline").joinpath("data/mixtures").iterdir()
-                           if x.name.endswith(".yaml"))
+            known = sorted(
+                x.name[:-5]
+                for x in resources.files("pipeline").joinpath("data/mixtures").iterdir()
+                if x.name.endswith(".yaml")
+            )
             raise ConfigError(p, "<file>", f"no builtin mixture '{name}' (known: {', '.join(known)})")
         return str(ref)
     return p
@@ -182,8 +189,11 @@ def parse_spec(text: str, path: str = "<spec>", registry=None) -> MixtureSpec:
     seen: dict[str, int] = {}
     for i, e in enumerate(spec.datasets):
         if e.dataset_id in seen:
-            raise ConfigError(path, f"datasets[{i}] ({e.dataset_id}).dataset_id",
-                              f"listed twice (also datasets[{seen[e.dataset_id]}])")
+            raise ConfigError(
+                path,
+                f"datasets[{i}] ({e.dataset_id}).dataset_id",
+                f"listed twice (also datasets[{seen[e.dataset_id]}])",
+            )
         seen[e.dataset_id] = i
     total = sum(e.weight for e in spec.datasets)
     if total <= 0:
@@ -191,8 +201,12 @@ def parse_spec(text: str, path: str = "<spec>", registry=None) -> MixtureSpec:
     if spec.weights_sum is not None:
         tol = spec.weights_tolerance if spec.weights_tolerance is not None else 1e-6 * spec.weights_sum
         if abs(total - spec.weights_sum) > tol:
-            raise ConfigError(path, "weights_sum", f"weights sum to {total:.6g}, declared {spec.weights_sum:g} "
-                                                   f"(tolerance {tol:g}); fix a weight, or `set-weight --renormalize`")
+            raise ConfigError(
+                path,
+                "weights_sum",
+                f"weights sum to {total:.6g}, declared {spec.weights_sum:g} "
+                f"(tolerance {tol:g}); fix a weight, or `set-weight --renormalize`",
+            )
     if registry is not None:
         for i, e in enumerate(spec.datasets):
             if e.dataset_id not in registry:
@@ -202,11 +216,15 @@ def parse_spec(text: str, path: str = "<spec>", registry=None) -> MixtureSpec:
                 raise ConfigError(path, f"datasets[{i}].dataset_id", f"unknown dataset '{e.dataset_id}'{hint}")
             cams = registry.get(e.dataset_id).cameras
             if e.cameras is not None and not e.cameras:
-                raise ConfigError(path, f"datasets[{i}] ({e.dataset_id}).cameras",
-                                  "empty list (omit it for the registry's)")
+                raise ConfigError(
+                    path, f"datasets[{i}] ({e.dataset_id}).cameras", "empty list (omit it for the registry's)"
+                )
             if e.cameras and cams and not set(e.cameras) & set(cams):
-                raise ConfigError(path, f"datasets[{i}] ({e.dataset_id}).cameras",
-                                  f"none of {e.cameras} is a camera of '{e.dataset_id}' (registry: {cams})")
+                raise ConfigError(
+                    path,
+                    f"datasets[{i}] ({e.dataset_id}).cameras",
+                    f"none of {e.cameras} is a camera of '{e.dataset_id}' (registry: {cams})",
+                )
     return spec
 
 

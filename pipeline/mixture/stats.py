@@ -12,6 +12,7 @@ the estimate is within one bin width plus that gap of numpy's value (the gap is 
 neighbouring samples in the tail: small for many steps, larger for a few hundred). Memory is
 O(dims x BINS), independent of the number of steps.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator
@@ -35,10 +36,10 @@ class Moments:
 
     dim: int
     count: int = 0
-    mean: np.ndarray = field(default=None)   # type: ignore[assignment]
-    m2: np.ndarray = field(default=None)     # type: ignore[assignment]
-    min: np.ndarray = field(default=None)    # type: ignore[assignment]
-    max: np.ndarray = field(default=None)    # type: ignore[assignment]
+    mean: np.ndarray = field(default=None)  # type: ignore[assignment]
+    m2: np.ndarray = field(default=None)  # type: ignore[assignment]
+    min: np.ndarray = field(default=None)  # type: ignore[assignment]
+    max: np.ndarray = field(default=None)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         if self.mean is None:
@@ -59,7 +60,7 @@ class Moments:
         n = self.count + o.count
         delta = o.mean - self.mean
         self.mean = self.mean + delta * (o.count / n)
-        self.m2 = self.m2 + o.m2 + delta ** 2 * (self.count * o.count / n)
+        self.m2 = self.m2 + o.m2 + delta**2 * (self.count * o.count / n)
         self.count = n
         self.min, self.max = np.minimum(self.min, o.min), np.maximum(self.max, o.max)
 
@@ -80,7 +81,7 @@ class Histogram:
         if len(x) == 0:
             return
         x = np.asarray(x, np.float64)
-        b = np.clip(((x - self.lo) / self.width).astype(np.int64), 0, self.bins - 1)   # [n, dim]
+        b = np.clip(((x - self.lo) / self.width).astype(np.int64), 0, self.bins - 1)  # [n, dim]
         flat = b + np.arange(len(self.lo))[None, :] * self.bins
         self.counts += np.bincount(flat.ravel(), minlength=self.counts.size).reshape(self.counts.shape)
 
@@ -95,7 +96,7 @@ class Histogram:
             if self.hi[d] <= self.lo[d]:
                 out[d] = self.lo[d]
                 continue
-            rank = q * (n - 1)                       # 0-based position, as numpy's 'linear' method
+            rank = q * (n - 1)  # 0-based position, as numpy's 'linear' method
             cum = np.cumsum(c)
             b = int(np.searchsorted(cum, rank, side="right"))
             b = min(b, self.bins - 1)
@@ -106,8 +107,9 @@ class Histogram:
 
 
 def _summary(m: Moments, h: Histogram | None) -> dict[str, Any]:
-    d = dict(count=int(m.count), dim=m.dim, mean=m.mean.tolist(), std=m.std.tolist(),
-             min=m.min.tolist(), max=m.max.tolist())
+    d = dict(
+        count=int(m.count), dim=m.dim, mean=m.mean.tolist(), std=m.std.tolist(), min=m.min.tolist(), max=m.max.tolist()
+    )
     for name, q in QUANTILES.items():
         d[name] = h.quantile(q).tolist() if h is not None else list(d["min" if q < 0.5 else "max"])
     return d
@@ -131,8 +133,10 @@ def compute_stats(batches: Callable[[], Iterable[dict[str, np.ndarray | None]]],
             for key, x in batch.items():
                 if key in hists and x is not None and x.size:
                     hists[key].update(x)
-    return {key: (_summary(moments[key], hists.get(key)) if key in moments and moments[key].count else None)
-            for key in ("state", "action")}
+    return {
+        key: (_summary(moments[key], hists.get(key)) if key in moments and moments[key].count else None)
+        for key in ("state", "action")
+    }
 
 
 def stack_lists(values: pa.Array | pa.ChunkedArray) -> np.ndarray | None:
@@ -144,8 +148,9 @@ def stack_lists(values: pa.Array | pa.ChunkedArray) -> np.ndarray | None:
     return flat.reshape(len(col), -1) if len(flat) else np.zeros((len(col), 0), np.float32)
 
 
-def dataset_stats(root: str, dataset_id: str, segments: pa.Table, episode_ids: set[str],
-                  bins: int = BINS) -> dict[str, Any]:
+def dataset_stats(
+    root: str, dataset_id: str, segments: pa.Table, episode_ids: set[str], bins: int = BINS
+) -> dict[str, Any]:
     """Statistics over every stored step inside a kept segment of the given episodes (the mixture uses
     the train-split episodes selected by ``fraction``), reading the committed step parts one at a time."""
     parts = EpisodeStore(root).files(dataset_id, "steps")
@@ -154,8 +159,12 @@ def dataset_stats(root: str, dataset_id: str, segments: pa.Table, episode_ids: s
 
     def batches() -> Iterator[dict[str, np.ndarray | None]]:
         for uri in parts:
-            t = schema.read(uri, "step", columns=["episode_id", "step_index", "state", "action"],
-                            filters=pc.field("episode_id").isin(wanted))
+            t = schema.read(
+                uri,
+                "step",
+                columns=["episode_id", "step_index", "state", "action"],
+                filters=pc.field("episode_id").isin(wanted),
+            )
             if not len(t):
                 continue
             keys = t.select(["episode_id", "step_index"]).append_column("_row", pa.array(np.arange(len(t)), pa.int64()))

@@ -18,6 +18,7 @@ The modules, in the order the stage uses them: :mod:`~pipeline.quality.config` (
 :mod:`~pipeline.quality.results` (outputs), :mod:`~pipeline.quality.job` (one dataset, both passes),
 :mod:`~pipeline.quality.report` (the HTML report).
 """
+
 from __future__ import annotations
 
 from pipeline.quality.results import datasets, done_record, kept_segments, quality_table

@@ -5,6 +5,7 @@ sample of state/action rows for robust statistics (at most ``LOWDIM_SAMPLE_BUDGE
 the measurement parts are read, a few at a time, in plan order, so the result does not depend on
 timing). Near-duplicates are found here (:mod:`pipeline.quality.dedup`).
 """
+
 from __future__ import annotations
 
 from collections import Counter
@@ -23,9 +24,19 @@ from pipeline.quality.facts import DatasetContext
 from pipeline.quality.scan import read_measure
 
 LOWDIM_SAMPLE_BUDGET = 200_000
-READ_AHEAD = 8   # measurement parts fetched at once (object stores: latency-bound), in plan order
-COLUMNS = ["episode_id", "num_steps", "num_frames", "blur", "dark_px", "bright_px", "hashes", "state_sig",
-           "state_sample", "action_sample"]
+READ_AHEAD = 8  # measurement parts fetched at once (object stores: latency-bound), in plan order
+COLUMNS = [
+    "episode_id",
+    "num_steps",
+    "num_frames",
+    "blur",
+    "dark_px",
+    "bright_px",
+    "hashes",
+    "state_sig",
+    "state_sample",
+    "action_sample",
+]
 
 T = TypeVar("T")
 
@@ -36,8 +47,9 @@ def judged_blur(row: dict[str, Any], th: Thresholds) -> float | None:
     if not n:
         return None
     blur = np.asarray(row["blur"][:n], np.float64)
-    ok = ((np.asarray(row["dark_px"][:n]) < th.dark_pixel_fraction)
-          & (np.asarray(row["bright_px"][:n]) < th.overexposed_pixel_fraction))
+    ok = (np.asarray(row["dark_px"][:n]) < th.dark_pixel_fraction) & (
+        np.asarray(row["bright_px"][:n]) < th.overexposed_pixel_fraction
+    )
     b = blur[ok]
     b = b[np.isfinite(b)]
     return float(np.median(b)) if b.size else None
@@ -63,7 +75,7 @@ class _Reservoir:
         if not self.parts:
             return None
         dims = {p.shape[1] for p in self.parts}
-        if len(dims) != 1:   # mixed dimensionality in one dataset: keep the most common
+        if len(dims) != 1:  # mixed dimensionality in one dataset: keep the most common
             common = Counter(p.shape[1] for p in self.parts).most_common(1)[0][0]
             self.parts = [p for p in self.parts if p.shape[1] == common]
         return np.concatenate(self.parts)
@@ -111,17 +123,30 @@ def build_context(measure_parts: list[str], resolved: Resolved, requires_languag
             st_res.add(_sample(row["state_sample"]))
             ac_res.add(_sample(row["action_sample"]))
             if row["hashes"]:
-                recs.append(HashRecord(row["episode_id"], int(row["num_steps"]), np.asarray(row["hashes"], np.int64),
-                                       _sample(row["state_sig"]), b))
+                recs.append(
+                    HashRecord(
+                        row["episode_id"],
+                        int(row["num_steps"]),
+                        np.asarray(row["hashes"], np.int64),
+                        _sample(row["state_sig"]),
+                        b,
+                    )
+                )
     st, ac = _stats(st_res), _stats(ac_res)
     dups = {}
     if th.duplicate_hamming is not None:
         # constant state dimensions (zeros, a fixed gripper) say nothing about sameness: left out
         scale = np.where(st["varying"], st["scale"], np.nan) if st is not None else None
         dups = find_duplicates(recs, th.duplicate_hamming, th.duplicate_length_tol, scale, th.duplicate_state_rel)
-    ctx = DatasetContext(kind=resolved.kind, requires_language=requires_language,
-                         blur_median=float(np.median(blurs)) if blurs else None, num_episodes=len(blurs),
-                         state_stats=st, action_stats=ac, duplicates=dups)
+    ctx = DatasetContext(
+        kind=resolved.kind,
+        requires_language=requires_language,
+        blur_median=float(np.median(blurs)) if blurs else None,
+        num_episodes=len(blurs),
+        state_stats=st,
+        action_stats=ac,
+        duplicates=dups,
+    )
     return ctx, context_hash(ctx)
 
 
@@ -129,5 +154,14 @@ def context_hash(ctx: DatasetContext) -> str:
     def enc(st):
         return None if st is None else {k: np.round(np.asarray(v, np.float64), 9).tolist() for k, v in st.items()}
 
-    return fingerprint(dict(kind=ctx.kind, lang=ctx.requires_language, blur=ctx.blur_median, n=ctx.num_episodes,
-                            st=enc(ctx.state_stats), ac=enc(ctx.action_stats), dups=sorted(ctx.duplicates.items())))
+    return fingerprint(
+        dict(
+            kind=ctx.kind,
+            lang=ctx.requires_language,
+            blur=ctx.blur_median,
+            n=ctx.num_episodes,
+            st=enc(ctx.state_stats),
+            ac=enc(ctx.action_stats),
+            dups=sorted(ctx.duplicates.items()),
+        )
+    )

@@ -19,6 +19,7 @@ the thresholds, and returns the quality row and the segments, in three steps:
 
 Segments are ``[start_step, end_step)`` in episode steps (step i = frame i).
 """
+
 from __future__ import annotations
 
 import json
@@ -43,9 +44,9 @@ _ROW_METRICS = ("blur", "brightness", "contrast", "shake", "dark_fraction", "ove
 
 @dataclass
 class Decision:
-    row: dict[str, Any]                      # schema quality
-    segments: list[dict[str, Any]]           # schema segment
-    removed: dict[str, int]                  # reason -> steps removed
+    row: dict[str, Any]  # schema quality
+    segments: list[dict[str, Any]]  # schema segment
+    removed: dict[str, int]  # reason -> steps removed
 
 
 @dataclass
@@ -112,20 +113,35 @@ def _cut(f: EpisodeFacts, th: Thresholds) -> _Cut:
 def _row(ep: dict[str, Any], f: EpisodeFacts, decision: str, reasons: list[str]) -> dict[str, Any]:
     """The quality row (schema quality); non-finite metrics become null."""
     row: dict[str, Any] = dict(
-        dataset_id=ep["dataset_id"], episode_id=ep["episode_id"], num_steps=f.num_steps, duration_s=f.duration_s,
-        width=f.width, height=f.height, has_language=bool(f.language),
+        dataset_id=ep["dataset_id"],
+        episode_id=ep["episode_id"],
+        num_steps=f.num_steps,
+        duration_s=f.duration_s,
+        width=f.width,
+        height=f.height,
+        has_language=bool(f.language),
         nonfinite_count=f.nonfinite if (ep.get("has_state") or ep.get("has_action")) else None,
-        out_of_range_count=f.out_of_range_count, duplicate_of=f.duplicate[0] if f.duplicate else None,
-        num_cuts=len(f.cuts) if f.cuts is not None else None, decision=decision, reason=",".join(reasons),
-        metrics_json=json.dumps(_clean(f.extra), sort_keys=True, allow_nan=False))
+        out_of_range_count=f.out_of_range_count,
+        duplicate_of=f.duplicate[0] if f.duplicate else None,
+        num_cuts=len(f.cuts) if f.cuts is not None else None,
+        decision=decision,
+        reason=",".join(reasons),
+        metrics_json=json.dumps(_clean(f.extra), sort_keys=True, allow_nan=False),
+    )
     for k in _ROW_METRICS:
         v = getattr(f, k)
         row[k] = None if v is not None and not math.isfinite(v) else v
     return row
 
 
-def decide_episode(ep: dict[str, Any], scan: dict[str, Any], ctx: DatasetContext, th: Thresholds,
-                   actions: np.ndarray | None = None, states: np.ndarray | None = None) -> Decision:
+def decide_episode(
+    ep: dict[str, Any],
+    scan: dict[str, Any],
+    ctx: DatasetContext,
+    th: Thresholds,
+    actions: np.ndarray | None = None,
+    states: np.ndarray | None = None,
+) -> Decision:
     """The decision for one episode.
 
     ``ep``: the episode row (schema episode). ``scan``: the pass-1 record (``num_frames``, ``width``,
@@ -143,8 +159,17 @@ def decide_episode(ep: dict[str, Any], scan: dict[str, Any], ctx: DatasetContext
     if cut.removed:
         f.extra["removed_steps"] = cut.removed
     seg_reason = {"keep": "whole", "trim": "trimmed", "split": "split"}.get(cut.decision, "")
-    seg_rows = [dict(dataset_id=ep["dataset_id"], episode_id=ep["episode_id"], segment_index=i,
-                     start_step=int(a), end_step=int(b), reason=seg_reason) for i, (a, b) in enumerate(cut.segments)]
+    seg_rows = [
+        dict(
+            dataset_id=ep["dataset_id"],
+            episode_id=ep["episode_id"],
+            segment_index=i,
+            start_step=int(a),
+            end_step=int(b),
+            reason=seg_reason,
+        )
+        for i, (a, b) in enumerate(cut.segments)
+    ]
     return Decision(row=_row(ep, f, cut.decision, cut.reasons), segments=seg_rows, removed=cut.removed)
 
 

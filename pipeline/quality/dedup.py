@@ -12,6 +12,7 @@ each bucket is verified vectorised. Recall is probabilistic near the threshold (
 exact copies are always found. Of each group of duplicates the
 sharpest copy (highest median blur; ties: smallest episode_id) is kept; the others point to it.
 """
+
 from __future__ import annotations
 
 from collections import defaultdict
@@ -26,8 +27,8 @@ from pipeline.quality.metrics import hamming
 class HashRecord:
     episode_id: str
     num_steps: int
-    hashes: np.ndarray                    # int64 [K]
-    state_sig: np.ndarray | None = None   # float [P, Ds] states at evenly spaced positions
+    hashes: np.ndarray  # int64 [K]
+    state_sig: np.ndarray | None = None  # float [P, Ds] states at evenly spaced positions
     blur: float | None = None
 
 
@@ -50,9 +51,13 @@ def _keys(h: np.ndarray) -> list[tuple]:
     return out
 
 
-def find_duplicates(records: list[HashRecord], max_hamming: float, length_tol: float = 0.1,
-                    state_scale: np.ndarray | None = None, state_rel: float = 0.05
-                    ) -> dict[str, tuple[str, float]]:
+def find_duplicates(
+    records: list[HashRecord],
+    max_hamming: float,
+    length_tol: float = 0.1,
+    state_scale: np.ndarray | None = None,
+    state_rel: float = 0.05,
+) -> dict[str, tuple[str, float]]:
     """episode_id -> (kept twin's episode_id, mean Hamming distance) for every near-duplicate."""
     recs = [r for r in records if r.hashes is not None and len(r.hashes)]
     if len(recs) < 2:
@@ -78,8 +83,8 @@ def find_duplicates(records: list[HashRecord], max_hamming: float, length_tol: f
         H = np.stack([np.asarray(recs[i].hashes, np.int64) for i in idx])
         lens = np.asarray([recs[i].num_steps for i in idx], np.float64)
         for a in range(len(idx) - 1):
-            d = hamming(H[a][None, :], H[a + 1:]).mean(axis=1)
-            ratio = np.abs(lens[a + 1:] - lens[a]) / np.maximum(np.maximum(lens[a + 1:], lens[a]), 1)
+            d = hamming(H[a][None, :], H[a + 1 :]).mean(axis=1)
+            ratio = np.abs(lens[a + 1 :] - lens[a]) / np.maximum(np.maximum(lens[a + 1 :], lens[a]), 1)
             for off in np.flatnonzero((d <= max_hamming) & (ratio <= length_tol)):
                 i, j = int(idx[a]), int(idx[a + 1 + off])
                 if (i, j) in checked:

@@ -7,6 +7,7 @@ per-frame masks (``valid``, ``dark``, ``over``, ``static``) and the details kept
 Per-frame classification uses the thresholds that define a frame (a dark frame, a frozen run);
 whether an episode is dropped is left to :mod:`pipeline.quality.rules`.
 """
+
 from __future__ import annotations
 
 import math
@@ -41,11 +42,11 @@ class EpisodeFacts:
     duration_s: float | None
     width: int | None
     height: int | None
-    decoded: int                       # frames decoded
-    error: str | None                  # why decoding stopped, if it did
+    decoded: int  # frames decoded
+    error: str | None  # why decoding stopped, if it did
     language: str
-    nonfinite: int                     # NaN/Inf state/action values
-    out_of_range_count: int | None     # None: not checked
+    nonfinite: int  # NaN/Inf state/action values
+    out_of_range_count: int | None  # None: not checked
     duplicate: tuple[str, float] | None
     blur: float | None
     brightness: float | None
@@ -55,11 +56,11 @@ class EpisodeFacts:
     shake: float | None
     static_fraction: float | None
     cuts: list[int] | None
-    valid: np.ndarray                  # bool [n]: frame decoded
+    valid: np.ndarray  # bool [n]: frame decoded
     dark: np.ndarray
     over: np.ndarray
-    static: np.ndarray                 # in a static run long enough to trim
-    extra: dict[str, Any]              # details for metrics_json
+    static: np.ndarray  # in a static run long enough to trim
+    extra: dict[str, Any]  # details for metrics_json
 
 
 def median(x: np.ndarray) -> float | None:
@@ -92,8 +93,9 @@ def _frames(scan: dict[str, Any], n: int) -> dict[str, np.ndarray]:
     return {k: _fix_len(have[k], n) if k in have else np.full(n, np.nan) for k in M.FRAME_FIELDS}
 
 
-def _out_of_range(th: Thresholds, ctx: DatasetContext, states: np.ndarray | None, actions: np.ndarray | None,
-                  extra: dict[str, Any]) -> int | None:
+def _out_of_range(
+    th: Thresholds, ctx: DatasetContext, states: np.ndarray | None, actions: np.ndarray | None, extra: dict[str, Any]
+) -> int | None:
     """State/action values outside the dataset's robust range (None when the check is off or has no data)."""
     if th.lowdim_range_k is None or (states is None and actions is None):
         return None
@@ -109,17 +111,33 @@ def _out_of_range(th: Thresholds, ctx: DatasetContext, states: np.ndarray | None
     return sum(v for k, v in per.items() if not k.endswith("_dims"))
 
 
-def _static(fr: dict[str, np.ndarray], valid: np.ndarray, n: int, rate: float, decoded: int, th: Thresholds,
-            ctx: DatasetContext, actions: np.ndarray | None, extra: dict[str, Any]) -> np.ndarray:
+def _static(
+    fr: dict[str, np.ndarray],
+    valid: np.ndarray,
+    n: int,
+    rate: float,
+    decoded: int,
+    th: Thresholds,
+    ctx: DatasetContext,
+    actions: np.ndarray | None,
+    extra: dict[str, Any],
+) -> np.ndarray:
     """Steps in static runs: frames frozen (robot data with actions: and the action ~0) for at least
     ``static_min_s``."""
     frozen = M.frozen_frames(fr["diff"], th.static_diff_max, fr["changed_px"], th.static_changed_max) & valid
     static = frozen
-    use_action = (ctx.kind == "robot" and th.static_require_action and actions is not None and actions.size
-                  and ctx.action_stats is not None and len(ctx.action_stats["abs_q90"]) == actions.shape[1])
+    use_action = (
+        ctx.kind == "robot"
+        and th.static_require_action
+        and actions is not None
+        and actions.size
+        and ctx.action_stats is not None
+        and len(ctx.action_stats["abs_q90"]) == actions.shape[1]
+    )
     if use_action:
-        still = M.near_zero_actions(actions, ctx.action_stats["abs_q90"], th.static_action_rel,
-                                    th.static_action_mode, th.gripper_dim)
+        still = M.near_zero_actions(
+            actions, ctx.action_stats["abs_q90"], th.static_action_rel, th.static_action_mode, th.gripper_dim
+        )
         still = np.pad(still[:n], (0, max(0, n - len(still))))
         static = frozen & still
         extra["action_still_fraction"] = round(float(still.mean()), 4) if n else None
@@ -127,19 +145,30 @@ def _static(fr: dict[str, np.ndarray], valid: np.ndarray, n: int, rate: float, d
     return M.long_runs(static, steps_for(th.static_min_s, rate, 2))
 
 
-def _visual(fr: dict[str, np.ndarray], valid: np.ndarray, decoded: int, th: Thresholds, ctx: DatasetContext,
-            extra: dict[str, Any]) -> dict[str, Any]:
+def _visual(
+    fr: dict[str, np.ndarray],
+    valid: np.ndarray,
+    decoded: int,
+    th: Thresholds,
+    ctx: DatasetContext,
+    extra: dict[str, Any],
+) -> dict[str, Any]:
     """Exposure, sharpness, contrast and shake. Blur and contrast are judged on frames that are neither
     dark nor over-exposed (not at all when there are none)."""
     dark = (fr["dark_px"] >= th.dark_pixel_fraction) & valid
     over = (fr["bright_px"] >= th.overexposed_pixel_fraction) & valid
     judge = valid & ~dark & ~over
     blur = median(fr["blur"][judge])
-    out = dict(dark=dark, over=over, blur=blur, brightness=median(fr["luma_mean"][valid]),
-               contrast=median(fr["luma_std"][judge]),
-               dark_fraction=float(dark.sum() / max(1, valid.sum())) if decoded else None,
-               overexposed_fraction=float(over.sum() / max(1, valid.sum())) if decoded else None,
-               shake=M.shake_score(fr["shift_x"][valid], fr["shift_y"][valid]) if decoded else None)
+    out = dict(
+        dark=dark,
+        over=over,
+        blur=blur,
+        brightness=median(fr["luma_mean"][valid]),
+        contrast=median(fr["luma_std"][judge]),
+        dark_fraction=float(dark.sum() / max(1, valid.sum())) if decoded else None,
+        overexposed_fraction=float(over.sum() / max(1, valid.sum())) if decoded else None,
+        shake=M.shake_score(fr["shift_x"][valid], fr["shift_y"][valid]) if decoded else None,
+    )
     extra["global_motion"] = M.global_motion(fr["shift_x"][valid], fr["shift_y"][valid]) if decoded else None
     b = fr["blur"][judge]
     b = b[np.isfinite(b)]
@@ -149,8 +178,14 @@ def _visual(fr: dict[str, np.ndarray], valid: np.ndarray, decoded: int, th: Thre
     return out
 
 
-def episode_facts(ep: dict[str, Any], scan: dict[str, Any], ctx: DatasetContext, th: Thresholds,
-                  actions: np.ndarray | None = None, states: np.ndarray | None = None) -> EpisodeFacts:
+def episode_facts(
+    ep: dict[str, Any],
+    scan: dict[str, Any],
+    ctx: DatasetContext,
+    th: Thresholds,
+    actions: np.ndarray | None = None,
+    states: np.ndarray | None = None,
+) -> EpisodeFacts:
     """The facts of one episode; ``scan`` and ``actions``/``states`` as in
     :func:`pipeline.quality.decide.decide_episode`."""
     n = int(ep["num_steps"])
@@ -171,11 +206,28 @@ def episode_facts(ep: dict[str, Any], scan: dict[str, Any], ctx: DatasetContext,
     if cuts:
         extra["cuts"] = [int(c) for c in cuts[:200]]
     return EpisodeFacts(
-        num_steps=n, rate=rate, duration_s=n / rate if rate else None, width=scan.get("width") or None,
-        height=scan.get("height") or None, decoded=decoded, error=scan.get("error") or None,
-        language=(ep.get("language") or "").strip(), nonfinite=int(scan.get("nonfinite_count") or 0),
-        out_of_range_count=oor, duplicate=dup, blur=vis["blur"], brightness=vis["brightness"],
-        contrast=vis["contrast"], dark_fraction=vis["dark_fraction"],
-        overexposed_fraction=vis["overexposed_fraction"], shake=vis["shake"],
-        static_fraction=float(static.sum() / n) if n and decoded else None, cuts=cuts, valid=valid,
-        dark=vis["dark"], over=vis["over"], static=static, extra=extra)
+        num_steps=n,
+        rate=rate,
+        duration_s=n / rate if rate else None,
+        width=scan.get("width") or None,
+        height=scan.get("height") or None,
+        decoded=decoded,
+        error=scan.get("error") or None,
+        language=(ep.get("language") or "").strip(),
+        nonfinite=int(scan.get("nonfinite_count") or 0),
+        out_of_range_count=oor,
+        duplicate=dup,
+        blur=vis["blur"],
+        brightness=vis["brightness"],
+        contrast=vis["contrast"],
+        dark_fraction=vis["dark_fraction"],
+        overexposed_fraction=vis["overexposed_fraction"],
+        shake=vis["shake"],
+        static_fraction=float(static.sum() / n) if n and decoded else None,
+        cuts=cuts,
+        valid=valid,
+        dark=vis["dark"],
+        over=vis["over"],
+        static=static,
+        extra=extra,
+    )

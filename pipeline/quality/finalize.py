@@ -4,6 +4,7 @@ Runs after the dataset context (:mod:`pipeline.quality.context`) is known; the e
 marker after the parts (:mod:`pipeline.engine.ledger`). The marker's details carry the unit's counts
 per decision and reason, which the dataset's record (``_done.json``) adds up.
 """
+
 from __future__ import annotations
 
 import time
@@ -32,9 +33,14 @@ def _summary(decisions: list[Decision]) -> dict[str, Any]:
         reasons.update(filter(None, d.row["reason"].split(",")))
         removed.update(d.removed)
     segs = [s for d in decisions for s in d.segments]
-    return dict(kept=sum(1 for d in decisions if d.row["decision"] != "drop"), segments=len(segs),
-                kept_steps=int(sum(s["end_step"] - s["start_step"] for s in segs)),
-                decisions=dict(by_decision), reasons=dict(reasons), removed_steps=dict(removed))
+    return dict(
+        kept=sum(1 for d in decisions if d.row["decision"] != "drop"),
+        segments=len(segs),
+        kept_steps=int(sum(s["end_step"] - s["start_step"] for s in segs)),
+        decisions=dict(by_decision),
+        reasons=dict(reasons),
+        removed_steps=dict(removed),
+    )
 
 
 @dataclass(frozen=True)
@@ -63,11 +69,19 @@ class DecideWork:
         for ep in episodes:
             m = meas.get(ep["episode_id"])
             states, actions = lowdim.get(ep["episode_id"], (None, None))
-            decisions.append(decide_episode(ep, record_from_row(m) if m else dict(NOT_MEASURED), ctx, th,
-                                            actions=actions, states=states))
-        files = write_parts(self.root, self.dataset_id, unit.id, [d.row for d in decisions],
-                            [s for d in decisions for s in d.segments])
+            decisions.append(
+                decide_episode(
+                    ep, record_from_row(m) if m else dict(NOT_MEASURED), ctx, th, actions=actions, states=states
+                )
+            )
+        files = write_parts(
+            self.root, self.dataset_id, unit.id, [d.row for d in decisions], [s for d in decisions for s in d.segments]
+        )
         details = dict(ingest_unit=p["ingest_unit"], **_summary(decisions), seconds=time.perf_counter() - t0)
         kept = details["kept"]
-        return UnitOutcome(files=files, counts=Counts(read=len(decisions), written=kept, dropped=len(decisions) - kept),
-                           details=details, items=len(decisions))
+        return UnitOutcome(
+            files=files,
+            counts=Counts(read=len(decisions), written=kept, dropped=len(decisions) - kept),
+            details=details,
+            items=len(decisions),
+        )

@@ -7,6 +7,7 @@ thresholds re-decides from the stored measurements without decoding, and a kille
 unfinished units. ``_done.json`` (:func:`pipeline.quality.results.write_done`) is written last; a
 dataset whose record matches is skipped as a whole, and a rerun first takes the record away.
 """
+
 from __future__ import annotations
 
 from collections import Counter
@@ -54,12 +55,15 @@ class QualityPlan:
     res: Resolved
     episodes: pa.Table
     units: list[QualityUnit]
-    steps: dict[str, list[str]]          # ingest unit key -> its committed step parts
+    steps: dict[str, list[str]]  # ingest unit key -> its committed step parts
     fingerprint: str
 
     def payload(self, unit: QualityUnit) -> dict[str, Any]:
-        return dict(episodes=unit_ipc(self.episodes, unit), steps=self.steps.get(unit.ingest_unit, []),
-                    ingest_unit=unit.ingest_unit)
+        return dict(
+            episodes=unit_ipc(self.episodes, unit),
+            steps=self.steps.get(unit.ingest_unit, []),
+            ingest_unit=unit.ingest_unit,
+        )
 
 
 def plan_dataset(root: str, spec: DatasetSpec, qcfg: QualityConfig, per_unit: int) -> QualityPlan:
@@ -95,8 +99,10 @@ def prune(root: str, ds: str, keep: set[str]) -> int:
         markers = ledger.markers()
         n += sum(len(fs) for uid, m in markers.items() if uid not in keep for fs in m.get("files", {}).values())
         ledger.prune(keep, markers)
-    folders = [layout.folder("quality.measure", dataset=ds),
-               *(layout.quality_table_dir(t, ds) for t in results.SCHEMAS)]
+    folders = [
+        layout.folder("quality.measure", dataset=ds),
+        *(layout.quality_table_dir(t, ds) for t in results.SCHEMAS),
+    ]
     for folder in folders:
         for uri in storage.list_files(folder, ".parquet"):
             if unit_id_of(uri) not in keep:
@@ -113,27 +119,47 @@ def _in_order(ledger: UnitLedger, run: UnitRun, units: list[QualityUnit], table:
 def measure(root: str, plan: QualityPlan, executor: Executor | None, force: bool, quiet: bool) -> UnitRun:
     units = [WorkUnit(u.id, u.key, measure_fingerprint(plan.res, u), plan.payload(u)) for u in plan.units]
     work = MeasureWork(root, plan.dataset_id, plan.res.analysis.model_dump_json())
-    return run_units(units, work, results.measure_ledger(root, plan.dataset_id), executor,
-                     description=f"quality {plan.dataset_id}: measure", item_name="frames", quiet=quiet, force=force)
+    return run_units(
+        units,
+        work,
+        results.measure_ledger(root, plan.dataset_id),
+        executor,
+        description=f"quality {plan.dataset_id}: measure",
+        item_name="frames",
+        quiet=quiet,
+        force=force,
+    )
 
 
-def decide(root: str, plan: QualityPlan, measured: UnitRun, executor: Executor | None, force: bool,
-           quiet: bool) -> tuple[UnitRun, DatasetContext, str]:
+def decide(
+    root: str, plan: QualityPlan, measured: UnitRun, executor: Executor | None, force: bool, quiet: bool
+) -> tuple[UnitRun, DatasetContext, str]:
     ds = plan.dataset_id
     mledger = results.measure_ledger(root, ds)
-    ctx, chash = build_context(_in_order(mledger, measured, plan.units, "measure"), plan.res,
-                               plan.spec.requires_language)
+    ctx, chash = build_context(
+        _in_order(mledger, measured, plan.units, "measure"), plan.res, plan.spec.requires_language
+    )
     units = []
     for u in plan.units:
         m = measured.markers[u.id]
         payload = plan.payload(u)
         eids = plan.episodes.slice(u.offset, u.length)["episode_id"].to_pylist()
-        payload.update(measure=mledger.files("measure", {u.id: m})[0],
-                       duplicates={e: ctx.duplicates[e] for e in eids if e in ctx.duplicates})
+        payload.update(
+            measure=mledger.files("measure", {u.id: m})[0],
+            duplicates={e: ctx.duplicates[e] for e in eids if e in ctx.duplicates},
+        )
         units.append(WorkUnit(u.id, u.key, decide_fingerprint(plan.res, chash, u, m["details"]["digest"]), payload))
     work = DecideWork(root, ds, plan.res.thresholds.model_dump_json(), replace(ctx, duplicates={}))
-    run = run_units(units, work, results.decide_ledger(root, ds), executor,
-                    description=f"quality {ds}: decide", item_name="episodes", quiet=quiet, force=force)
+    run = run_units(
+        units,
+        work,
+        results.decide_ledger(root, ds),
+        executor,
+        description=f"quality {ds}: decide",
+        item_name="episodes",
+        quiet=quiet,
+        force=force,
+    )
     return run, ctx, chash
 
 
@@ -145,37 +171,72 @@ def _add(markers: list[dict[str, Any]], key: str) -> dict[str, int]:
     return total
 
 
-def record_of(plan: QualityPlan, qcfg: QualityConfig, decided: UnitRun, ctx: DatasetContext,
-              chash: str) -> dict[str, Any]:
+def record_of(
+    plan: QualityPlan, qcfg: QualityConfig, decided: UnitRun, ctx: DatasetContext, chash: str
+) -> dict[str, Any]:
     """The dataset's ``_done.json``: fingerprints, settings and the counts of every unit of the plan."""
     markers = [decided.markers[u.id] for u in plan.units]
     c = decided.counts
     if c.read != len(plan.episodes):
         raise AssertionError(f"quality {plan.dataset_id}: {c.read} episodes decided, {len(plan.episodes)} planned")
     res = plan.res
-    return dict(dataset_id=plan.dataset_id, kind=plan.spec.kind, fingerprint=plan.fingerprint,
-                config_fingerprint=settings_fingerprint(res), analysis_fingerprint=res.analysis_fingerprint(),
-                context=chash, config_files=qcfg.paths, settings=res.to_dict(), units=len(plan.units),
-                episodes=c.read, kept=c.written, dropped=c.dropped,
-                segments=sum(m["details"]["segments"] for m in markers),
-                kept_steps=sum(m["details"]["kept_steps"] for m in markers),
-                total_steps=int(pc.sum(plan.episodes["num_steps"]).as_py() or 0),
-                decisions=_add(markers, "decisions"), reasons=_add(markers, "reasons"),
-                removed_steps=_add(markers, "removed_steps"), duplicates=len(ctx.duplicates),
-                blur_median=ctx.blur_median, finished_at=datetime.now(UTC).isoformat(timespec="seconds"))
+    return dict(
+        dataset_id=plan.dataset_id,
+        kind=plan.spec.kind,
+        fingerprint=plan.fingerprint,
+        config_fingerprint=settings_fingerprint(res),
+        analysis_fingerprint=res.analysis_fingerprint(),
+        context=chash,
+        config_files=qcfg.paths,
+        settings=res.to_dict(),
+        units=len(plan.units),
+        episodes=c.read,
+        kept=c.written,
+        dropped=c.dropped,
+        segments=sum(m["details"]["segments"] for m in markers),
+        kept_steps=sum(m["details"]["kept_steps"] for m in markers),
+        total_steps=int(pc.sum(plan.episodes["num_steps"]).as_py() or 0),
+        decisions=_add(markers, "decisions"),
+        reasons=_add(markers, "reasons"),
+        removed_steps=_add(markers, "removed_steps"),
+        duplicates=len(ctx.duplicates),
+        blur_median=ctx.blur_median,
+        finished_at=datetime.now(UTC).isoformat(timespec="seconds"),
+    )
 
 
-def run_dataset(root: str, spec: DatasetSpec, qcfg: QualityConfig, executor_for: ExecutorFor, *,
-                episodes_per_unit: int, remeasure: bool = False, quiet: bool = False) -> dict[str, Any]:
+def run_dataset(
+    root: str,
+    spec: DatasetSpec,
+    qcfg: QualityConfig,
+    executor_for: ExecutorFor,
+    *,
+    episodes_per_unit: int,
+    remeasure: bool = False,
+    quiet: bool = False,
+) -> dict[str, Any]:
     """Both passes over one dataset; returns what the stage reports for it."""
     plan = plan_dataset(root, spec, qcfg, episodes_per_unit)
     ds, layout = plan.dataset_id, StoreLayout(root)
-    base = dict(scores=layout.quality_table_dir("scores", ds), segments=layout.quality_table_dir("segments", ds),
-                done=layout.quality_done(ds), units=len(plan.units))
+    base = dict(
+        scores=layout.quality_table_dir("scores", ds),
+        segments=layout.quality_table_dir("segments", ds),
+        done=layout.quality_done(ds),
+        units=len(plan.units),
+    )
     rec = results.done_record(root, ds)
     if rec and rec.get("fingerprint") == plan.fingerprint and not remeasure:
-        return dict(base, skipped=True, units_measured=0, units_decided=0, episodes=rec["episodes"], kept=rec["kept"],
-                    dropped=rec["dropped"], decisions=rec["decisions"], reasons=rec["reasons"])
+        return dict(
+            base,
+            skipped=True,
+            units_measured=0,
+            units_decided=0,
+            episodes=rec["episodes"],
+            kept=rec["kept"],
+            dropped=rec["dropped"],
+            decisions=rec["decisions"],
+            reasons=rec["reasons"],
+        )
     results.clear_done(root, ds)
     stale = prune(root, ds, {u.id for u in plan.units})
     executor = executor_for(local_source(root, plan.episodes)) if plan.units else None
@@ -183,11 +244,21 @@ def run_dataset(root: str, spec: DatasetSpec, qcfg: QualityConfig, executor_for:
     decided, ctx, chash = decide(root, plan, measured, executor, remeasure, quiet)
     record = record_of(plan, qcfg, decided, ctx, chash)
     results.write_done(root, ds, record)
-    return dict(base, skipped=False, units_measured=len(measured.ran), units_decided=len(decided.ran),
-                stale_parts_removed=stale, episodes=record["episodes"], kept=record["kept"],
-                dropped=record["dropped"], decisions=record["decisions"], reasons=record["reasons"],
-                frames_measured=measured.items_run, measure_s=measured.elapsed_s,
-                measure_errors=sum(measured.markers[u]["details"]["errors"] for u in measured.ran))
+    return dict(
+        base,
+        skipped=False,
+        units_measured=len(measured.ran),
+        units_decided=len(decided.ran),
+        stale_parts_removed=stale,
+        episodes=record["episodes"],
+        kept=record["kept"],
+        dropped=record["dropped"],
+        decisions=record["decisions"],
+        reasons=record["reasons"],
+        frames_measured=measured.items_run,
+        measure_s=measured.elapsed_s,
+        measure_errors=sum(measured.markers[u]["details"]["errors"] for u in measured.ran),
+    )
 
 
 def select_datasets(root: str, requested: list[str] | None, qcfg: QualityConfig, registry: Registry) -> list[str]:
@@ -200,18 +271,37 @@ def select_datasets(root: str, requested: list[str] | None, qcfg: QualityConfig,
     wanted = requested if requested is not None else present
     for d in wanted:
         if d not in present:
-            raise ConfigError(root, "datasets", f"no dataset '{d}' in the episode store "
-                              f"(has: {', '.join(present) or 'none'})")
+            raise ConfigError(
+                root, "datasets", f"no dataset '{d}' in the episode store (has: {', '.join(present) or 'none'})"
+            )
     return list(wanted)
 
 
-def run_quality(root: str, requested: list[str] | None, qcfg: QualityConfig, registry: Registry,
-                executor_for: ExecutorFor, *, episodes_per_unit: int, remeasure: bool = False,
-                quiet: bool = False) -> StageResult:
+def run_quality(
+    root: str,
+    requested: list[str] | None,
+    qcfg: QualityConfig,
+    registry: Registry,
+    executor_for: ExecutorFor,
+    *,
+    episodes_per_unit: int,
+    remeasure: bool = False,
+    quiet: bool = False,
+) -> StageResult:
     """The quality stage over the requested datasets: each through both passes, the counts summed."""
     datasets = select_datasets(root, requested, qcfg, registry)
-    per = {ds: run_dataset(root, registry.get(ds), qcfg, executor_for, episodes_per_unit=episodes_per_unit,
-                           remeasure=remeasure, quiet=quiet) for ds in datasets}
+    per = {
+        ds: run_dataset(
+            root,
+            registry.get(ds),
+            qcfg,
+            executor_for,
+            episodes_per_unit=episodes_per_unit,
+            remeasure=remeasure,
+            quiet=quiet,
+        )
+        for ds in datasets
+    }
     frames = sum(r.get("frames_measured", 0) for r in per.values())
     measure_s = sum(r.get("measure_s", 0.0) for r in per.values())
     reasons, decisions = Counter(), Counter()
@@ -219,9 +309,16 @@ def run_quality(root: str, requested: list[str] | None, qcfg: QualityConfig, reg
         reasons.update(r["reasons"])
         decisions.update(r["decisions"])
     layout = StoreLayout(root)
-    return StageResult(count_in=sum(r["episodes"] for r in per.values()),
-                       count_out=sum(r["kept"] for r in per.values()),
-                       count_dropped=sum(r["dropped"] for r in per.values()),
-                       throughput=frames / measure_s if measure_s else None, throughput_unit="frames/s",
-                       details=dict(reasons=dict(reasons), decisions=dict(decisions), datasets=per,
-                                    outputs={ds: layout.quality_dir(ds) for ds in datasets}))
+    return StageResult(
+        count_in=sum(r["episodes"] for r in per.values()),
+        count_out=sum(r["kept"] for r in per.values()),
+        count_dropped=sum(r["dropped"] for r in per.values()),
+        throughput=frames / measure_s if measure_s else None,
+        throughput_unit="frames/s",
+        details=dict(
+            reasons=dict(reasons),
+            decisions=dict(decisions),
+            datasets=per,
+            outputs={ds: layout.quality_dir(ds) for ds in datasets},
+        ),
+    )

@@ -21,6 +21,7 @@ them (:mod:`pipeline.quality.decide`), so changing a threshold never needs a sec
 streaming per-episode scorer that applies these functions to decoded frames is
 :mod:`pipeline.quality.scorer`.
 """
+
 from __future__ import annotations
 
 import math
@@ -125,8 +126,16 @@ class CutDetector:
     with the largest change from its predecessor (``diff``, which the scorer measures on every frame).
     ``cuts()`` are the clip frame indices where a new scene starts (never 0)."""
 
-    def __init__(self, fps: float, kind: str = "adaptive", threshold: float = 27.0,
-                 adaptive_threshold: float = 3.0, min_scene_s: float = 0.5, short_side: int = 64, every: int = 1):
+    def __init__(
+        self,
+        fps: float,
+        kind: str = "adaptive",
+        threshold: float = 27.0,
+        adaptive_threshold: float = 3.0,
+        min_scene_s: float = 0.5,
+        short_side: int = 64,
+        every: int = 1,
+    ):
         # local: PySceneDetect costs 0.3 s to import (measured), and only measuring workers need it
         from scenedetect.common import FrameTimecode
         from scenedetect.detectors import AdaptiveDetector, ContentDetector
@@ -136,14 +145,15 @@ class CutDetector:
         self.fps = (float(fps) if fps and fps > 0 else 30.0) / self.every
         min_len = max(1, int(round(min_scene_s * self.fps)))
         if kind == "adaptive":
-            self.detector = AdaptiveDetector(adaptive_threshold=adaptive_threshold, min_content_val=threshold,
-                                             min_scene_len=min_len)
+            self.detector = AdaptiveDetector(
+                adaptive_threshold=adaptive_threshold, min_content_val=threshold, min_scene_len=min_len
+            )
         elif kind == "content":
             self.detector = ContentDetector(threshold=threshold, min_scene_len=min_len)
         else:
             raise ValueError(f"unknown cut detector '{kind}'")
         self.short_side = short_side
-        self._cuts: list[int] = []     # in detector (sampled) indices
+        self._cuts: list[int] = []  # in detector (sampled) indices
         self._last = -1
         self._size: tuple[int, int] | None = None
 
@@ -235,8 +245,9 @@ def long_runs(mask: np.ndarray, min_len: int) -> np.ndarray:
     return out
 
 
-def frozen_frames(diff: np.ndarray, max_diff: float, changed: np.ndarray | None = None,
-                  max_changed: float | None = None) -> np.ndarray:
+def frozen_frames(
+    diff: np.ndarray, max_diff: float, changed: np.ndarray | None = None, max_changed: float | None = None
+) -> np.ndarray:
     """Frames that belong to a run of (near-)identical consecutive frames.
 
     ``diff[t]`` is the mean absolute change from frame t-1 to t, ``changed[t]`` the fraction of pixels
@@ -246,12 +257,12 @@ def frozen_frames(diff: np.ndarray, max_diff: float, changed: np.ndarray | None 
     its successor, so a block of k identical frames marks exactly those k frames (the frame before the
     block and the one after it differ and stay unmarked)."""
     n = len(diff)
-    same = np.zeros(n + 1, dtype=bool)           # same[t] = frame t equals frame t-1 (t >= 1)
+    same = np.zeros(n + 1, dtype=bool)  # same[t] = frame t equals frame t-1 (t >= 1)
     if n > 1:
         same[1:n] = np.nan_to_num(np.asarray(diff[1:], np.float64), nan=np.inf) <= max_diff
         if changed is not None and max_changed is not None:
             same[1:n] &= np.nan_to_num(np.asarray(changed[1:], np.float64), nan=np.inf) <= max_changed
-    return same[:n] | same[1:n + 1]
+    return same[:n] | same[1 : n + 1]
 
 
 def high_pass(x: np.ndarray, width: int = 5) -> np.ndarray:
@@ -299,8 +310,9 @@ def robust_stats(samples: np.ndarray) -> dict[str, np.ndarray]:
     d = x.shape[1]
     if not len(x):
         z = np.zeros(d)
-        return dict(median=z, lo=z, hi=z, scale=np.ones(d), abs_q90=np.ones(d), varying=np.zeros(d, bool),
-                    n=np.array(0))
+        return dict(
+            median=z, lo=z, hi=z, scale=np.ones(d), abs_q90=np.ones(d), varying=np.zeros(d, bool), n=np.array(0)
+        )
     med = np.median(x, axis=0)
     mad = np.median(np.abs(x - med), axis=0)
     lo, hi = np.percentile(x, 1, axis=0), np.percentile(x, 99, axis=0)
@@ -320,8 +332,9 @@ def out_of_range(x: np.ndarray, stats: dict[str, np.ndarray], k: float) -> np.nd
         return np.isfinite(x) & ((x < lo) | (x > hi))
 
 
-def near_zero_actions(actions: np.ndarray, abs_q90: np.ndarray, rel: float, mode: str,
-                      gripper_dim: int | None) -> np.ndarray:
+def near_zero_actions(
+    actions: np.ndarray, abs_q90: np.ndarray, rel: float, mode: str, gripper_dim: int | None
+) -> np.ndarray:
     """Boolean [T]: the step's action is ~0 relative to the dataset's typical magnitude.
 
     ``zero``: every non-gripper dimension |a| <= rel * typical |a| (delta actions); ``unchanged``: every

@@ -6,6 +6,7 @@ each of its tables (measurements; scores and segments), named by its id, so a re
 of duplicating. A unit carries its episode rows as Arrow IPC bytes (compact in the driver, one small
 payload per Ray task) and the committed step parts of its ingest unit (from the ingest unit's marker).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -20,8 +21,22 @@ from pipeline.quality.config import Resolved
 from pipeline.quality.decide import DECIDE_VERSION
 
 # the episode columns the passes read
-EPISODE_COLUMNS = ["dataset_id", "episode_id", "kind", "num_steps", "control_hz", "fps", "language", "videos",
-                   "has_state", "has_action", "state_dim", "action_dim", "ingest_unit", "source_key"]
+EPISODE_COLUMNS = [
+    "dataset_id",
+    "episode_id",
+    "kind",
+    "num_steps",
+    "control_hz",
+    "fps",
+    "language",
+    "videos",
+    "has_state",
+    "has_action",
+    "state_dim",
+    "action_dim",
+    "ingest_unit",
+    "source_key",
+]
 
 
 @dataclass(frozen=True)
@@ -52,8 +67,16 @@ def plan_units(episodes: pa.Table, per_unit: int) -> tuple[pa.Table, list[Qualit
         for k, start in enumerate(range(int(a), int(b), per_unit)):
             stop = min(int(b), start + per_unit)
             key = f"{iu[a]}#{k}"
-            units.append(QualityUnit(stable_id(key), key, str(iu[a]), start, stop - start,
-                                     fingerprint(t.slice(start, stop - start).to_pylist())))
+            units.append(
+                QualityUnit(
+                    stable_id(key),
+                    key,
+                    str(iu[a]),
+                    start,
+                    stop - start,
+                    fingerprint(t.slice(start, stop - start).to_pylist()),
+                )
+            )
     return t, units
 
 
@@ -77,8 +100,14 @@ def rows_of(ipc: bytes) -> list[dict[str, Any]]:
 # ---- fingerprints -------------------------------------------------------------------------------------
 def settings_fingerprint(res: Resolved) -> str:
     """What the decisions depend on besides the data: measurement settings, thresholds, rules, code."""
-    return fingerprint({"analysis": res.analysis_fingerprint(), "thresholds": res.thresholds.model_dump(),
-                        "decide": DECIDE_VERSION, "code": __version__})
+    return fingerprint(
+        {
+            "analysis": res.analysis_fingerprint(),
+            "thresholds": res.thresholds.model_dump(),
+            "decide": DECIDE_VERSION,
+            "code": __version__,
+        }
+    )
 
 
 def measure_fingerprint(res: Resolved, unit: QualityUnit) -> str:

@@ -6,6 +6,7 @@ frames (first / middle / last step, or around the cut for trims and splits) for 
 Images are PNG (matplotlib Agg, frames decoded from the store) embedded as base64: the page needs
 nothing else. ``png_dir`` also writes every image as a file (to look at them without a browser).
 """
+
 from __future__ import annotations
 
 import base64
@@ -105,17 +106,31 @@ def metric_figure(dataset_id: str, table, thresholds: dict[str, Any], blur_media
             pad = 0.05 * (hi - lo)
             bins = np.linspace(lo - pad, hi + pad, 30)
         data = [vals[d] for d in COLORS]
-        ax.hist(data, bins=bins, stacked=True, color=[COLORS[d] for d in COLORS], label=list(COLORS),
-                edgecolor="white", linewidth=0.3)
+        ax.hist(
+            data,
+            bins=bins,
+            stacked=True,
+            color=[COLORS[d] for d in COLORS],
+            label=list(COLORS),
+            edgecolor="white",
+            linewidth=0.3,
+        )
         x0, x1 = bins[0], bins[-1]
         for j, (x, text) in enumerate(lines):
             ax.axvline(x, color="red", linestyle="--", linewidth=1.6)
             pos = (np.log(x / x0) / np.log(x1 / x0)) if logx else (x - x0) / (x1 - x0)
-            right = pos > 0.6   # label on the side with room
-            ax.annotate(text, xy=(x, 1.0), xycoords=("data", "axes fraction"),
-                        xytext=(-3 if right else 3, -12 - 11 * j),
-                        textcoords="offset points", color="red", fontsize=8, ha="right" if right else "left",
-                        bbox=dict(boxstyle="square,pad=0.1", fc="white", ec="none", alpha=0.8))
+            right = pos > 0.6  # label on the side with room
+            ax.annotate(
+                text,
+                xy=(x, 1.0),
+                xycoords=("data", "axes fraction"),
+                xytext=(-3 if right else 3, -12 - 11 * j),
+                textcoords="offset points",
+                color="red",
+                fontsize=8,
+                ha="right" if right else "left",
+                bbox=dict(boxstyle="square,pad=0.1", fc="white", ec="none", alpha=0.8),
+            )
         ax.set_title(label, fontsize=10)
         ax.set_ylabel("episodes", fontsize=8)
         ax.tick_params(labelsize=8)
@@ -166,7 +181,7 @@ def _example_indices(row: dict[str, Any], segs: list[dict[str, Any]]) -> tuple[l
             return idx, [f"step {i}" + (" (new scene)" if i == c else "") for i in idx]
         kept = np.zeros(n, bool)
         for s in segs:
-            kept[s["start_step"]:s["end_step"]] = True
+            kept[s["start_step"] : s["end_step"]] = True
         gone = np.flatnonzero(~kept)
         if gone.size:
             a, b = int(gone[0]), int(gone[-1])
@@ -179,7 +194,7 @@ def _example_indices(row: dict[str, Any], segs: list[dict[str, Any]]) -> tuple[l
 def _small_frames(ep: dict[str, Any], idx: list[int], height: int) -> np.ndarray:
     info = video.probe(video_ref(ep)["uri"], check_tail=False)
     h = min(height, info.height)
-    w = max(1, int(round(info.width * h / info.height)))      # the stored video's aspect is kept
+    w = max(1, int(round(info.width * h / info.height)))  # the stored video's aspect is kept
     return read_episode_frames(ep, idx, size=(h, w))
 
 
@@ -192,8 +207,13 @@ def _twin_frame(twin: dict[str, Any], height: int) -> np.ndarray | None:
         return None
 
 
-def example_strip(ep: dict[str, Any], row: dict[str, Any], segs: list[dict[str, Any]], height: int = 96,
-                  twin: dict[str, Any] | None = None):
+def example_strip(
+    ep: dict[str, Any],
+    row: dict[str, Any],
+    segs: list[dict[str, Any]],
+    height: int = 96,
+    twin: dict[str, Any] | None = None,
+):
     """A figure with a few frames of an episode (for a duplicate, plus the kept twin's middle frame).
 
     An episode that cannot be decoded is itself an example: the figure says why. A video that cannot be
@@ -252,11 +272,14 @@ class _Images:
 
 def _summary_line(rec: dict[str, Any], decisions: Counter) -> str:
     kept_steps, total = rec.get("kept_steps"), rec.get("total_steps")
-    return ("<p>" + ", ".join(f"<b>{d}</b>: {decisions.get(d, 0)}" for d in COLORS)
-            + (f" &middot; steps kept {kept_steps}/{total} ({100 * kept_steps / total:.1f}%)" if total else "")
-            + (f" &middot; near-duplicates {rec.get('duplicates')}" if rec.get("duplicates") is not None else "")
-            + (f" &middot; dataset median blur {rec['blur_median']:.3g}" if rec.get("blur_median") else "")
-            + f" &middot; config fingerprint <code>{html.escape(str(rec.get('config_fingerprint', '')))}</code></p>")
+    return (
+        "<p>"
+        + ", ".join(f"<b>{d}</b>: {decisions.get(d, 0)}" for d in COLORS)
+        + (f" &middot; steps kept {kept_steps}/{total} ({100 * kept_steps / total:.1f}%)" if total else "")
+        + (f" &middot; near-duplicates {rec.get('duplicates')}" if rec.get("duplicates") is not None else "")
+        + (f" &middot; dataset median blur {rec['blur_median']:.3g}" if rec.get("blur_median") else "")
+        + f" &middot; config fingerprint <code>{html.escape(str(rec.get('config_fingerprint', '')))}</code></p>"
+    )
 
 
 def _pick_examples(reason_col: list[str], decision_col: list[str], examples: int) -> dict[str, tuple[int, list[int]]]:
@@ -270,21 +293,29 @@ def _pick_examples(reason_col: list[str], decision_col: list[str], examples: int
 
 def _caption(r: dict[str, Any], n_segments: int) -> str:
     m = json.loads(r["metrics_json"] or "{}")
-    return (f"{html.escape(r['episode_id'])} &middot; {r['decision']} ({html.escape(r['reason'])}) &middot; "
-            f"blur {_fmt(r['blur'])}, contrast {_fmt(r['contrast'])}, shake {_fmt(r['shake'])}, "
-            f"static {_fmt(r['static_fraction'])}, dark {_fmt(r['dark_fraction'])}"
-            + (f", twin of {html.escape(r['duplicate_of'])}" if r.get("duplicate_of") else "")
-            + (f", error: {html.escape(m['error'][:160])}" if m.get("error") else "")
-            + (f" &middot; kept {n_segments} segment(s)" if r["decision"] != "drop" else ""))
+    return (
+        f"{html.escape(r['episode_id'])} &middot; {r['decision']} ({html.escape(r['reason'])}) &middot; "
+        f"blur {_fmt(r['blur'])}, contrast {_fmt(r['contrast'])}, shake {_fmt(r['shake'])}, "
+        f"static {_fmt(r['static_fraction'])}, dark {_fmt(r['dark_fraction'])}"
+        + (f", twin of {html.escape(r['duplicate_of'])}" if r.get("duplicate_of") else "")
+        + (f", error: {html.escape(m['error'][:160])}" if m.get("error") else "")
+        + (f" &middot; kept {n_segments} segment(s)" if r["decision"] != "drop" else "")
+    )
 
 
-def _examples_section(root: str, ds: str, qt: pa.Table, picked: dict[str, tuple[int, list[int]]],
-                      images: _Images) -> list[str]:
+def _examples_section(
+    root: str, ds: str, qt: pa.Table, picked: dict[str, tuple[int, list[int]]], images: _Images
+) -> list[str]:
     """Example frames for each reason (the episodes and their segments read once for all of them)."""
     wanted = sorted({i for _, v in picked.values() for i in v})
     ex_rows = dict(zip(wanted, qt.take(wanted).to_pylist())) if wanted else {}
-    ids = pa.array(sorted({r["episode_id"] for r in ex_rows.values()}
-                          | {r["duplicate_of"] for r in ex_rows.values() if r.get("duplicate_of")}), pa.string())
+    ids = pa.array(
+        sorted(
+            {r["episode_id"] for r in ex_rows.values()}
+            | {r["duplicate_of"] for r in ex_rows.values() if r.get("duplicate_of")}
+        ),
+        pa.string(),
+    )
     et = EpisodeStore(root).episodes(ds)
     eps = {e["episode_id"]: e for e in et.filter(pc.is_in(et["episode_id"], ids)).to_pylist()}
     st = results.kept_segments(root, ds)
@@ -300,10 +331,13 @@ def _examples_section(root: str, ds: str, qt: pa.Table, picked: dict[str, tuple[
             if ep is None:
                 continue
             twin = eps.get(r["duplicate_of"]) if reason == "duplicate" and r.get("duplicate_of") else None
-            src = images.add(f"{ds}_{reason}_{r['episode_id']}",
-                             example_strip(ep, r, segs_by.get(r["episode_id"], []), twin=twin))
-            sec.append(f"<figure><img alt='{html.escape(reason)} example' src='{src}'>"
-                       f"<figcaption>{_caption(r, len(segs_by.get(r['episode_id'], [])))}</figcaption></figure>")
+            src = images.add(
+                f"{ds}_{reason}_{r['episode_id']}", example_strip(ep, r, segs_by.get(r["episode_id"], []), twin=twin)
+            )
+            sec.append(
+                f"<figure><img alt='{html.escape(reason)} example' src='{src}'>"
+                f"<figcaption>{_caption(r, len(segs_by.get(r['episode_id'], [])))}</figcaption></figure>"
+            )
         sec.append("</div>")
     return sec
 
@@ -320,16 +354,22 @@ def _dataset_section(root: str, ds: str, examples: int, images: _Images) -> tupl
     anchor = html.escape(ds)
     toc = f'<li><a href="#{anchor}">{anchor}</a> ({len(qt)} episodes, {decisions.get("drop", 0)} dropped)</li>'
     src = images.add(f"{ds}_reasons", reason_figure(ds, decisions, reasons))
-    sec = [f'<h2 id="{anchor}">{anchor} <small>({html.escape(rec.get("kind", ""))})</small></h2>',
-           _summary_line(rec, decisions), f'<img alt="decisions and reasons of {anchor}" src="{src}">']
+    sec = [
+        f'<h2 id="{anchor}">{anchor} <small>({html.escape(rec.get("kind", ""))})</small></h2>',
+        _summary_line(rec, decisions),
+        f'<img alt="decisions and reasons of {anchor}" src="{src}">',
+    ]
     if len(qt):
         src = images.add(f"{ds}_metrics", metric_figure(ds, cols, th, rec.get("blur_median")))
         sec.append(f'<img alt="metric histograms of {anchor}" src="{src}">')
     picked = _pick_examples(reason_col, cols["decision"].tolist(), examples)
     if picked:
         sec += _examples_section(root, ds, qt, picked, images)
-    sec.append("<details><summary>thresholds in force</summary><pre>"
-               + html.escape(json.dumps(th, indent=1, sort_keys=True)) + "</pre></details>")
+    sec.append(
+        "<details><summary>thresholds in force</summary><pre>"
+        + html.escape(json.dumps(th, indent=1, sort_keys=True))
+        + "</pre></details>"
+    )
     return toc, "\n".join(sec)
 
 
@@ -344,8 +384,9 @@ code, pre { background: #f3f3f3; }
 """
 
 
-def render_report(root: str, out: str, datasets: list[str] | None = None, examples: int = 3,
-                  png_dir: str | None = None) -> dict[str, Any]:
+def render_report(
+    root: str, out: str, datasets: list[str] | None = None, examples: int = 3, png_dir: str | None = None
+) -> dict[str, Any]:
     """Write the HTML report to ``out`` (a local path or a URI); returns a summary (datasets, image count, bytes)."""
     datasets = datasets or results.datasets(root)
     if not datasets:
@@ -359,8 +400,8 @@ def render_report(root: str, out: str, datasets: list[str] | None = None, exampl
 <h1>villax quality report</h1>
 <p>root <code>{html.escape(str(root))}</code> &middot; generated {now} &middot; red dashed lines are the thresholds in
 force for each dataset (from its <code>_done.json</code>); colours: keep, trim, split, drop.</p>
-<ul>{''.join(toc for toc, _ in sections)}</ul>
-{''.join(sec for _, sec in sections)}
+<ul>{"".join(toc for toc, _ in sections)}</ul>
+{"".join(sec for _, sec in sections)}
 </body></html>
 """
     storage.write_text(out, page)

@@ -9,6 +9,7 @@
 markers, never from a directory listing, and only once ``_done.json`` is there: a half-written or
 stale result is never read as if it were complete, on a local disk as on an object store.
 """
+
 from __future__ import annotations
 
 import json
@@ -40,8 +41,9 @@ def measure_ledger(root: str, dataset_id: str) -> UnitLedger:
 
 
 # ---- writing --------------------------------------------------------------------------------------------
-def write_parts(root: str, dataset_id: str, unit_id: str, scores: list[dict[str, Any]],
-                segments: list[dict[str, Any]]) -> dict[str, list[str]]:
+def write_parts(
+    root: str, dataset_id: str, unit_id: str, scores: list[dict[str, Any]], segments: list[dict[str, Any]]
+) -> dict[str, list[str]]:
     """Write one decide unit's two parts (each atomically; empty ones too, so no older part survives).
     Returns the files by table, for the unit's marker."""
     layout = StoreLayout(root)
@@ -53,8 +55,14 @@ def write_parts(root: str, dataset_id: str, unit_id: str, scores: list[dict[str,
     return files
 
 
-def commit_result(root: str, dataset_id: str, unit_key: str, scores: list[dict[str, Any]],
-                  segments: list[dict[str, Any]], fingerprint: str = "") -> dict[str, Any]:
+def commit_result(
+    root: str,
+    dataset_id: str,
+    unit_key: str,
+    scores: list[dict[str, Any]],
+    segments: list[dict[str, Any]],
+    fingerprint: str = "",
+) -> dict[str, Any]:
     """Write one unit's parts, then its marker, in this process (test stores and tools that assemble
     results themselves; the stage's units do the same through :func:`pipeline.engine.run_units`)."""
     unit = WorkUnit(stable_id(unit_key), unit_key, fingerprint)
@@ -62,8 +70,10 @@ def commit_result(root: str, dataset_id: str, unit_key: str, scores: list[dict[s
 
     def work(_: WorkUnit) -> UnitOutcome:
         files = write_parts(root, dataset_id, unit.id, scores, segments)
-        return UnitOutcome(files=files, counts=Counts(read=len(scores), written=kept, dropped=len(scores) - kept),
-                           items=len(scores))
+        return UnitOutcome(
+            files=files, counts=Counts(read=len(scores), written=kept, dropped=len(scores) - kept), items=len(scores)
+        )
+
     return commit_unit(decide_ledger(root, dataset_id), work, unit)
 
 
@@ -97,8 +107,10 @@ def datasets(root: str) -> list[str]:
 def _require_done(root: str, dataset_id: str) -> dict[str, Any]:
     rec = done_record(root, dataset_id)
     if rec is None:
-        raise VillaxError(f"{StoreLayout(root).quality_dir(dataset_id)}: no completed quality run for dataset "
-                          f"'{dataset_id}' (run: villax quality --datasets {dataset_id} --root {root})")
+        raise VillaxError(
+            f"{StoreLayout(root).quality_dir(dataset_id)}: no completed quality run for dataset "
+            f"'{dataset_id}' (run: villax quality --datasets {dataset_id} --root {root})"
+        )
     return rec
 
 

@@ -9,6 +9,7 @@ the reasons in the ``reason`` column (all that hold are listed).
 A :class:`FrameRule` removes frames instead (static runs, dark and over-exposed frames, frames missing
 from the video); :func:`pipeline.quality.decide.decide_episode` cuts what remains into segments.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -30,8 +31,8 @@ class Rule:
     """Drop with ``reason`` when ``test`` holds; ``metric`` and ``thresholds`` say what it reads."""
 
     reason: str
-    metric: str                      # an EpisodeFacts field (the quality table's column of the same name)
-    thresholds: tuple[str, ...]      # the Thresholds settings it compares with (empty: a fact, no setting)
+    metric: str  # an EpisodeFacts field (the quality table's column of the same name)
+    thresholds: tuple[str, ...]  # the Thresholds settings it compares with (empty: a fact, no setting)
     test: Test
 
     def __call__(self, facts: EpisodeFacts, th: Thresholds, ctx: DatasetContext) -> str | None:
@@ -40,17 +41,21 @@ class Rule:
 
 def below(reason: str, metric: str, setting: str) -> Rule:
     """Drop when the metric is below the setting (both known)."""
+
     def test(f: EpisodeFacts, th: Thresholds, _: DatasetContext) -> bool:
         value, limit = getattr(f, metric), getattr(th, setting)
         return value is not None and limit is not None and value < limit
+
     return Rule(reason, metric, (setting,), test)
 
 
 def above(reason: str, metric: str, setting: str) -> Rule:
     """Drop when the metric is above the setting (both known)."""
+
     def test(f: EpisodeFacts, th: Thresholds, _: DatasetContext) -> bool:
         value, limit = getattr(f, metric), getattr(th, setting)
         return value is not None and limit is not None and value > limit
+
     return Rule(reason, metric, (setting,), test)
 
 
@@ -66,20 +71,22 @@ def _missing_language(f: EpisodeFacts, th: Thresholds, ctx: DatasetContext) -> b
 def _low_resolution(f: EpisodeFacts, th: Thresholds, ctx: DatasetContext) -> bool:
     if not (f.width and f.height):
         return False
-    return ((th.min_width is not None and f.width < th.min_width)
-            or (th.min_height is not None and f.height < th.min_height))
+    return (th.min_width is not None and f.width < th.min_width) or (
+        th.min_height is not None and f.height < th.min_height
+    )
 
 
 def _bad_aspect(f: EpisodeFacts, th: Thresholds, ctx: DatasetContext) -> bool:
     if not (f.width and f.height):
         return False
     aspect = f.width / f.height
-    return ((th.aspect_min is not None and aspect < th.aspect_min)
-            or (th.aspect_max is not None and aspect > th.aspect_max))
+    return (th.aspect_min is not None and aspect < th.aspect_min) or (
+        th.aspect_max is not None and aspect > th.aspect_max
+    )
 
 
 def _duplicate(f: EpisodeFacts, th: Thresholds, ctx: DatasetContext) -> bool:
-    return bool(f.duplicate)   # found by the cross-episode pass with duplicate_hamming (pipeline/quality/dedup.py)
+    return bool(f.duplicate)  # found by the cross-episode pass with duplicate_hamming (pipeline/quality/dedup.py)
 
 
 def _blur(f: EpisodeFacts, th: Thresholds, ctx: DatasetContext) -> bool:
@@ -88,8 +95,12 @@ def _blur(f: EpisodeFacts, th: Thresholds, ctx: DatasetContext) -> bool:
         return False
     if th.blur_min is not None and f.blur < th.blur_min:
         return True
-    return bool(th.blur_rel_min is not None and ctx.blur_median and ctx.num_episodes >= MIN_EPISODES_FOR_RELATIVE_BLUR
-                and f.blur < th.blur_rel_min * ctx.blur_median)
+    return bool(
+        th.blur_rel_min is not None
+        and ctx.blur_median
+        and ctx.num_episodes >= MIN_EPISODES_FOR_RELATIVE_BLUR
+        and f.blur < th.blur_rel_min * ctx.blur_median
+    )
 
 
 # Checked in this order; every rule that holds adds its reason.

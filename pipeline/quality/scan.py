@@ -10,6 +10,7 @@ Bad data vs. broken infrastructure: a video that was read but cannot be decoded 
 episode's ``error`` (the decide pass drops it as ``undecodable``); a storage failure (a video or a step
 part that cannot be *downloaded*, :func:`pipeline.storage.is_infrastructure`) raises and fails the unit.
 """
+
 from __future__ import annotations
 
 import io
@@ -36,18 +37,29 @@ from pipeline.quality.plan import rows_of
 from pipeline.quality.scorer import FrameScorer
 
 STATE_SIG_POINTS = 4
-SCORE_BATCH = 16   # downscaled frames buffered between decoding and scoring (bounded: ~16 x 60 kB)
+SCORE_BATCH = 16  # downscaled frames buffered between decoding and scoring (bounded: ~16 x 60 kB)
 
 MEASURE_SCHEMA = pa.schema(
-    [pa.field("episode_id", pa.string(), nullable=False), pa.field("num_steps", pa.int64()),
-     pa.field("num_frames", pa.int64()), pa.field("width", pa.int32()), pa.field("height", pa.int32()),
-     pa.field("error", pa.string()), pa.field("decode_s", pa.float64())]
+    [
+        pa.field("episode_id", pa.string(), nullable=False),
+        pa.field("num_steps", pa.int64()),
+        pa.field("num_frames", pa.int64()),
+        pa.field("width", pa.int32()),
+        pa.field("height", pa.int32()),
+        pa.field("error", pa.string()),
+        pa.field("decode_s", pa.float64()),
+    ]
     + [pa.field(k, pa.list_(pa.float32())) for k in M.FRAME_FIELDS]
-    + [pa.field("cuts", pa.list_(pa.int64())), pa.field("hash_pos", pa.list_(pa.int64())),
-       pa.field("hashes", pa.list_(pa.int64())), pa.field("nonfinite_count", pa.int64()),
-       pa.field("state_sample", pa.list_(pa.list_(pa.float32()))),
-       pa.field("action_sample", pa.list_(pa.list_(pa.float32()))),
-       pa.field("state_sig", pa.list_(pa.list_(pa.float32())))])
+    + [
+        pa.field("cuts", pa.list_(pa.int64())),
+        pa.field("hash_pos", pa.list_(pa.int64())),
+        pa.field("hashes", pa.list_(pa.int64())),
+        pa.field("nonfinite_count", pa.int64()),
+        pa.field("state_sample", pa.list_(pa.list_(pa.float32()))),
+        pa.field("action_sample", pa.list_(pa.list_(pa.float32()))),
+        pa.field("state_sig", pa.list_(pa.list_(pa.float32()))),
+    ]
+)
 
 LowDim = tuple[np.ndarray | None, np.ndarray | None]
 
@@ -100,11 +112,16 @@ def _rows(x: np.ndarray | None, positions: list[int]) -> list[list[float]] | Non
 # --- one episode --------------------------------------------------------------------------------------
 def _lowdim_record(lowdim: LowDim, analysis: Analysis) -> dict[str, Any]:
     states, actions = lowdim
-    pos = M.hash_positions(len(states) if states is not None else (len(actions) if actions is not None else 0),
-                           analysis.lowdim_sample_rows)
+    pos = M.hash_positions(
+        len(states) if states is not None else (len(actions) if actions is not None else 0), analysis.lowdim_sample_rows
+    )
     sig = _rows(states, M.hash_positions(len(states), STATE_SIG_POINTS)) if states is not None else None
-    return dict(nonfinite_count=M.nonfinite_count(states) + M.nonfinite_count(actions),
-                state_sample=_rows(states, pos), action_sample=_rows(actions, pos), state_sig=sig)
+    return dict(
+        nonfinite_count=M.nonfinite_count(states) + M.nonfinite_count(actions),
+        state_sample=_rows(states, pos),
+        action_sample=_rows(actions, pos),
+        state_sig=sig,
+    )
 
 
 def _score_video(ep: dict[str, Any], analysis: Analysis, scorer: FrameScorer) -> None:
@@ -128,7 +145,7 @@ def _score_video(ep: dict[str, Any], analysis: Analysis, scorer: FrameScorer) ->
                         scorer.add(f)
                     buf.clear()
     finally:
-        for f in buf:          # frames decoded before an error are scored too
+        for f in buf:  # frames decoded before an error are scored too
             scorer.add(f)
 
 
@@ -136,8 +153,18 @@ def measure_episode(ep: dict[str, Any], analysis: Analysis, lowdim: LowDim = (No
     """The pass-1 record of one episode (a row of the measurement table).
 
     A decode failure is recorded in ``error``; a storage failure raises (it says nothing about the data)."""
-    rec: dict[str, Any] = dict(episode_id=ep["episode_id"], num_steps=int(ep["num_steps"]), num_frames=0,
-                               width=None, height=None, error=None, decode_s=None, cuts=None, hash_pos=[], hashes=[])
+    rec: dict[str, Any] = dict(
+        episode_id=ep["episode_id"],
+        num_steps=int(ep["num_steps"]),
+        num_frames=0,
+        width=None,
+        height=None,
+        error=None,
+        decode_s=None,
+        cuts=None,
+        hash_pos=[],
+        hashes=[],
+    )
     rec.update(_lowdim_record(lowdim, analysis))
     t0 = time.perf_counter()
     scorer = FrameScorer(int(ep["num_steps"]), float(ep.get("fps") or ep.get("control_hz") or 30.0), analysis)
@@ -152,8 +179,14 @@ def measure_episode(ep: dict[str, Any], analysis: Analysis, lowdim: LowDim = (No
         rec["error"] = f"unexpected: {type(exc).__name__}: {exc} | {traceback.format_exc(limit=2).splitlines()[-1]}"
     s = scorer.finish()
     rec["decode_s"] = time.perf_counter() - t0
-    rec.update(num_frames=s.num_frames, width=s.width or None, height=s.height or None,
-               cuts=s.cuts, hash_pos=s.hash_positions, hashes=s.hashes)
+    rec.update(
+        num_frames=s.num_frames,
+        width=s.width or None,
+        height=s.height or None,
+        cuts=s.cuts,
+        hash_pos=s.hash_positions,
+        hashes=s.hashes,
+    )
     for k in M.FRAME_FIELDS:
         rec[k] = s.frames[k]
     return rec
@@ -200,7 +233,7 @@ class MeasureWork:
         need = [e["episode_id"] for e in episodes if e.get("has_state") or e.get("has_action")]
         lowdim = read_lowdim(unit.payload["steps"], need) if need else {}
         threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)   # tiny frames: cv2's thread pool costs more than it saves, and tasks run side by side
+        cv2.setNumThreads(1)  # tiny frames: cv2's thread pool costs more than it saves, and tasks run side by side
         try:
             records = [measure_episode(ep, analysis, lowdim.get(ep["episode_id"], (None, None))) for ep in episodes]
         finally:
@@ -208,12 +241,21 @@ class MeasureWork:
         table = measure_table(records)
         data = parquet_bytes(table)
         uri = StoreLayout(self.root).measure_part(self.dataset_id, unit.id)
-        storage.write_bytes(uri, data)       # complete in memory first: one PUT, never a half-written part
+        storage.write_bytes(uri, data)  # complete in memory first: one PUT, never a half-written part
         frames = int(sum(r["num_frames"] for r in records))
-        details = dict(ingest_unit=unit.payload["ingest_unit"], digest=measure_digest(table), frames=frames,
-                       errors=sum(1 for r in records if r["error"]), seconds=time.perf_counter() - t0)
-        return UnitOutcome(files={"measure": [uri]}, counts=Counts(read=len(records), written=len(records)),
-                           details=details, items=frames)
+        details = dict(
+            ingest_unit=unit.payload["ingest_unit"],
+            digest=measure_digest(table),
+            frames=frames,
+            errors=sum(1 for r in records if r["error"]),
+            seconds=time.perf_counter() - t0,
+        )
+        return UnitOutcome(
+            files={"measure": [uri]},
+            counts=Counts(read=len(records), written=len(records)),
+            details=details,
+            items=frames,
+        )
 
 
 def read_measure(uri: str, columns: list[str] | None = None) -> pa.Table:
@@ -231,5 +273,12 @@ def read_measure(uri: str, columns: list[str] | None = None) -> pa.Table:
 def record_from_row(row: dict[str, Any]) -> dict[str, Any]:
     """A measurement row (as read back) -> the ``scan`` dict :func:`pipeline.quality.decide.decide_episode` expects."""
     frames = {k: np.asarray(row[k] if row.get(k) is not None else [], np.float32) for k in M.FRAME_FIELDS}
-    return dict(num_frames=row["num_frames"], width=row["width"], height=row["height"], error=row["error"],
-                cuts=row["cuts"], nonfinite_count=row["nonfinite_count"], frames=frames)
+    return dict(
+        num_frames=row["num_frames"],
+        width=row["width"],
+        height=row["height"],
+        error=row["error"],
+        cuts=row["cuts"],
+        nonfinite_count=row["nonfinite_count"],
+        frames=frames,
+    )

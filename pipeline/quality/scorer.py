@@ -1,6 +1,7 @@
 """The streaming per-episode scorer: every metric of :mod:`pipeline.quality.metrics` over an episode's
 frames in one pass, holding only the previous frame (whatever the episode length).
 """
+
 from __future__ import annotations
 
 import math
@@ -30,8 +31,8 @@ class EpisodeScores:
     num_frames: int
     width: int
     height: int
-    frames: dict[str, np.ndarray]            # FRAME_FIELDS -> float32 [num_frames] (NaN = not computed)
-    cuts: list[int] | None                   # None: cut detection off
+    frames: dict[str, np.ndarray]  # FRAME_FIELDS -> float32 [num_frames] (NaN = not computed)
+    cuts: list[int] | None  # None: cut detection off
     hash_positions: list[int] = field(default_factory=list)
     hashes: list[int] = field(default_factory=list)
     analysis_hw: tuple[int, int] = (0, 0)
@@ -53,9 +54,19 @@ class FrameScorer:
         self._prev_gray = None
         self._prev_small = None
         self._motion = MotionEstimator(analysis.motion_short_side)
-        self._cut = (CutDetector(fps, analysis.cut_detector, analysis.cut_threshold, analysis.cut_adaptive_threshold,
-                                 analysis.cut_min_scene_s, analysis.cut_short_side, analysis.cut_every)
-                     if analysis.detect_cuts else None)
+        self._cut = (
+            CutDetector(
+                fps,
+                analysis.cut_detector,
+                analysis.cut_threshold,
+                analysis.cut_adaptive_threshold,
+                analysis.cut_min_scene_s,
+                analysis.cut_short_side,
+                analysis.cut_every,
+            )
+            if analysis.detect_cuts
+            else None
+        )
         self._hash_at = set(hash_positions(self.expected, analysis.hash_frames))
         self._hash_pos: list[int] = []
         self._hashes: list[int] = []
@@ -115,10 +126,16 @@ class FrameScorer:
 
     def finish(self) -> EpisodeScores:
         frames = {k: np.asarray(v, np.float32) for k, v in self._vals.items()}
-        return EpisodeScores(num_frames=self.n, width=self.width, height=self.height, frames=frames,
-                             cuts=self._cut.cuts(frames["diff"]) if self._cut is not None else None,
-                             hash_positions=self._hash_pos, hashes=self._hashes,
-                             analysis_hw=self._hw or (0, 0))
+        return EpisodeScores(
+            num_frames=self.n,
+            width=self.width,
+            height=self.height,
+            frames=frames,
+            cuts=self._cut.cuts(frames["diff"]) if self._cut is not None else None,
+            hash_positions=self._hash_pos,
+            hashes=self._hashes,
+            analysis_hw=self._hw or (0, 0),
+        )
 
 
 def score_frames(frames: Sequence[np.ndarray] | np.ndarray, fps: float, analysis) -> EpisodeScores:

@@ -9,6 +9,7 @@ statistics), ``report`` (the label QA report) and ``label_probe`` (probing label
 actions). The commands (``villax query``, ``villax labels``) are in :mod:`pipeline.cli`. Worked examples:
 docs/query.md.
 """
+
 from pipeline.query.manifests import codebook, label_manifest, list_label_sets, list_mixtures
 from pipeline.query.sources import TABLES, Snapshot
 from pipeline.query.views import (
@@ -29,6 +30,26 @@ from pipeline.query.views import (
     to_arrow,
 )
 
-__all__ = ["TABLES", "Snapshot", "codebook", "collect", "connect", "label_manifest", "list_label_sets",
-           "list_mixtures", "open_codebook", "open_episodes", "open_label_codes", "open_labels", "open_mixture_stats",
-           "open_mixtures", "open_quality", "open_segments", "open_steps", "run_query", "run_sql", "sql", "to_arrow"]
+__all__ = [
+    "TABLES",
+    "Snapshot",
+    "codebook",
+    "collect",
+    "connect",
+    "label_manifest",
+    "list_label_sets",
+    "list_mixtures",
+    "open_codebook",
+    "open_episodes",
+    "open_label_codes",
+    "open_labels",
+    "open_mixture_stats",
+    "open_mixtures",
+    "open_quality",
+    "open_segments",
+    "open_steps",
+    "run_query",
+    "run_sql",
+    "sql",
+    "to_arrow",
+]

@@ -33,6 +33,7 @@ The protocol (villa-X's probing experiment, as we run it):
     b = run_probe(root, "lam-v3-nopp", "bridge")
     print(format_comparison([a, b]))
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -67,7 +68,7 @@ class ProbeConfig:
     target: str = "mean"
     features: str = "auto"
     bins: tuple[float, ...] = DEFAULT_BINS
-    max_samples: int | None = 500_000   # subsample (seeded) beyond this many labels
+    max_samples: int | None = 500_000  # subsample (seeded) beyond this many labels
 
     def __post_init__(self) -> None:
         if self.target not in TARGETS:
@@ -80,14 +81,14 @@ class ProbeConfig:
 
 @dataclass
 class ProbeData:
-    x: np.ndarray              # float32 [N, F]
-    y: np.ndarray              # float32 [N, Da]
-    episode_id: np.ndarray     # object [N]
+    x: np.ndarray  # float32 [N, F]
+    y: np.ndarray  # float32 [N, Da]
+    episode_id: np.ndarray  # object [N]
     label_set: str = ""
     dataset_id: str = ""
     feature_kind: str = ""
     target: str = "mean"
-    skipped: int = 0           # labels without actions over the transition
+    skipped: int = 0  # labels without actions over the transition
 
 
 @dataclass
@@ -100,12 +101,12 @@ class ProbeResult:
     n_val: int
     episodes_train: int
     episodes_val: int
-    l1: list[float]                   # per dimension, raw units, probe
-    baseline_l1: list[float]          # per dimension, raw units, mean-action baseline
+    l1: list[float]  # per dimension, raw units, probe
+    baseline_l1: list[float]  # per dimension, raw units, mean-action baseline
     bins: list[float]
-    hist: list[int]                   # max-over-dims |err|/std, probe
+    hist: list[int]  # max-over-dims |err|/std, probe
     baseline_hist: list[int]
-    train_l1_final: float             # mean L1 (standardised) of the last 100 steps, train
+    train_l1_final: float  # mean L1 (standardised) of the last 100 steps, train
     action_std: list[float] = field(default_factory=list)
     seed: int = 0
 
@@ -127,7 +128,7 @@ class ProbeResult:
 # ---------------------------------------------------------------------------------------------- data
 def _episode_hash(seed: int, episode_id: str) -> float:
     d = hashlib.blake2b(f"{seed}|probe|{episode_id}".encode(), digest_size=8).digest()
-    return int.from_bytes(d, "big") / 2.0 ** 64
+    return int.from_bytes(d, "big") / 2.0**64
 
 
 def split_by_episode(episode_ids: Sequence[str], val_fraction: float, seed: int) -> np.ndarray:
@@ -146,8 +147,9 @@ def split_by_episode(episode_ids: Sequence[str], val_fraction: float, seed: int)
     return np.array([e in val for e in eps.tolist()], dtype=bool)
 
 
-def transition_actions(actions: np.ndarray, t: np.ndarray, t_next: np.ndarray,
-                       target: str) -> tuple[np.ndarray, np.ndarray]:
+def transition_actions(
+    actions: np.ndarray, t: np.ndarray, t_next: np.ndarray, target: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Targets for transitions [t, t_next) of one episode whose actions are ``actions`` [T, Da].
     Returns (y [N, Da], ok [N]) where ok is False when a needed action is missing (past the end)."""
     T = len(actions)
@@ -164,18 +166,36 @@ def transition_actions(actions: np.ndarray, t: np.ndarray, t_next: np.ndarray,
     return y.astype(np.float32), ok
 
 
-def load_probe_data(root: str, label_set: str, dataset_id: str, *, target: str = "mean", features: str = "auto",
-                    max_samples: int | None = None, seed: int = 0) -> ProbeData:
+def load_probe_data(
+    root: str,
+    label_set: str,
+    dataset_id: str,
+    *,
+    target: str = "mean",
+    features: str = "auto",
+    max_samples: int | None = None,
+    seed: int = 0,
+) -> ProbeData:
     """Join a label set's labels of one dataset with the dataset's robot actions (see module doc)."""
-    lab = collect(open_labels(root, label_set, dataset_id)
-                  .select("episode_id", "t", "t_next", "codes", "code_vectors", "tokens").sort("episode_id", "t"), root)
+    lab = collect(
+        open_labels(root, label_set, dataset_id)
+        .select("episode_id", "t", "t_next", "codes", "code_vectors", "tokens")
+        .sort("episode_id", "t"),
+        root,
+    )
     if lab.height == 0:
         raise VillaxError(f"{root}: label set '{label_set}' has no labels of dataset '{dataset_id}'")
-    steps = collect(open_steps(root, dataset_id).select("episode_id", "step_index", "action")
-                    .filter(pl.col("action").is_not_null()).sort("episode_id", "step_index"), root)
+    steps = collect(
+        open_steps(root, dataset_id)
+        .select("episode_id", "step_index", "action")
+        .filter(pl.col("action").is_not_null())
+        .sort("episode_id", "step_index"),
+        root,
+    )
     if steps.height == 0:
-        raise VillaxError(f"{root}: dataset '{dataset_id}' has no robot actions to probe against "
-                          f"(human video, or not ingested)")
+        raise VillaxError(
+            f"{root}: dataset '{dataset_id}' has no robot actions to probe against (human video, or not ingested)"
+        )
     if max_samples and lab.height > max_samples:
         idx = np.sort(np.random.default_rng(seed).choice(lab.height, max_samples, replace=False))
         lab = lab[idx]
@@ -269,7 +289,7 @@ def _train(data: ProbeData, config: ProbeConfig) -> ProbeResult:
 
     g = torch.Generator().manual_seed(config.seed)
     model = make_mlp(xtr.shape[1], ytr.shape[1], config.hidden)
-    with torch.no_grad():           # seeded init independent of the global RNG's history
+    with torch.no_grad():  # seeded init independent of the global RNG's history
         for p in model.parameters():
             if p.ndim == 2:
                 torch.nn.init.kaiming_uniform_(p, a=math.sqrt(5), generator=g)
@@ -298,18 +318,35 @@ def _train(data: ProbeData, config: ProbeConfig) -> ProbeResult:
     base = np.abs(ym[None, :] - yva)
     val_eps = len(set(data.episode_id[val].tolist()))
     return ProbeResult(
-        label_set=data.label_set, dataset_id=data.dataset_id, feature_kind=data.feature_kind, target=data.target,
-        n_train=int(tr.sum()), n_val=int(val.sum()), episodes_train=len(set(data.episode_id[tr].tolist())),
-        episodes_val=val_eps, l1=err.mean(0).astype(float).tolist(), baseline_l1=base.mean(0).astype(float).tolist(),
-        bins=list(config.bins), hist=_hist((err / ys_safe).max(1), config.bins),
+        label_set=data.label_set,
+        dataset_id=data.dataset_id,
+        feature_kind=data.feature_kind,
+        target=data.target,
+        n_train=int(tr.sum()),
+        n_val=int(val.sum()),
+        episodes_train=len(set(data.episode_id[tr].tolist())),
+        episodes_val=val_eps,
+        l1=err.mean(0).astype(float).tolist(),
+        baseline_l1=base.mean(0).astype(float).tolist(),
+        bins=list(config.bins),
+        hist=_hist((err / ys_safe).max(1), config.bins),
         baseline_hist=_hist((base / ys_safe).max(1), config.bins),
-        train_l1_final=float(np.mean(recent)) if recent else float("nan"), action_std=ys.astype(float).tolist(),
-        seed=config.seed)
+        train_l1_final=float(np.mean(recent)) if recent else float("nan"),
+        action_std=ys.astype(float).tolist(),
+        seed=config.seed,
+    )
 
 
 def run_probe(root: str, label_set: str, dataset_id: str, config: ProbeConfig = ProbeConfig()) -> ProbeResult:
-    data = load_probe_data(root, label_set, dataset_id, target=config.target, features=config.features,
-                           max_samples=config.max_samples, seed=config.seed)
+    data = load_probe_data(
+        root,
+        label_set,
+        dataset_id,
+        target=config.target,
+        features=config.features,
+        max_samples=config.max_samples,
+        seed=config.seed,
+    )
     return train_probe(data, config)
 
 
@@ -325,11 +362,15 @@ def format_comparison(results: Sequence[ProbeResult]) -> str:
     r0 = results[0]
     names = [f"{r.label_set} ({r.feature_kind})" for r in results] + ["mean baseline"]
     w = max(14, *(len(n) for n in names)) + 2
-    lines = [f"probe: dataset {r0.dataset_id}, target {r0.target} action over each transition, "
-             f"split by episode (seed {r0.seed})"]
+    lines = [
+        f"probe: dataset {r0.dataset_id}, target {r0.target} action over each transition, "
+        f"split by episode (seed {r0.seed})"
+    ]
     for r in results:
-        lines.append(f"  {r.label_set}: {r.n_train} train / {r.n_val} val labels "
-                     f"({r.episodes_train} / {r.episodes_val} episodes), features {r.feature_kind}")
+        lines.append(
+            f"  {r.label_set}: {r.n_train} train / {r.n_val} val labels "
+            f"({r.episodes_train} / {r.episodes_val} episodes), features {r.feature_kind}"
+        )
     lines.append("")
     lines.append("validation L1 per action dimension (raw units; lower is better)")
     lines.append("dim".ljust(8) + "".join(n.rjust(w) for n in names))

@@ -7,6 +7,7 @@
 Every file is read through :mod:`pipeline.storage`, so a root on an object store reads the same way.
 The manifests are written last by their stages, so a manifest that is there describes finished work.
 """
+
 from __future__ import annotations
 
 import json
@@ -20,23 +21,68 @@ from pipeline.labeling.manifest import read as read_label_manifest
 from pipeline.layout import MixtureLayout, StoreLayout
 from pipeline.query.sources import Snapshot, store_root
 
-LABEL_SETS_SCHEMA = pa.schema([
-    ("label_set", pa.string()), ("mode", pa.string()), ("checkpoint_hash", pa.string()), ("checkpoint", pa.string()),
-    ("n_tokens", pa.int64()), ("n_codes", pa.int64()), ("code_dim", pa.int64()), ("labeled", pa.int64()),
-    ("datasets", pa.list_(pa.string())), ("created_at", pa.string()), ("manifest_json", pa.string())])
+LABEL_SETS_SCHEMA = pa.schema(
+    [
+        ("label_set", pa.string()),
+        ("mode", pa.string()),
+        ("checkpoint_hash", pa.string()),
+        ("checkpoint", pa.string()),
+        ("n_tokens", pa.int64()),
+        ("n_codes", pa.int64()),
+        ("code_dim", pa.int64()),
+        ("labeled", pa.int64()),
+        ("datasets", pa.list_(pa.string())),
+        ("created_at", pa.string()),
+        ("manifest_json", pa.string()),
+    ]
+)
 CODEBOOK_SCHEMA = pa.schema([("label_set", pa.string()), ("code", pa.int32()), ("vector", pa.list_(pa.float32()))])
-MIXTURE_SCHEMA = pa.schema([
-    ("mixture", pa.string()), ("fingerprint", pa.string()), ("seed", pa.int64()), ("clip_frames", pa.int32()),
-    ("dataset_id", pa.string()), ("dataset_index", pa.int32()), ("weight", pa.float64()), ("share", pa.float64()),
-    ("fraction", pa.float64()), ("control_hz", pa.float64()), ("stride", pa.int32()),
-    ("clips_available", pa.int64()), ("clips_train", pa.int64()), ("clips_val", pa.int64()),
-    ("realised_share", pa.float64()), ("note", pa.string())])
-SHARD_SCHEMA = pa.schema([("mixture", pa.string()), ("split", pa.string()), ("path", pa.string()),
-                          ("num_samples", pa.int64()), ("bytes", pa.int64()), ("sha256", pa.string())])
+MIXTURE_SCHEMA = pa.schema(
+    [
+        ("mixture", pa.string()),
+        ("fingerprint", pa.string()),
+        ("seed", pa.int64()),
+        ("clip_frames", pa.int32()),
+        ("dataset_id", pa.string()),
+        ("dataset_index", pa.int32()),
+        ("weight", pa.float64()),
+        ("share", pa.float64()),
+        ("fraction", pa.float64()),
+        ("control_hz", pa.float64()),
+        ("stride", pa.int32()),
+        ("clips_available", pa.int64()),
+        ("clips_train", pa.int64()),
+        ("clips_val", pa.int64()),
+        ("realised_share", pa.float64()),
+        ("note", pa.string()),
+    ]
+)
+SHARD_SCHEMA = pa.schema(
+    [
+        ("mixture", pa.string()),
+        ("split", pa.string()),
+        ("path", pa.string()),
+        ("num_samples", pa.int64()),
+        ("bytes", pa.int64()),
+        ("sha256", pa.string()),
+    ]
+)
 _VEC = pa.list_(pa.float64())
-STATS_SCHEMA = pa.schema([("mixture", pa.string()), ("dataset_id", pa.string()), ("key", pa.string()),
-                          ("count", pa.int64()), ("dim", pa.int32()), ("mean", _VEC), ("std", _VEC), ("min", _VEC),
-                          ("max", _VEC), ("q01", _VEC), ("q99", _VEC)])
+STATS_SCHEMA = pa.schema(
+    [
+        ("mixture", pa.string()),
+        ("dataset_id", pa.string()),
+        ("key", pa.string()),
+        ("count", pa.int64()),
+        ("dim", pa.int32()),
+        ("mean", _VEC),
+        ("std", _VEC),
+        ("min", _VEC),
+        ("max", _VEC),
+        ("q01", _VEC),
+        ("q99", _VEC),
+    ]
+)
 
 
 # --------------------------------------------------------------------------------------------- label sets
@@ -84,17 +130,24 @@ def label_sets_table(root: str, snapshot: Snapshot | None = None) -> tuple[pa.Ta
         cb = manifest_codebook(m)
         counts = m.get("datasets") or {}
         slim = {k: v for k, v in m.items() if k != "codebook"}
-        rows.append(dict(label_set=s, mode=m.get("mode"), checkpoint_hash=manifest_checkpoint_hash(m),
-                         checkpoint=manifest_checkpoint(m) or "", n_tokens=m.get("n_tokens"),
-                         n_codes=int(cb.shape[0]) if cb is not None else None,
-                         code_dim=int(cb.shape[1]) if cb is not None else None,
-                         labeled=sum(int((v or {}).get("labeled", 0)) for v in counts.values()),
-                         datasets=sorted(counts), created_at=m.get("created_at"),
-                         manifest_json=json.dumps(slim, sort_keys=True, default=str)))
+        rows.append(
+            dict(
+                label_set=s,
+                mode=m.get("mode"),
+                checkpoint_hash=manifest_checkpoint_hash(m),
+                checkpoint=manifest_checkpoint(m) or "",
+                n_tokens=m.get("n_tokens"),
+                n_codes=int(cb.shape[0]) if cb is not None else None,
+                code_dim=int(cb.shape[1]) if cb is not None else None,
+                labeled=sum(int((v or {}).get("labeled", 0)) for v in counts.values()),
+                datasets=sorted(counts),
+                created_at=m.get("created_at"),
+                manifest_json=json.dumps(slim, sort_keys=True, default=str),
+            )
+        )
         if cb is not None:
             cb_rows += [dict(label_set=s, code=i, vector=cb[i].tolist()) for i in range(len(cb))]
-    return (pa.Table.from_pylist(rows, schema=LABEL_SETS_SCHEMA),
-            pa.Table.from_pylist(cb_rows, schema=CODEBOOK_SCHEMA))
+    return (pa.Table.from_pylist(rows, schema=LABEL_SETS_SCHEMA), pa.Table.from_pylist(cb_rows, schema=CODEBOOK_SCHEMA))
 
 
 # --------------------------------------------------------------------------------------------- mixtures
@@ -123,8 +176,13 @@ def mixture_tables(root: str) -> tuple[pa.Table, pa.Table, pa.Table]:
             continue
         mname = m.get("name", name)
         for d in m.get("datasets") or []:
-            mix.append({"mixture": mname, **{f: d.get(f) for f in MIXTURE_SCHEMA.names[4:]},
-                        **{f: m.get(f) for f in ("fingerprint", "seed", "clip_frames")}})
+            mix.append(
+                {
+                    "mixture": mname,
+                    **{f: d.get(f) for f in MIXTURE_SCHEMA.names[4:]},
+                    **{f: m.get(f) for f in ("fingerprint", "seed", "clip_frames")},
+                }
+            )
         for s in m.get("shards") or []:
             shards.append({"mixture": mname, **{f: s.get(f) for f in SHARD_SCHEMA.names[1:]}})
         st = _read_json(folder.resolve(m["stats_path"]) if m.get("stats_path") else folder.stats) or {}
@@ -132,7 +190,16 @@ def mixture_tables(root: str) -> tuple[pa.Table, pa.Table, pa.Table]:
             for key in ("state", "action"):
                 s = (entry or {}).get(key)
                 if s:
-                    stats.append({"mixture": mname, "dataset_id": ds, "key": key,
-                                  **{f: s.get(f) for f in STATS_SCHEMA.names[3:]}})
-    return (pa.Table.from_pylist(mix, schema=MIXTURE_SCHEMA), pa.Table.from_pylist(shards, schema=SHARD_SCHEMA),
-            pa.Table.from_pylist(stats, schema=STATS_SCHEMA))
+                    stats.append(
+                        {
+                            "mixture": mname,
+                            "dataset_id": ds,
+                            "key": key,
+                            **{f: s.get(f) for f in STATS_SCHEMA.names[3:]},
+                        }
+                    )
+    return (
+        pa.Table.from_pylist(mix, schema=MIXTURE_SCHEMA),
+        pa.Table.from_pylist(shards, schema=SHARD_SCHEMA),
+        pa.Table.from_pylist(stats, schema=STATS_SCHEMA),
+    )

@@ -21,6 +21,7 @@ report_page.py):
 The root, the checkpoint and ``out`` may be local paths or URIs (a remote checkpoint is copied to a local
 folder to load it).
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -55,7 +56,7 @@ class ReportResult:
 def _embodiments(datasets: list[str]) -> dict[str, str]:
     try:
         reg = load_registry()
-    except Exception:      # noqa: BLE001 - a broken user registry must not stop the report
+    except Exception:  # noqa: BLE001 - a broken user registry must not stop the report
         reg = None
     return {d: (reg.get(d).embodiment if reg is not None and d in reg else d) for d in datasets}
 
@@ -64,12 +65,17 @@ def _embodiments(datasets: list[str]) -> dict[str, str]:
 def _manifest_section(r: ReportInputs) -> str:
     st, m, cb = r.st, r.manifest, r.codebook
     cfg = m.get("lam_config") or m.get("config") or {}
-    meta_rows = [["checkpoint", r.summary["checkpoint"] or "–"],
-                 ["checkpoint hash", r.summary["checkpoint_hash"] or "–"],
-                 ["tokens per label n", st.n_tok], ["codebook size K", st.n_codes],
-                 ["code dim d", int(cb.shape[1]) if cb is not None else "–"], ["labels", r.summary["labels"]],
-                 ["mode", m.get("mode", "–")], ["created", m.get("created_at", "–")],
-                 ["code version", json.dumps(m.get("code_version", "–"), sort_keys=True, default=str)]]
+    meta_rows = [
+        ["checkpoint", r.summary["checkpoint"] or "–"],
+        ["checkpoint hash", r.summary["checkpoint_hash"] or "–"],
+        ["tokens per label n", st.n_tok],
+        ["codebook size K", st.n_codes],
+        ["code dim d", int(cb.shape[1]) if cb is not None else "–"],
+        ["labels", r.summary["labels"]],
+        ["mode", m.get("mode", "–")],
+        ["created", m.get("created_at", "–")],
+        ["code version", json.dumps(m.get("code_version", "–"), sort_keys=True, default=str)],
+    ]
     if cfg:
         meta_rows.append(["config", json.dumps(cfg, sort_keys=True, default=str)[:400]])
     out = ["<h2>1. Label set</h2>" + html_table(["", ""], meta_rows)]
@@ -110,25 +116,69 @@ def _usage_section(r: ReportInputs) -> str:
         cv = cov.get(d, {})
         kept = cv.get("kept_frames")
         dead = st.dead_codes(d)
-        r.summary["datasets"][d] = dict(labels=st.labels[d], episodes=cv.get("episodes"), kept_frames=kept,
-                                        coverage=(st.labels[d] / kept) if kept else None, perplexity=ppl, usage=use,
-                                        perplexity_all=qstats.perplexity(c.sum(0)), dead_codes=dead, embodiment=emb[d])
-        rows.append([d, emb[d], st.labels[d], cv.get("episodes") or 0, kept if kept is not None else "–",
-                     (st.labels[d] / kept) if kept else "–", " / ".join(f"{p:.1f}" for p in ppl),
-                     " / ".join(f"{u:.0%}" for u in use), qstats.perplexity(c.sum(0)), len(dead)])
+        r.summary["datasets"][d] = dict(
+            labels=st.labels[d],
+            episodes=cv.get("episodes"),
+            kept_frames=kept,
+            coverage=(st.labels[d] / kept) if kept else None,
+            perplexity=ppl,
+            usage=use,
+            perplexity_all=qstats.perplexity(c.sum(0)),
+            dead_codes=dead,
+            embodiment=emb[d],
+        )
+        rows.append(
+            [
+                d,
+                emb[d],
+                st.labels[d],
+                cv.get("episodes") or 0,
+                kept if kept is not None else "–",
+                (st.labels[d] / kept) if kept else "–",
+                " / ".join(f"{p:.1f}" for p in ppl),
+                " / ".join(f"{u:.0%}" for u in use),
+                qstats.perplexity(c.sum(0)),
+                len(dead),
+            ]
+        )
     tot = st.total()
     episodes = sum((cov.get(d, {}).get("episodes") or 0) for d in st.datasets)
-    rows.append(["all", "", r.summary["labels"], episodes, "", "",
-                 " / ".join(f"{qstats.perplexity(tot[i]):.1f}" for i in range(st.n_tok)),
-                 " / ".join(f"{qstats.usage(tot[i]):.0%}" for i in range(st.n_tok)), qstats.perplexity(tot.sum(0)),
-                 len(st.dead_codes())])
-    return ("<h2>2. Coverage and code usage per dataset</h2>"
-            f"<p>Coverage = labels / kept frames (quality segments); a segment of L frames at stride K has L-K "
-            f"labellable frames. Perplexity = exp(entropy) of the code distribution, at most K = {st.n_codes}; "
-            f"per token position 0..{st.n_tok - 1}, then pooled over positions.</p>"
-            + html_table(["dataset", "embodiment", "labels", "episodes", "kept frames", "coverage",
-                      "perplexity per position", "codes used per position", "perplexity (pooled)", "dead codes"], rows)
-            + img(png(_perplexity_figure(st)), "perplexity heatmap"))
+    rows.append(
+        [
+            "all",
+            "",
+            r.summary["labels"],
+            episodes,
+            "",
+            "",
+            " / ".join(f"{qstats.perplexity(tot[i]):.1f}" for i in range(st.n_tok)),
+            " / ".join(f"{qstats.usage(tot[i]):.0%}" for i in range(st.n_tok)),
+            qstats.perplexity(tot.sum(0)),
+            len(st.dead_codes()),
+        ]
+    )
+    return (
+        "<h2>2. Coverage and code usage per dataset</h2>"
+        f"<p>Coverage = labels / kept frames (quality segments); a segment of L frames at stride K has L-K "
+        f"labellable frames. Perplexity = exp(entropy) of the code distribution, at most K = {st.n_codes}; "
+        f"per token position 0..{st.n_tok - 1}, then pooled over positions.</p>"
+        + html_table(
+            [
+                "dataset",
+                "embodiment",
+                "labels",
+                "episodes",
+                "kept frames",
+                "coverage",
+                "perplexity per position",
+                "codes used per position",
+                "perplexity (pooled)",
+                "dead codes",
+            ],
+            rows,
+        )
+        + img(png(_perplexity_figure(st)), "perplexity heatmap")
+    )
 
 
 def _perplexity_figure(st: qstats.CodeStats) -> Figure:
@@ -170,9 +220,12 @@ def _histogram_section(r: ReportInputs) -> str:
     ax.set_ylabel("labels × positions", fontsize=7)
     ax.set_title(f"overall code usage; dead codes (never used): {len(dead)} of {st.n_codes}", fontsize=8)
     dead_rows = [[d, ", ".join(map(str, st.dead_codes(d))) or "none"] for d in datasets]
-    return (out + img(png(fig), "overall usage")
-            + f"<p>Dead codes overall: <b>{', '.join(map(str, dead)) or 'none'}</b></p>"
-            + html_table(["dataset", "codes never used in this dataset"], dead_rows))
+    return (
+        out
+        + img(png(fig), "overall usage")
+        + f"<p>Dead codes overall: <b>{', '.join(map(str, dead)) or 'none'}</b></p>"
+        + html_table(["dataset", "codes never used in this dataset"], dead_rows)
+    )
 
 
 # ------------------------------------------------------------------------------------------------ 4. co-occurrence
@@ -202,11 +255,15 @@ def _cooccurrence_section(r: ReportInputs) -> str:
         ax.set_ylabel("code at the earlier position", fontsize=7)
     top = np.dstack(np.unravel_index(np.argsort(-co, axis=None)[:8], co.shape))[0]
     r.summary["top_pairs"] = [[int(a), int(b), int(co[a, b])] for a, b in top if co[a, b] > 0]
-    return ("<h2>4. Code co-occurrence</h2><p>Pairs of codes in the same label (position i &lt; j, all "
-            "datasets). PMI &gt; 0: the pair appears more often than if the positions were independent.</p>"
-            + img(png(fig), "co-occurrence")
-            + html_table(["code a", "code b", "labels", "PMI"],
-                     [[int(a), int(b), int(co[a, b]), float(pmi[a, b])] for a, b in top if co[a, b] > 0]))
+    return (
+        "<h2>4. Code co-occurrence</h2><p>Pairs of codes in the same label (position i &lt; j, all "
+        "datasets). PMI &gt; 0: the pair appears more often than if the positions were independent.</p>"
+        + img(png(fig), "co-occurrence")
+        + html_table(
+            ["code a", "code b", "labels", "PMI"],
+            [[int(a), int(b), int(co[a, b]), float(pmi[a, b])] for a, b in top if co[a, b] > 0],
+        )
+    )
 
 
 # ------------------------------------------------------------------------------------------------ main
@@ -219,28 +276,50 @@ td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}
 th{{background:#f3f3f3}}td:first-child{{text-align:left}}img{{max-width:100%;margin:6px 0}}.warn{{color:#b03a2e}}
 code{{background:#f5f5f5;padding:1px 4px}}</style></head><body>
 <h1>Label QA report: {html.escape(label_set)}</h1><p>root <code>{html.escape(str(root))}</code> · generated {when}</p>
-{''.join(sections)}</body></html>"""
+{"".join(sections)}</body></html>"""
 
 
-def build_report(root: str, label_set: str, out: str | None = None, *, checkpoint: str | None = None,
-                 pairs: int = 6, fdm_samples: int = 6, seed: int = 0) -> ReportResult:
+def build_report(
+    root: str,
+    label_set: str,
+    out: str | None = None,
+    *,
+    checkpoint: str | None = None,
+    pairs: int = 6,
+    fdm_samples: int = 6,
+    seed: int = 0,
+) -> ReportResult:
     """Compute every section and write the HTML to ``out`` (when given)."""
     root_uri = store_root(root)
     manifest = label_manifest(root_uri, label_set) or {}
     cb = manifest_codebook(manifest) if manifest else None
     st = qstats.code_stats(root_uri, label_set, n_codes=int(cb.shape[0]) if cb is not None else None)
     if not st.counts:
-        raise VillaxError(f"{root}: label set '{label_set}' has no labels (no committed unit under "
-                          f"{storage.join(str(root), 'labels', label_set)})")
+        raise VillaxError(
+            f"{root}: label set '{label_set}' has no labels (no committed unit under "
+            f"{storage.join(str(root), 'labels', label_set)})"
+        )
     con = connect(root_uri)
     r = ReportInputs(root_uri, label_set, con, manifest, cb, st, _embodiments(st.datasets), seed)
-    r.summary = dict(label_set=label_set, root=str(root), labels=sum(st.labels.values()), n_codes=st.n_codes,
-                     n_tok=st.n_tok, checkpoint=manifest_checkpoint(manifest) if manifest else None,
-                     checkpoint_hash=manifest_checkpoint_hash(manifest) if manifest else "",
-                     dead_codes=st.dead_codes(), datasets={})
+    r.summary = dict(
+        label_set=label_set,
+        root=str(root),
+        labels=sum(st.labels.values()),
+        n_codes=st.n_codes,
+        n_tok=st.n_tok,
+        checkpoint=manifest_checkpoint(manifest) if manifest else None,
+        checkpoint_hash=manifest_checkpoint_hash(manifest) if manifest else "",
+        dead_codes=st.dead_codes(),
+        datasets={},
+    )
     try:
-        sections = [_manifest_section(r), _usage_section(r), _histogram_section(r), _cooccurrence_section(r),
-                    shared_section(r, pairs)]
+        sections = [
+            _manifest_section(r),
+            _usage_section(r),
+            _histogram_section(r),
+            _cooccurrence_section(r),
+            shared_section(r, pairs),
+        ]
         fdm_html, r.summary["fdm"] = fdm_section(r, checkpoint, fdm_samples)
         sections.append("<h2>6. FDM reconstructions from stored labels</h2>" + fdm_html)
     finally:

@@ -1,5 +1,6 @@
 """What every section of the label QA report shares (pipeline/query/report.py): its inputs, HTML tables,
 PNG figures and the frames of stored episodes."""
+
 from __future__ import annotations
 
 import base64
@@ -27,10 +28,10 @@ class ReportInputs:
     manifest: dict[str, Any]
     codebook: np.ndarray | None
     st: qstats.CodeStats
-    emb: dict[str, str]                       # dataset -> embodiment
+    emb: dict[str, str]  # dataset -> embodiment
     seed: int
     summary: dict[str, Any] = field(default_factory=dict)
-    episodes: dict[str, dict[str, dict]] = field(default_factory=dict)    # dataset -> episode id -> row
+    episodes: dict[str, dict[str, dict]] = field(default_factory=dict)  # dataset -> episode id -> row
 
     @property
     def where(self) -> str:

@@ -4,6 +4,7 @@ Identical code sequences found in datasets of different embodiments (the registr
 of one embodiment count once), one seeded example label of each, its frames decoded from the store; without
 any identical sequence, the nearest codebook-vector pairs between embodiments, labelled as such.
 """
+
 from __future__ import annotations
 
 import html
@@ -15,7 +16,7 @@ from pipeline.query.report_page import ReportInputs, img, png, sql_str
 from pipeline.query.views import to_arrow
 from pipeline.storage import StorageError
 
-SAMPLE_ROWS = 2_000_000       # the search runs on a reservoir sample beyond this many labels
+SAMPLE_ROWS = 2_000_000  # the search runs on a reservoir sample beyond this many labels
 
 
 def _pad_h(pic: np.ndarray, h: int) -> np.ndarray:
@@ -66,8 +67,10 @@ def _examples(r: ReportInputs, wanted: list[tuple[list[int], str]]) -> dict[tupl
 def _nearest_pairs(r: ReportInputs, n_pairs: int) -> list:
     """Fallback: closest latent vectors between datasets of different embodiments (sampled labels)."""
     order = f"row_number() OVER (PARTITION BY dataset_id ORDER BY hash(episode_id, t, {r.seed}))"
-    per = to_arrow(r.con.sql(f"""SELECT dataset_id, episode_id, t, t_next, codes FROM labels WHERE {r.where}
-                                 QUALIFY {order} <= 400""")).to_pylist()
+    per = to_arrow(
+        r.con.sql(f"""SELECT dataset_id, episode_id, t, t_next, codes FROM labels WHERE {r.where}
+                                 QUALIFY {order} <= 400""")
+    ).to_pylist()
     cb = r.codebook
     if cb is None or not per:
         return []
@@ -91,7 +94,7 @@ def _pair_figure(rows: list[tuple[str, list[tuple[str, np.ndarray, np.ndarray, s
     """rows: (title, [(dataset label, frame t, frame t_next, caption)]) -> one figure."""
     ncol = max(len(row[1]) for row in rows)
     h0, w0 = rows[0][1][0][1].shape[:2]
-    row_h = 3.6 * h0 / (2 * w0 + 3) + 0.45           # image height at 3.6 in per cell, plus the titles
+    row_h = 3.6 * h0 / (2 * w0 + 3) + 0.45  # image height at 3.6 in per cell, plus the titles
     fig = Figure(figsize=(3.6 * ncol, row_h * len(rows) + 0.3))
     axes = fig.subplots(len(rows), ncol, squeeze=False)
     for i, (title, cells) in enumerate(rows):
@@ -123,13 +126,21 @@ def _shared_rows(r: ReportInputs, shared: list, sec: list[str]) -> tuple[list, l
             try:
                 a, b = r.frames(d, e["episode_id"], [int(e["t"]), int(e["t_next"])])
             except StorageError:
-                raise               # the store failing is not a property of the frames: fail loudly
+                raise  # the store failing is not a property of the frames: fail loudly
             except Exception as exc:  # noqa: BLE001 - a frame that cannot be shown is reported in the page
                 sec.append(f"<p class=warn>{html.escape(d)}: frames not readable ({html.escape(str(exc))[:200]})</p>")
                 continue
             cells.append((f"{d} ({r.emb[d]})", a, b, f"{n:,} labels · ep {e['episode_id'][:8]} t={e['t']}"))
-            shown.append(dict(codes=codes, dataset_id=d, episode_id=e["episode_id"], t=int(e["t"]),
-                              t_next=int(e["t_next"]), labels=int(n)))
+            shown.append(
+                dict(
+                    codes=codes,
+                    dataset_id=d,
+                    episode_id=e["episode_id"],
+                    t=int(e["t"]),
+                    t_next=int(e["t_next"]),
+                    labels=int(n),
+                )
+            )
         if len(cells) >= 2:
             fig_rows.append((f"codes {codes}", cells))
     return fig_rows, shown
@@ -159,12 +170,16 @@ def shared_section(r: ReportInputs, n_pairs: int) -> str:
     shown: list[dict] = []
     if shared:
         fig_rows, shown = _shared_rows(r, shared, sec)
-        sec.append(f"<p>Identical code sequences found in datasets of different embodiments "
-                   f"(datasets of one embodiment count once). {html.escape(note)}</p>")
+        sec.append(
+            f"<p>Identical code sequences found in datasets of different embodiments "
+            f"(datasets of one embodiment count once). {html.escape(note)}</p>"
+        )
     else:
         fig_rows = _nearest_rows(r, n_pairs)
-        sec.append("<p>No code sequence occurs in two embodiments; shown instead: the nearest latent actions "
-                   "(codebook vectors, 400 sampled labels per dataset) between datasets of different embodiments.</p>")
+        sec.append(
+            "<p>No code sequence occurs in two embodiments; shown instead: the nearest latent actions "
+            "(codebook vectors, 400 sampled labels per dataset) between datasets of different embodiments.</p>"
+        )
     if fig_rows:
         sec.append(img(png(_pair_figure(fig_rows)), "shared latent actions"))
     else:

@@ -22,6 +22,7 @@ Tables (the schema of each in ``schemas/``) and the scope whose markers list the
     quality   quality        quality/<dataset>/_units        the ``scores`` of pipeline.quality.results'
     segments  segment        quality/<dataset>/_units        decide pass; datasets with a completed run only
 """
+
 from __future__ import annotations
 
 import os
@@ -39,11 +40,21 @@ from pipeline.quality import results as quality_results
 from pipeline.store import EpisodeStore
 
 # view / table name -> schema id
-TABLES: dict[str, str] = {"labels": "latent_label", "episodes": "episode", "steps": "step", "quality": "quality",
-                          "segments": "segment"}
+TABLES: dict[str, str] = {
+    "labels": "latent_label",
+    "episodes": "episode",
+    "steps": "step",
+    "quality": "quality",
+    "segments": "segment",
+}
 # the table under which each scope's markers list the files (the quality stage calls its scores "scores")
-_LEDGER_TABLE = {"labels": labelset.LABELS, "episodes": "episodes", "steps": "steps", "quality": "scores",
-                 "segments": "segments"}
+_LEDGER_TABLE = {
+    "labels": labelset.LABELS,
+    "episodes": "episodes",
+    "steps": "steps",
+    "quality": "scores",
+    "segments": "segments",
+}
 _HIVE_KEY = "dataset_id="
 
 
@@ -58,9 +69,9 @@ class Part:
     """One committed part file."""
 
     uri: str
-    size: int | None          # bytes, as the marker recorded it
-    unit: str                 # the unit id that owns it
-    stamp: str                # the unit's fingerprint and commit time: changes whenever the unit is redone
+    size: int | None  # bytes, as the marker recorded it
+    unit: str  # the unit id that owns it
+    stamp: str  # the unit's fingerprint and commit time: changes whenever the unit is redone
     dataset_id: str
     label_set: str | None = None
 
@@ -68,7 +79,7 @@ class Part:
 def hive_dataset(uri: str) -> str | None:
     """``.../dataset_id=<id>/part-*.parquet`` -> ``<id>`` (None outside a hive folder)."""
     folder = storage.basename(storage.parent(uri))
-    return folder[len(_HIVE_KEY):] if folder.startswith(_HIVE_KEY) else None
+    return folder[len(_HIVE_KEY) :] if folder.startswith(_HIVE_KEY) else None
 
 
 class Snapshot:
@@ -108,8 +119,12 @@ class Snapshot:
         """The committed parts of ``table`` (optionally one dataset; for labels optionally one label set)."""
         if table == "labels":
             sets = [label_set] if label_set is not None else self.label_sets()
-            return [p for s in sets for p in self._scope_parts(table, s, label_set=s)
-                    if dataset_id is None or p.dataset_id == dataset_id]
+            return [
+                p
+                for s in sets
+                for p in self._scope_parts(table, s, label_set=s)
+                if dataset_id is None or p.dataset_id == dataset_id
+            ]
         return [p for d in self._datasets(table, dataset_id) for p in self._scope_parts(table, d)]
 
     def _datasets(self, table: str, dataset_id: str | None) -> list[str]:
@@ -158,6 +173,7 @@ def arrow_dataset(parts: list[Part], schema_id: str) -> pds.Dataset:
         expr = None
         if p.label_set is not None:
             expr = (pc.field("dataset_id") == p.dataset_id) & (pc.field("label_set") == p.label_set)
-        frags.append(fmt.make_fragment(storage.filesystem(p.uri)[1], filesystem=fs, partition_expression=expr,
-                                       file_size=p.size))
+        frags.append(
+            fmt.make_fragment(storage.filesystem(p.uri)[1], filesystem=fs, partition_expression=expr, file_size=p.size)
+        )
     return pds.FileSystemDataset(frags, sch, fmt, fs)

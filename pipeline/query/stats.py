@@ -15,6 +15,7 @@ and its unit's fingerprint and commit time from the marker: a part whose unit wa
 counted again, a part whose unit is gone is simply not asked for. ``cache=False`` reads everything. A
 root the cache cannot be written to (read-only) still counts, uncached.
 """
+
 from __future__ import annotations
 
 import io
@@ -40,11 +41,11 @@ CACHE_VERSION = 2
 @dataclass
 class CodeStats:
     label_set: str
-    n_codes: int                                   # K (the codebook size, or max code + 1)
-    n_tok: int                                     # n
-    counts: dict[str, np.ndarray] = field(default_factory=dict)      # dataset -> int64 [n, K]
-    pairs: dict[str, np.ndarray] = field(default_factory=dict)       # dataset -> int64 [n, n, K, K] (i < j filled)
-    labels: dict[str, int] = field(default_factory=dict)             # dataset -> number of labels
+    n_codes: int  # K (the codebook size, or max code + 1)
+    n_tok: int  # n
+    counts: dict[str, np.ndarray] = field(default_factory=dict)  # dataset -> int64 [n, K]
+    pairs: dict[str, np.ndarray] = field(default_factory=dict)  # dataset -> int64 [n, n, K, K] (i < j filled)
+    labels: dict[str, int] = field(default_factory=dict)  # dataset -> number of labels
 
     @property
     def datasets(self) -> list[str]:
@@ -96,6 +97,7 @@ def _open(part: Part) -> pq.ParquetFile:
 
 def _max_code(part: Part) -> int:
     """The largest code in a part from its row-group statistics (a full read when they are missing)."""
+
     def read() -> int:
         pf = _open(part)
         md, best = pf.metadata, -1
@@ -108,6 +110,7 @@ def _max_code(part: Part) -> int:
                 return int(m) if m is not None else -1
             best = max(best, int(st.max))
         return best
+
     return storage.call("read", part.uri, read)
 
 
@@ -119,7 +122,7 @@ def _count_codes(uri: str, col: pa.ListArray, K: int, with_pairs: bool, pairs: n
     n = int(lens[0])
     if (lens != n).any():
         raise ValueError(f"{uri}: labels hold different numbers of codes ({sorted(set(lens.tolist()))[:5]})")
-    v = col.values.to_numpy()[off[0]:off[-1]].reshape(m, n)
+    v = col.values.to_numpy()[off[0] : off[-1]].reshape(m, n)
     if v.size and (v.min() < 0 or v.max() >= K):
         raise ValueError(f"{uri}: code {int(v.min()) if v.min() < 0 else int(v.max())} outside [0, {K})")
     key = v.astype(np.int32) + (np.arange(n, dtype=np.int32) * K)[None, :]
@@ -135,6 +138,7 @@ def _count_codes(uri: str, col: pa.ListArray, K: int, with_pairs: bool, pairs: n
 
 def _part_counts(part: Part, K: int, with_pairs: bool) -> tuple[np.ndarray, np.ndarray | None, int, int]:
     """(counts [n, K], pairs or None, rows, n) of one part; the whole read retried on storage failures."""
+
     def read():
         pf = _open(part)
         counts, pairs, rows, n = None, None, 0, -1
@@ -151,6 +155,7 @@ def _part_counts(part: Part, K: int, with_pairs: bool) -> tuple[np.ndarray, np.n
         if counts is None:
             return np.zeros((0, K), np.int64), None, 0, 0
         return counts.astype(np.int64), pairs, rows, n
+
     return storage.call("read", part.uri, read)
 
 
@@ -178,11 +183,17 @@ class _PartCache:
             return hit
         counts, pairs, rows, n = _part_counts(part, K, with_pairs)
         buf = io.BytesIO()
-        np.savez(buf, key=np.array(key), counts=counts, rows=np.int64(rows), n=np.int64(n),
-                 **({"pairs": pairs} if pairs is not None else {}))
+        np.savez(
+            buf,
+            key=np.array(key),
+            counts=counts,
+            rows=np.int64(rows),
+            n=np.int64(n),
+            **({"pairs": pairs} if pairs is not None else {}),
+        )
         try:
             storage.write_bytes(uri, buf.getvalue())
-        except (OSError, storage.StorageError) as exc:    # a read-only root: counting works, uncached
+        except (OSError, storage.StorageError) as exc:  # a read-only root: counting works, uncached
             log.warning("%s: query cache not written (%s); counting without it", uri, exc)
             self.enabled = False
         return counts, pairs, rows, n
@@ -198,14 +209,22 @@ class _PartCache:
                 if str(z["key"]) != key or (with_pairs and "pairs" not in z):
                     return None
                 return z["counts"], (z["pairs"] if "pairs" in z else None), int(z["rows"]), int(z["n"])
-        except (OSError, KeyError, ValueError):        # an entry of another version or a damaged one: recount
+        except (OSError, KeyError, ValueError):  # an entry of another version or a damaged one: recount
             return None
 
 
 # --------------------------------------------------------------------------------------------- all parts
-def code_stats(root: str, label_set: str, *, n_codes: int | None = None, with_pairs: bool = True,
-               datasets: list[str] | None = None, threads: int | None = None, cache: bool = True,
-               snapshot: Snapshot | None = None) -> CodeStats:
+def code_stats(
+    root: str,
+    label_set: str,
+    *,
+    n_codes: int | None = None,
+    with_pairs: bool = True,
+    datasets: list[str] | None = None,
+    threads: int | None = None,
+    cache: bool = True,
+    snapshot: Snapshot | None = None,
+) -> CodeStats:
     """Counts per dataset x position x code (and co-occurrences) of a label set; see the module doc."""
     snap = snapshot or Snapshot(root)
     parts = label_parts(root, label_set, snap)
@@ -215,7 +234,7 @@ def code_stats(root: str, label_set: str, *, n_codes: int | None = None, with_pa
     if K is None:
         cb = codebook(snap.root, label_set)
         K = int(cb.shape[0]) if cb is not None else None
-    if K is None:        # no codebook in a manifest: the largest code + 1, from the Parquet statistics
+    if K is None:  # no codebook in a manifest: the largest code + 1, from the Parquet statistics
         K = max((_max_code(p) for ps in parts.values() for p in ps), default=0) + 1
     jobs = [p for _, ps in sorted(parts.items()) for p in ps]
     store = _PartCache(snap, label_set, cache)
@@ -248,7 +267,12 @@ def code_counts_table(root: str, label_sets: list[str] | None = None, snapshot: 
             cols["pos"] += p.tolist()
             cols["code"] += c.tolist()
             cols["n"] += st.counts[d][p, c].tolist()
-    return pa.table({"label_set": pa.array(cols["label_set"], pa.string()),
-                     "dataset_id": pa.array(cols["dataset_id"], pa.string()),
-                     "pos": pa.array(cols["pos"], pa.int32()), "code": pa.array(cols["code"], pa.int16()),
-                     "n": pa.array(cols["n"], pa.int64())})
+    return pa.table(
+        {
+            "label_set": pa.array(cols["label_set"], pa.string()),
+            "dataset_id": pa.array(cols["dataset_id"], pa.string()),
+            "pos": pa.array(cols["pos"], pa.int32()),
+            "code": pa.array(cols["code"], pa.int16()),
+            "n": pa.array(cols["n"], pa.int64()),
+        }
+    )

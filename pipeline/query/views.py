@@ -32,6 +32,7 @@ version reads with the newer columns as NULL, as ``pipeline.schema.read`` does. 
 during a scan is a :class:`pipeline.storage.StorageError` from :func:`run_sql` / :func:`sql` /
 :func:`collect` (retried first), never an empty or short answer.
 """
+
 from __future__ import annotations
 
 import os
@@ -57,8 +58,14 @@ def _sql_str(s: str) -> str:
 
 
 # --------------------------------------------------------------------------------------------- DuckDB
-def connect(root: str | os.PathLike, *, database: str = ":memory:", threads: int | None = None,
-            memory_limit: str | None = None, code_counts: bool = False) -> duckdb.DuckDBPyConnection:
+def connect(
+    root: str | os.PathLike,
+    *,
+    database: str = ":memory:",
+    threads: int | None = None,
+    memory_limit: str | None = None,
+    code_counts: bool = False,
+) -> duckdb.DuckDBPyConnection:
     """A DuckDB connection with the views of this module over ``root`` (see the module doc).
 
     ``code_counts=True`` adds the table ``code_counts`` (label_set, dataset_id, pos, code, n): the code
@@ -91,13 +98,15 @@ def run_sql(con: duckdb.DuckDBPyConnection, query: str, root: str) -> pa.Table:
     """``query`` on ``con`` as an Arrow table. A storage failure while DuckDB scans the parts (the Arrow scan
     reports pyarrow's error inside a DuckDB error) is retried as pipeline.storage retries, then raises
     :class:`pipeline.storage.StorageError`: never an empty or partial answer, never a "query failed"."""
+
     def attempt() -> pa.Table:
         try:
             return to_arrow(con.sql(query))
         except duckdb.Error as exc:
-            if storage.is_infrastructure(OSError(str(exc))):      # the one classification, on the message
+            if storage.is_infrastructure(OSError(str(exc))):  # the one classification, on the message
                 raise ConnectionError(str(exc)) from exc
             raise
+
     return storage.call("query", root, attempt)
 
 
@@ -140,8 +149,9 @@ def collect(lf: pl.LazyFrame, root: str) -> pl.DataFrame:
     return storage.call("read", root, lf.collect)
 
 
-def _scan(root: str | os.PathLike, table: str, dataset_id: str | None = None,
-          label_set: str | None = None) -> pl.LazyFrame:
+def _scan(
+    root: str | os.PathLike, table: str, dataset_id: str | None = None, label_set: str | None = None
+) -> pl.LazyFrame:
     return pl.scan_pyarrow_dataset(Snapshot(root).dataset(table, dataset_id, label_set))
 
 
@@ -166,13 +176,17 @@ def open_segments(root: str | os.PathLike, dataset_id: str | None = None) -> pl.
     return _scan(root, "segments", dataset_id)
 
 
-def open_label_codes(root: str | os.PathLike, label_set: str | None = None,
-                     dataset_id: str | None = None) -> pl.LazyFrame:
+def open_label_codes(
+    root: str | os.PathLike, label_set: str | None = None, dataset_id: str | None = None
+) -> pl.LazyFrame:
     """One row per (label, token position): pos (0-based, UInt32) and code (Int16)."""
     lf = open_labels(root, label_set, dataset_id)
-    return (lf.drop("code_vectors", "tokens", "checkpoint_hash", "unit")
-              .with_columns(pos=pl.int_ranges(0, pl.col("codes").list.len(), dtype=pl.UInt32))
-              .explode("codes", "pos").rename({"codes": "code"}))
+    return (
+        lf.drop("code_vectors", "tokens", "checkpoint_hash", "unit")
+        .with_columns(pos=pl.int_ranges(0, pl.col("codes").list.len(), dtype=pl.UInt32))
+        .explode("codes", "pos")
+        .rename({"codes": "code"})
+    )
 
 
 def open_mixtures(root: str | os.PathLike) -> pl.LazyFrame:

@@ -4,6 +4,7 @@ A stage is a small class with a pydantic ``Config`` (``extra="forbid"``, so a mi
 error naming the field) and one ``run(config, ctx)``. It must be idempotent at the granularity of its
 output files: killed and rerun, it redoes only unfinished work and produces the same outputs.
 """
+
 from __future__ import annotations
 
 from typing import ClassVar

@@ -3,6 +3,7 @@
 Source and root may each be a local path or an object-store URI. The work, the counts and what a
 storage failure does: :mod:`pipeline.ingest.job`.
 """
+
 from __future__ import annotations
 
 from pydantic import Field
@@ -28,5 +29,13 @@ class IngestStage(Stage):
     Config = IngestConfig
 
     def run(self, config: IngestConfig, ctx: RunContext) -> StageResult:
-        return run_ingest(ctx.registry().get(config.dataset), config.source, config.root, ctx, fmt=config.format,
-                          crf=config.crf, preset=config.preset, max_units=config.max_units)
+        return run_ingest(
+            ctx.registry().get(config.dataset),
+            config.source,
+            config.root,
+            ctx,
+            fmt=config.format,
+            crf=config.crf,
+            preset=config.preset,
+            max_units=config.max_units,
+        )

@@ -9,6 +9,7 @@ frames eligible (count_in) = labelled (count_out) + quarantined (count_quarantin
 ``checkpoint`` may be local folders or URIs (``s3://...``). See ``pipeline.labeling`` for the layout,
 the units and the exactly-once rule.
 """
+
 from __future__ import annotations
 
 from typing import Literal
@@ -21,36 +22,50 @@ from pipeline.stages.base import Stage, StageConfig, register
 
 class LabelConfig(StageConfig):
     root: str = Field(description="store root, a folder or URI (episodes/, quality/; labels/ is written here)")
-    checkpoint: str = Field(description="LAM checkpoint folder or URI (official layout: model_config.json + "
-                            "model.safetensors)")
+    checkpoint: str = Field(
+        description="LAM checkpoint folder or URI (official layout: model_config.json + model.safetensors)"
+    )
     label_set: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="name of the label set under <root>/labels/")
-    datasets: list[str] | None = Field(default=None,
-                                       description="dataset ids; None: every dataset with a completed quality run")
-    mode: Literal["exact", "fast"] = Field(default="exact",
-                                           description="exact: the release's windowing; fast: non-overlapping windows")
+    datasets: list[str] | None = Field(
+        default=None, description="dataset ids; None: every dataset with a completed quality run"
+    )
+    mode: Literal["exact", "fast"] = Field(
+        default="exact", description="exact: the release's windowing; fast: non-overlapping windows"
+    )
     phases: list[int] | Literal["all"] | None = Field(
-        default=None, description="stride phases p (frames start+p, start+p+K, ...); None: [0]; 'all': 0..K-1")
+        default=None, description="stride phases p (frames start+p, start+p+K, ...); None: [0]; 'all': 0..K-1"
+    )
     store_vectors: bool = Field(default=False, description="also store the post-VQ code vectors (n*d floats per row)")
     store_tokens: bool = Field(default=False, description="also store the pre-VQ tokens (n*d floats per row)")
     camera: str | None = Field(default=None, description="camera to label; None: the episode's primary (first) camera")
-    episodes_per_unit: int = Field(default=16, ge=1, le=100_000,
-                                   description="episodes per unit (one part file per unit and phase)")
+    episodes_per_unit: int = Field(
+        default=16, ge=1, le=100_000, description="episodes per unit (one part file per unit and phase)"
+    )
     window_batch: int = Field(default=64, ge=1, le=65_536, description="IDM windows per encoder pass")
-    chunks_per_batch: int = Field(default=8, ge=1, le=4096,
-                                  description="decoded chunks per actor call (windows of all are batched)")
-    max_chunk_frames: int = Field(default=256, ge=2, le=1_000_000,
-                                  description="longest frame chunk handed to the actor (memory bound)")
+    chunks_per_batch: int = Field(
+        default=8, ge=1, le=4096, description="decoded chunks per actor call (windows of all are batched)"
+    )
+    max_chunk_frames: int = Field(
+        default=256, ge=2, le=1_000_000, description="longest frame chunk handed to the actor (memory bound)"
+    )
     num_actors: int | None = Field(default=None, ge=1, le=1024, description="IDM actors; None: one per GPU, else 1")
-    actor_num_cpus: float = Field(default=0.5, gt=0, le=64,
-                                  description="Ray CPUs per actor (fractional on small machines)")
+    actor_num_cpus: float = Field(
+        default=0.5, gt=0, le=64, description="Ray CPUs per actor (fractional on small machines)"
+    )
     decode_num_cpus: float = Field(default=1.0, gt=0, le=64, description="Ray CPUs per decode task")
-    decode_tasks: int | None = Field(default=None, ge=1, le=4096,
-                                     description="concurrent decode tasks; None: cluster CPUs / 2")
-    model_threads: int | None = Field(default=None, ge=1, le=256,
-                                      description="torch threads in each actor; None: Ray's default")
-    agreement_fraction: float = Field(default=0.01, ge=0, le=1,
-                                      description="fast mode: share of sequences also run in exact mode to measure "
-                                      "agreement (plus one per dataset); costs ~fraction x (d_t - 1) extra compute")
+    decode_tasks: int | None = Field(
+        default=None, ge=1, le=4096, description="concurrent decode tasks; None: cluster CPUs / 2"
+    )
+    model_threads: int | None = Field(
+        default=None, ge=1, le=256, description="torch threads in each actor; None: Ray's default"
+    )
+    agreement_fraction: float = Field(
+        default=0.01,
+        ge=0,
+        le=1,
+        description="fast mode: share of sequences also run in exact mode to measure "
+        "agreement (plus one per dataset); costs ~fraction x (d_t - 1) extra compute",
+    )
     retry_quarantined: bool = Field(default=False, description="redo units that quarantined episodes in an earlier run")
 
 

@@ -11,6 +11,7 @@ is generated from the same fields (:mod:`pipeline.cli.lam`).
 
 Rerunning the same command after an interruption resumes from the newest checkpoint in ``out``.
 """
+
 from __future__ import annotations
 
 from pydantic import Field
@@ -23,8 +24,9 @@ from villax_models.lam.train_config import TrainConfig
 class LamTrainConfig(StageConfig, TrainConfig):
     root: str = Field(description="store root holding mixtures/<mixture>/ (a local path or a URI)")
     mixture: str = Field(description="name of a built mixture (<root>/mixtures/<name>/)")
-    out: str = Field(description="run folder, a local path or a URI: step-NNNNNN/ checkpoints, final/, "
-                                 "metrics.jsonl, tb/")
+    out: str = Field(
+        description="run folder, a local path or a URI: step-NNNNNN/ checkpoints, final/, metrics.jsonl, tb/"
+    )
 
     def train_settings(self) -> TrainConfig:
         """The training settings alone (what the training loop records and checks on resume)."""
@@ -42,6 +44,10 @@ class LamTrainStage(Stage):
         # which never train.
         from pipeline.lam.job import run_training
 
-        return run_training(config.train_settings(), root=config.root, mixture=config.mixture, out=config.out,
-                            ray_address=ctx.ray_address)
-
+        return run_training(
+            config.train_settings(),
+            root=config.root,
+            mixture=config.mixture,
+            out=config.out,
+            ray_address=ctx.ray_address,
+        )

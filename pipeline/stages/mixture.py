@@ -12,6 +12,7 @@ is written. A storage failure (after retries) fails the build with the StorageEr
 manifest claiming its shards. Counts: samples drawn (``count_in``) = written (``count_out``) + left
 out as unreadable (``count_dropped``); the clips available per dataset are in ``details.datasets``.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -33,9 +34,12 @@ class MixtureConfig(StageConfig):
     out: str | None = Field(default=None, description="output folder; default <root>/mixtures/<name>")
     strict: bool = Field(default=False, description="fail if a weighted dataset gives no clips")
     force: bool = Field(default=False, description="rewrite every shard even if its fingerprint matches")
-    spec_sha256: str | None = Field(default=None, description="set automatically: the spec file's content hash, so "
-                                    "a DAG reruns this node when the file is edited (the path alone would not change)",
-                                    json_schema_extra={"cli": False})
+    spec_sha256: str | None = Field(
+        default=None,
+        description="set automatically: the spec file's content hash, so "
+        "a DAG reruns this node when the file is edited (the path alone would not change)",
+        json_schema_extra={"cli": False},
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -43,7 +47,7 @@ class MixtureConfig(StageConfig):
         if isinstance(data, dict) and isinstance(data.get("spec"), str):
             try:
                 p = Path(resolve_path(data["spec"]))
-            except ConfigError:   # unknown builtin: load_spec reports it in run()
+            except ConfigError:  # unknown builtin: load_spec reports it in run()
                 return data
             if p.is_file():
                 data = {**data, "spec_sha256": bytes_digest(p.read_bytes())}
@@ -58,12 +62,23 @@ class MixtureStage(Stage):
     def run(self, config: MixtureConfig, ctx: RunContext) -> StageResult:
         registry = ctx.registry()
         spec = load_spec(config.spec, registry)
-        rep = build_mixture(spec, registry, config.root, config.out, strict=config.strict, force=config.force,
-                            quiet=ctx.quiet, executors=lambda cpus: ctx.tasks(num_cpus=cpus, local_source=config.root))
+        rep = build_mixture(
+            spec,
+            registry,
+            config.root,
+            config.out,
+            strict=config.strict,
+            force=config.force,
+            quiet=ctx.quiet,
+            executors=lambda cpus: ctx.tasks(num_cpus=cpus, local_source=config.root),
+        )
         d = rep.details
-        c = d["counts"]         # reconciled by the engine: drawn = written + dropped
-        return StageResult(count_in=c["read"], count_out=c["written"], count_dropped=c["dropped"],
-                           throughput=(rep.samples_written / rep.shard_wall_s
-                                       if rep.samples_written and rep.shard_wall_s else None),
-                           throughput_unit="clips/s", details=d)
-
+        c = d["counts"]  # reconciled by the engine: drawn = written + dropped
+        return StageResult(
+            count_in=c["read"],
+            count_out=c["written"],
+            count_dropped=c["dropped"],
+            throughput=(rep.samples_written / rep.shard_wall_s if rep.samples_written and rep.shard_wall_s else None),
+            throughput_unit="clips/s",
+            details=d,
+        )

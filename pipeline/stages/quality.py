@@ -18,6 +18,7 @@ stage naming the unit and the object; it never becomes a drop.
 The work: :func:`pipeline.quality.job.run_quality`. ``villax quality`` (and ``villax quality run``) is
 this stage, its options generated from :class:`QualityStageConfig` (:mod:`pipeline.cli.quality`).
 """
+
 from __future__ import annotations
 
 from pydantic import Field
@@ -32,16 +33,22 @@ from pipeline.stages.base import Stage, StageConfig, register
 class QualityStageConfig(StageConfig):
     root: str = Field(description="episode store root")
     datasets: list[str] | None = Field(default=None, description="dataset ids; None: every dataset in the store")
-    config: str | None = Field(default=None, description="quality YAML (thresholds); None: packaged defaults",
-                               json_schema_extra={"input_file": True})
-    episodes_per_unit: int = Field(default=32, ge=1, le=100_000,
-                                   description="episodes per work unit (one part file each)")
+    config: str | None = Field(
+        default=None,
+        description="quality YAML (thresholds); None: packaged defaults",
+        json_schema_extra={"input_file": True},
+    )
+    episodes_per_unit: int = Field(
+        default=32, ge=1, le=100_000, description="episodes per work unit (one part file each)"
+    )
     num_cpus: float = Field(default=1.0, gt=0, le=64, description="Ray CPUs per task (fractions allowed)")
-    max_in_flight: int | None = Field(default=None, ge=1,
-                                      description="tasks submitted at once; None: 2 x cluster CPUs / num_cpus")
+    max_in_flight: int | None = Field(
+        default=None, ge=1, description="tasks submitted at once; None: 2 x cluster CPUs / num_cpus"
+    )
     remeasure: bool = Field(default=False, description="decode and measure again even where measurements match")
-    local: bool = Field(default=False,
-                        description="run the units in this process instead of Ray tasks (debugging, tiny stores)")
+    local: bool = Field(
+        default=False, description="run the units in this process instead of Ray tasks (debugging, tiny stores)"
+    )
 
 
 @register
@@ -51,8 +58,17 @@ class QualityStage(Stage):
 
     def run(self, config: QualityStageConfig, ctx: RunContext) -> StageResult:
         def executor_for(local_source: str | None) -> Executor:
-            return ctx.tasks(config.num_cpus, local_source=local_source, max_in_flight=config.max_in_flight,
-                             in_process=config.local)
+            return ctx.tasks(
+                config.num_cpus, local_source=local_source, max_in_flight=config.max_in_flight, in_process=config.local
+            )
 
-        return run_quality(config.root, config.datasets, load_config(config.config), ctx.registry(), executor_for,
-                           episodes_per_unit=config.episodes_per_unit, remeasure=config.remeasure, quiet=ctx.quiet)
+        return run_quality(
+            config.root,
+            config.datasets,
+            load_config(config.config),
+            ctx.registry(),
+            executor_for,
+            episodes_per_unit=config.episodes_per_unit,
+            remeasure=config.remeasure,
+            quiet=ctx.quiet,
+        )

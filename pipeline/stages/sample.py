@@ -5,6 +5,7 @@ PyAV's own file APIs): an object-store ``out`` is refused. Ingesting it into a r
 ``villax demo`` / ``dags/quickstart.yaml`` do; ingest then copies the referenced videos into the store.
 What is written, and how a killed run is redone: :mod:`pipeline.fixtures.demo`.
 """
+
 from __future__ import annotations
 
 from pydantic import Field
@@ -32,10 +33,18 @@ class SampleStage(Stage):
 
     def run(self, config: SampleConfig, ctx: RunContext) -> StageResult:
         if storage.is_remote(config.out):
-            raise ConfigError(config.out, "out", "the sample is written to a local folder (it is the demo's source); "
-                              "give a local path and ingest it into the remote root")
-        sample = write_demo_sample(storage.filesystem(config.out)[1],   # absolute; a file:// URI as its path
-                                   rlds_episodes=config.rlds_episodes, rlds_steps=config.rlds_steps,
-                                   ego_videos=config.ego_videos, ego_clips_per_video=config.ego_clips_per_video,
-                                   seed=config.seed)
+            raise ConfigError(
+                config.out,
+                "out",
+                "the sample is written to a local folder (it is the demo's source); "
+                "give a local path and ingest it into the remote root",
+            )
+        sample = write_demo_sample(
+            storage.filesystem(config.out)[1],  # absolute; a file:// URI as its path
+            rlds_episodes=config.rlds_episodes,
+            rlds_steps=config.rlds_steps,
+            ego_videos=config.ego_videos,
+            ego_clips_per_video=config.ego_clips_per_video,
+            seed=config.seed,
+        )
         return StageResult(count_out=sample.episodes, details=dict(rlds=sample.rlds, ego=sample.ego))

@@ -7,6 +7,7 @@
 
 Infrastructure failures surface as :class:`StorageError` after retries, never as bad data.
 """
+
 from pipeline.storage.cache import local_copy, local_tree
 from pipeline.storage.errors import StorageError, is_infrastructure
 from pipeline.storage.fs import (
@@ -40,8 +41,37 @@ from pipeline.storage.fs import (
     write_with,
 )
 
-__all__ = ["StorageError", "is_infrastructure", "call", "is_remote", "filesystem", "join", "parent", "basename",
-           "info", "exists", "size", "list_files", "list_sizes", "list_dirs", "read_bytes", "read_text",
-           "read_range", "open_input_file", "tmp_name", "atomic_output", "write_with", "write_bytes", "write_text",
-           "upload", "atomic_local_path", "makedirs", "delete", "delete_tree", "copy_tree", "local_copy",
-           "local_tree", "is_temporary"]
+__all__ = [
+    "StorageError",
+    "is_infrastructure",
+    "call",
+    "is_remote",
+    "filesystem",
+    "join",
+    "parent",
+    "basename",
+    "info",
+    "exists",
+    "size",
+    "list_files",
+    "list_sizes",
+    "list_dirs",
+    "read_bytes",
+    "read_text",
+    "read_range",
+    "open_input_file",
+    "tmp_name",
+    "atomic_output",
+    "write_with",
+    "write_bytes",
+    "write_text",
+    "upload",
+    "atomic_local_path",
+    "makedirs",
+    "delete",
+    "delete_tree",
+    "copy_tree",
+    "local_copy",
+    "local_tree",
+    "is_temporary",
+]

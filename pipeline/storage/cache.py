@@ -10,6 +10,7 @@ recently used entries not in use are deleted until the folder fits. A file in us
 downloaded to a private temporary file and deleted after use. Entries are keyed by URI, size and
 modification time, so a rewritten object is fetched again. One GET per file (not per frame).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -47,6 +48,7 @@ def _download(uri: str, target: str) -> None:
         finally:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
+
     _fs.call("download", uri, get)
 
 
@@ -65,7 +67,7 @@ def _evict(directory: str, budget: int, keep: str) -> None:
             break
         try:
             with open(p, "rb") as f:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)   # in use by a reader: skip it
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)  # in use by a reader: skip it
                 os.unlink(p)
                 total -= nbytes
             with contextlib.suppress(FileNotFoundError):
@@ -95,12 +97,12 @@ def local_copy(uri: str) -> Iterator[str]:
     ext = os.path.splitext(_fs.basename(uri))[1]
     target = os.path.join(directory, key + ext)
     with open(os.path.join(directory, key + ".lock"), "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)        # one download per entry, whichever process asks first
+        fcntl.flock(lock, fcntl.LOCK_EX)  # one download per entry, whichever process asks first
         if not os.path.exists(target) or os.path.getsize(target) != info.size:
             _download(uri, target)
         held = open(target, "rb")
         fcntl.flock(held, fcntl.LOCK_SH)
-        os.utime(target)                         # recency for the LRU
+        os.utime(target)  # recency for the LRU
         fcntl.flock(lock, fcntl.LOCK_UN)
     try:
         _evict(directory, budget, target)
@@ -121,7 +123,7 @@ def local_tree(uri: str) -> Iterator[str]:
     with tempfile.TemporaryDirectory(prefix="villax-tree-") as d:
         base = uri.rstrip("/") + "/"
         for f, _ in files:
-            rel = f[len(base):]
+            rel = f[len(base) :]
             local = os.path.join(d, *rel.split("/"))
             os.makedirs(os.path.dirname(local), exist_ok=True)
             _download(f, local)

@@ -4,6 +4,7 @@ An infrastructure error (network, timeout, permission, missing bucket, full or r
 retried and then raised as :class:`StorageError`; no stage turns it into a quarantine row or a drop.
 Everything else a read raises (a corrupt Parquet footer, an undecodable frame) is about the content.
 """
+
 from __future__ import annotations
 
 import errno
@@ -12,14 +13,44 @@ from pipeline.errors import VillaxError
 
 # Substrings of pyarrow/AWS SDK messages that mean "the storage failed", not "this file is bad".
 _INFRA_MARKERS = (
-    "NETWORK_CONNECTION", "curlCode", "Could not connect", "Connection refused", "timed out", "Timeout",
-    "SLOW_DOWN", "SlowDown", "SERVICE_UNAVAILABLE", "INTERNAL_FAILURE", "InternalError", "THROTTLING",
-    "ACCESS_DENIED", "AccessDenied", "Forbidden", "INVALID_ACCESS_KEY_ID", "SIGNATURE_DOES_NOT_MATCH",
-    "NO_SUCH_BUCKET", "NoSuchBucket", "REQUEST_TIME_TOO_SKEWED", "Unable to connect", "Broken pipe",
-    "Connection reset", "HTTP response code: 5",
+    "NETWORK_CONNECTION",
+    "curlCode",
+    "Could not connect",
+    "Connection refused",
+    "timed out",
+    "Timeout",
+    "SLOW_DOWN",
+    "SlowDown",
+    "SERVICE_UNAVAILABLE",
+    "INTERNAL_FAILURE",
+    "InternalError",
+    "THROTTLING",
+    "ACCESS_DENIED",
+    "AccessDenied",
+    "Forbidden",
+    "INVALID_ACCESS_KEY_ID",
+    "SIGNATURE_DOES_NOT_MATCH",
+    "NO_SUCH_BUCKET",
+    "NoSuchBucket",
+    "REQUEST_TIME_TOO_SKEWED",
+    "Unable to connect",
+    "Broken pipe",
+    "Connection reset",
+    "HTTP response code: 5",
 )
-_INFRA_ERRNOS = {errno.EACCES, errno.EPERM, errno.ENOSPC, errno.EROFS, errno.EIO, errno.EDQUOT,
-                 errno.ETIMEDOUT, errno.ECONNREFUSED, errno.ECONNRESET, errno.EHOSTUNREACH, errno.ENETUNREACH}
+_INFRA_ERRNOS = {
+    errno.EACCES,
+    errno.EPERM,
+    errno.ENOSPC,
+    errno.EROFS,
+    errno.EIO,
+    errno.EDQUOT,
+    errno.ETIMEDOUT,
+    errno.ECONNREFUSED,
+    errno.ECONNRESET,
+    errno.EHOSTUNREACH,
+    errno.ENETUNREACH,
+}
 
 
 class StorageError(VillaxError):

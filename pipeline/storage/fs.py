@@ -11,6 +11,7 @@ only appears when its upload completes, so there the final key is written direct
 most an invisible, unfinished multipart upload). Several files become visible together only through
 a marker written last (:mod:`pipeline.engine.commit`).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -34,8 +35,10 @@ T = TypeVar("T")
 
 
 def _retry_settings() -> tuple[int, float]:
-    return (max(1, int(os.environ.get("VILLAX_STORAGE_RETRIES", "5"))),
-            float(os.environ.get("VILLAX_STORAGE_BACKOFF_S", "0.5")))
+    return (
+        max(1, int(os.environ.get("VILLAX_STORAGE_RETRIES", "5"))),
+        float(os.environ.get("VILLAX_STORAGE_BACKOFF_S", "0.5")),
+    )
 
 
 def call(op: str, uri: str, fn: Callable[[], T]) -> T:
@@ -90,7 +93,7 @@ def _bucket_exists(uri: str) -> bool:
     try:
         found = fs.get_file_info(_bucket(uri)).type != pafs.FileType.NotFound
     except OSError:
-        return True   # cannot tell: let the original error stand
+        return True  # cannot tell: let the original error stand
     if found:
         _BUCKETS_SEEN.add(key)
     return found
@@ -100,10 +103,12 @@ def _s3() -> pafs.FileSystem:
     """An S3 file system from the standard AWS variables (pyarrow's own retries kept short: ours wrap them)."""
     # allow_delayed_open: a small object is then one PUT instead of a 3-request multipart upload (a
     # missing bucket is reported at close instead of at open, still as a StorageError after retries).
-    kwargs: dict[str, Any] = dict(retry_strategy=pafs.AwsStandardS3RetryStrategy(max_attempts=2),
-                                  allow_delayed_open=True,
-                                  connect_timeout=float(os.environ.get("VILLAX_S3_CONNECT_TIMEOUT_S", "5")),
-                                  request_timeout=float(os.environ.get("VILLAX_S3_REQUEST_TIMEOUT_S", "60")))
+    kwargs: dict[str, Any] = dict(
+        retry_strategy=pafs.AwsStandardS3RetryStrategy(max_attempts=2),
+        allow_delayed_open=True,
+        connect_timeout=float(os.environ.get("VILLAX_S3_CONNECT_TIMEOUT_S", "5")),
+        request_timeout=float(os.environ.get("VILLAX_S3_REQUEST_TIMEOUT_S", "60")),
+    )
     endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
     if endpoint:
         kwargs["endpoint_override"] = endpoint
@@ -121,12 +126,21 @@ def filesystem(uri: str) -> tuple[pafs.FileSystem, str]:
     File systems are cached per scheme, bucket and environment (making an S3 client costs a few ms and
     a connection pool)."""
     if not is_remote(uri):
-        path = uri[len("file://"):] if uri.startswith("file://") else uri
+        path = uri[len("file://") :] if uri.startswith("file://") else uri
         return pafs.LocalFileSystem(), os.path.abspath(path)
     scheme, rest = uri.split("://", 1)
-    env = tuple(os.environ.get(k) for k in ("AWS_ENDPOINT_URL", "AWS_ENDPOINT_URL_S3", "AWS_DEFAULT_REGION",
-                                            "AWS_REGION", "AWS_ACCESS_KEY_ID", "VILLAX_S3_CONNECT_TIMEOUT_S",
-                                            "VILLAX_S3_REQUEST_TIMEOUT_S"))
+    env = tuple(
+        os.environ.get(k)
+        for k in (
+            "AWS_ENDPOINT_URL",
+            "AWS_ENDPOINT_URL_S3",
+            "AWS_DEFAULT_REGION",
+            "AWS_REGION",
+            "AWS_ACCESS_KEY_ID",
+            "VILLAX_S3_CONNECT_TIMEOUT_S",
+            "VILLAX_S3_REQUEST_TIMEOUT_S",
+        )
+    )
     key = (scheme, env) if scheme == "s3" else (scheme, rest.split("/", 1)[0], env)
     with _FS_LOCK:
         fs = _FS_CACHE.get(key)
@@ -199,8 +213,11 @@ def list_sizes(uri: str, suffix: str = "", recursive: bool = False) -> list[tupl
     fs, path = filesystem(uri)
     sel = pafs.FileSelector(path, recursive=recursive, allow_not_found=True)
     infos = call("list", uri, lambda: fs.get_file_info(sel))
-    return sorted((_uri_of(uri, i.path), int(i.size)) for i in infos
-                  if i.type == pafs.FileType.File and i.path.endswith(suffix) and not is_temporary(i.path))
+    return sorted(
+        (_uri_of(uri, i.path), int(i.size))
+        for i in infos
+        if i.type == pafs.FileType.File and i.path.endswith(suffix) and not is_temporary(i.path)
+    )
 
 
 def list_dirs(uri: str) -> list[str]:
@@ -218,6 +235,7 @@ def read_bytes(uri: str) -> bytes:
     def read() -> bytes:
         with fs.open_input_stream(path) as f:
             return f.read()
+
     return call("read", uri, read)
 
 
@@ -232,6 +250,7 @@ def read_range(uri: str, offset: int, length: int) -> bytes:
     def read() -> bytes:
         with fs.open_input_file(path) as f:
             return f.read_at(length, offset)
+
     return call("read", uri, read)
 
 
@@ -292,6 +311,7 @@ def write_with(uri: str, writer: Callable[[pafs.FileSystem, str], None]) -> None
     def attempt() -> None:
         with atomic_output(uri) as (fs, path):
             writer(fs, path)
+
     call("write", uri, attempt)
 
 
@@ -323,12 +343,13 @@ def upload(local_path: str, uri: str) -> None:
     def put() -> None:
         with open(local_path, "rb") as src, fs.open_output_stream(path) as dst:
             shutil.copyfileobj(src, dst, 8 << 20)
+
     call("upload", uri, put)
 
 
 def makedirs(uri: str) -> None:
     if is_remote(uri):
-        return   # object stores have no folders: a key's prefix exists when the key does
+        return  # object stores have no folders: a key's prefix exists when the key does
     os.makedirs(filesystem(uri)[1], exist_ok=True)
 
 
@@ -339,6 +360,7 @@ def delete(uri: str) -> None:
     def rm() -> None:
         with contextlib.suppress(FileNotFoundError):
             fs.delete_file(path)
+
     call("delete", uri, rm)
 
 
@@ -349,6 +371,7 @@ def delete_tree(uri: str) -> None:
     def rm() -> None:
         if fs.get_file_info(path).type != pafs.FileType.NotFound:
             fs.delete_dir(path)
+
     call("delete", uri, rm)
 
 
@@ -357,6 +380,3 @@ def copy_tree(src: str, dst: str) -> None:
     sfs, spath = filesystem(src)
     dfs, dpath = filesystem(dst)
     call("copy", dst, lambda: pafs.copy_files(spath, dpath, source_filesystem=sfs, destination_filesystem=dfs))
-
-
-

@@ -48,10 +48,26 @@ in the node's bounded cache (:func:`pipeline.storage.local_copy`: one GET per fi
 :mod:`pipeline.video.source`). A file that cannot be fetched raises ``StorageError`` (an infrastructure
 failure, never bad data); one that is fetched but does not decode is ``BadInput``.
 """
+
 from pipeline.video.decode import DecodedFrames, FrameStream, iter_frames, read_frames
 from pipeline.video.encode import EncodeInfo, default_gop, encode_mp4
 from pipeline.video.probe import TIME_EPS, VideoInfo, check_file, clip_range, frame_times, probe
 from pipeline.video.source import Version, version
 
-__all__ = ["VideoInfo", "DecodedFrames", "EncodeInfo", "FrameStream", "probe", "frame_times", "clip_range",
-           "read_frames", "iter_frames", "encode_mp4", "default_gop", "TIME_EPS", "check_file", "Version", "version"]
+__all__ = [
+    "VideoInfo",
+    "DecodedFrames",
+    "EncodeInfo",
+    "FrameStream",
+    "probe",
+    "frame_times",
+    "clip_range",
+    "read_frames",
+    "iter_frames",
+    "encode_mp4",
+    "default_gop",
+    "TIME_EPS",
+    "check_file",
+    "Version",
+    "version",
+]

@@ -28,6 +28,7 @@ rule simple. Whatever decord cannot open or decode (AV1 in this decord build, a 
 disagrees with the packet index) falls back to PyAV, and the other way round;
 ``DecodedFrames.decoder`` names the one that served and ``fallback_reason`` says why.
 """
+
 from __future__ import annotations
 
 import logging
@@ -49,11 +50,11 @@ _DECORD_CHUNK = 32  # frames per decord get_batch: bounds peak memory at full re
 
 @dataclass
 class DecodedFrames:
-    frames: np.ndarray                 # uint8 [N, H, W, 3] RGB (H, W = ``size`` when given)
-    decoder: str                       # "decord" | "pyav": the one that served
-    fps: float                         # the stream's average frame rate
-    timestamps: np.ndarray             # float64 [N] seconds on the file's timeline
-    indices: np.ndarray                # int64 [N] frame indices within the clip
+    frames: np.ndarray  # uint8 [N, H, W, 3] RGB (H, W = ``size`` when given)
+    decoder: str  # "decord" | "pyav": the one that served
+    fps: float  # the stream's average frame rate
+    timestamps: np.ndarray  # float64 [N] seconds on the file's timeline
+    indices: np.ndarray  # int64 [N] frame indices within the clip
     fallback_reason: str | None = None  # set when the first-choice decoder failed
 
 
@@ -72,9 +73,15 @@ def _empty_clip(uri: str, start_s: float, end_s: float | None) -> BadInput:
     return BadInput("bad_range", f"{uri}: no frame lies in [{start_s}, {end_s}) s", uri)
 
 
-def read_frames(uri: str, indices: Sequence[int] | None = None, *, start_s: float = 0.0,
-                end_s: float | None = None, size: tuple[int, int] | None = None,
-                decoder: str = "auto") -> DecodedFrames:
+def read_frames(
+    uri: str,
+    indices: Sequence[int] | None = None,
+    *,
+    start_s: float = 0.0,
+    end_s: float | None = None,
+    size: tuple[int, int] | None = None,
+    decoder: str = "auto",
+) -> DecodedFrames:
     """The clip's frames (all, or those at ``indices`` within the clip, in the order asked).
 
     Clip = frames with ``start_s <= t < end_s`` (``end_s=None``: to the end of the file). ``size=(h, w)``
@@ -124,8 +131,9 @@ def _read_with(order: list[str], src: _Src, want, start_s, end_s, size) -> Decod
                     if reason:
                         exc.message += f"; earlier: {reason}"
                     raise BadInput(exc.reason, exc.message, uri) from None
-                raise BadInput("undecodable_video", f"{uri}: {exc}" + (f"; earlier: {reason}" if reason else ""),
-                               uri) from None
+                raise BadInput(
+                    "undecodable_video", f"{uri}: {exc}" + (f"; earlier: {reason}" if reason else ""), uri
+                ) from None
             reason = f"{name}: {exc}"
             log.info("%s: %s failed, falling back (%s)", uri, name, exc)
             continue
@@ -165,7 +173,7 @@ def _read_decord(src: _Src, want, start_s, end_s, size) -> DecodedFrames:
         uniq, inverse = np.unique(local + a, return_inverse=True)
         frames = None
         for i in range(0, len(uniq), _DECORD_CHUNK):
-            batch = vr.get_batch(uniq[i:i + _DECORD_CHUNK].tolist()).asnumpy()
+            batch = vr.get_batch(uniq[i : i + _DECORD_CHUNK].tolist()).asnumpy()
             for k, f in enumerate(batch):
                 f = _resize(f, size)
                 if frames is None:
@@ -185,8 +193,9 @@ def _read_decord(src: _Src, want, start_s, end_s, size) -> DecodedFrames:
     return DecodedFrames(frames=frames, decoder="decord", fps=fps, timestamps=ts, indices=local)
 
 
-def _decode_clip(src: _Src, start_s: float, end_s: float | None, thread: bool = True
-                 ) -> Iterator[tuple[int, float, object, float]]:
+def _decode_clip(
+    src: _Src, start_s: float, end_s: float | None, thread: bool = True
+) -> Iterator[tuple[int, float, object, float]]:
     """(clip index, time, av.VideoFrame, fps) for each frame of the clip, in order (PyAV)."""
     uri = src.uri
     container, stream = open_video(src.path, uri)
@@ -216,8 +225,9 @@ def _decode_clip(src: _Src, start_s: float, end_s: float | None, thread: bool = 
                     yield i, t, frame, fps
                     i += 1
             except Exception as exc:  # av.error.FFmpegError: corrupt or truncated data
-                raise BadInput("undecodable_video", f"{uri}: decoding failed after {i} clip frames ({exc})",
-                               uri) from None
+                raise BadInput(
+                    "undecodable_video", f"{uri}: decoding failed after {i} clip frames ({exc})", uri
+                ) from None
             if not restart:
                 return
             seek = False
@@ -274,7 +284,7 @@ def _read_pyav(src: _Src, want, start_s, end_s, size) -> DecodedFrames:
         return DecodedFrames(frames=frames, decoder="pyav", fps=fps, timestamps=ts, indices=np.asarray(got, np.int64))
     if len(want) and last >= n:
         raise IndexError(f"{uri}: frame index {last} outside the clip's {n} frames")
-    sel = np.searchsorted(np.asarray(got, np.int64), want)   # got is sorted: position of each asked index
+    sel = np.searchsorted(np.asarray(got, np.int64), want)  # got is sorted: position of each asked index
     if not np.array_equal(sel, np.arange(len(got))):
         frames, ts = frames[sel], ts[sel]
     return DecodedFrames(frames=frames, decoder="pyav", fps=fps, timestamps=ts, indices=want)
@@ -299,7 +309,7 @@ class FrameStream:
 
     def _run(self, start_s, end_s, size, every):
         n = 0
-        with local_path(self.uri) as path:   # a remote file stays in the cache while the stream is open
+        with local_path(self.uri) as path:  # a remote file stays in the cache while the stream is open
             for i, _, frame, _ in _decode_clip(_Src(self.uri, path, self._v), start_s, end_s):
                 n = i + 1
                 if i % every == 0:
@@ -323,8 +333,9 @@ class FrameStream:
         self.close()
 
 
-def iter_frames(uri: str, *, start_s: float = 0.0, end_s: float | None = None,
-                size: tuple[int, int] | None = None, every: int = 1) -> FrameStream:
+def iter_frames(
+    uri: str, *, start_s: float = 0.0, end_s: float | None = None, size: tuple[int, int] | None = None, every: int = 1
+) -> FrameStream:
     """Stream the clip's frames as (index within the clip, frame), keeping every ``every``-th (index % every == 0).
 
     Memory is one decoded frame (plus the decoder's few reference frames), whatever the video length.

@@ -4,6 +4,7 @@ The target may be a local path or an object-store URI: the encoder always writes
 needs one); for a URI it is uploaded when complete (:func:`pipeline.storage.atomic_local_path`), so no
 reader ever sees a partial MP4 and an upload that fails after retries raises StorageError.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -26,9 +27,9 @@ class EncodeInfo:
     height: int
     fps: float
     codec: str
-    pix_fmt: str      # yuv420p (even sizes) or yuv444p (odd width or height)
+    pix_fmt: str  # yuv420p (even sizes) or yuv444p (odd width or height)
     crf: int
-    gop: int          # keyframe interval in frames
+    gop: int  # keyframe interval in frames
     bytes: int
 
 
@@ -54,8 +55,16 @@ def _check(frame: np.ndarray, shape: tuple[int, ...] | None, i: int) -> np.ndarr
     return np.ascontiguousarray(frame)
 
 
-def encode_mp4(frames: np.ndarray | Iterable[np.ndarray], path: str, fps: float, *, crf: int = 18,
-               preset: str = "veryfast", codec: str = "libx264", gop: int | None = None) -> EncodeInfo:
+def encode_mp4(
+    frames: np.ndarray | Iterable[np.ndarray],
+    path: str,
+    fps: float,
+    *,
+    crf: int = 18,
+    preset: str = "veryfast",
+    codec: str = "libx264",
+    gop: int | None = None,
+) -> EncodeInfo:
     """Encode RGB frames to ``path`` (H.264 MP4); the file appears under its name only when complete.
 
     ``frames``: uint8 [T, H, W, 3] or an iterable of [H, W, 3] (streamed: one frame in memory at a time).
@@ -88,8 +97,16 @@ def encode_mp4(frames: np.ndarray | Iterable[np.ndarray], path: str, fps: float,
     return EncodeInfo(**{**info.__dict__, "path": path})
 
 
-def _encode(first: np.ndarray, rest: Iterable[np.ndarray], out: str, fps: float, crf: int, preset: str,
-            codec: str, gop: int | None) -> EncodeInfo:
+def _encode(
+    first: np.ndarray,
+    rest: Iterable[np.ndarray],
+    out: str,
+    fps: float,
+    crf: int,
+    preset: str,
+    codec: str,
+    gop: int | None,
+) -> EncodeInfo:
     h, w = first.shape[:2]
     pix_fmt = "yuv420p" if h % 2 == 0 and w % 2 == 0 else "yuv444p"
     rate = Fraction(fps).limit_denominator(1001)
@@ -115,8 +132,18 @@ def _encode(first: np.ndarray, rest: Iterable[np.ndarray], out: str, fps: float,
             container.mux(packet)
     finally:
         container.close()
-    return EncodeInfo(path=out, num_frames=n, width=w, height=h, fps=float(rate), codec=codec, pix_fmt=pix_fmt,
-                      crf=int(crf), gop=g, bytes=os.path.getsize(out))
+    return EncodeInfo(
+        path=out,
+        num_frames=n,
+        width=w,
+        height=h,
+        fps=float(rate),
+        codec=codec,
+        pix_fmt=pix_fmt,
+        crf=int(crf),
+        gop=g,
+        bytes=os.path.getsize(out),
+    )
 
 
 def _chain(first: np.ndarray, rest: Iterable[np.ndarray]) -> Iterable[np.ndarray]:

@@ -6,6 +6,7 @@ one division), so the same frame gets the same float everywhere. Clip rule (:fun
 of a clip is the i-th frame with ``start_s <= t < end_s``; a frame within ``TIME_EPS`` of a boundary
 counts as *on* it (kept at the start, dropped at the end), which absorbs float noise in annotation times.
 """
+
 from __future__ import annotations
 
 import os
@@ -25,12 +26,12 @@ TIME_EPS = 1e-6  # s; far below any frame interval (1 ms at 1000 fps)
 
 @dataclass(frozen=True)
 class VideoInfo:
-    fps: float           # the stream's average frame rate (container header)
-    num_frames: int      # header sample count (MP4) or counted packets (WebM/MKV)
+    fps: float  # the stream's average frame rate (container header)
+    num_frames: int  # header sample count (MP4) or counted packets (WebM/MKV)
     width: int
     height: int
-    duration_s: float    # last frame's time + one frame interval when the tail was decoded, else declared
-    codec: str           # FFmpeg decoder name: h264, hevc, vp9, av1, mpeg4, ...
+    duration_s: float  # last frame's time + one frame interval when the tail was decoded, else declared
+    codec: str  # FFmpeg decoder name: h264, hevc, vp9, av1, mpeg4, ...
 
 
 def check_file(uri: str) -> None:
@@ -46,19 +47,25 @@ def open_video(path: str, name: str | None = None):
     try:
         container = av.open(path, metadata_errors="replace")
     except Exception as exc:  # av.error.FFmpegError subclasses, OSError
-        raise BadInput("undecodable_video", f"{uri}: cannot open as a video: truncated (MP4 index missing) or "
-                       f"not a video ({exc})", uri) from None
+        raise BadInput(
+            "undecodable_video",
+            f"{uri}: cannot open as a video: truncated (MP4 index missing) or not a video ({exc})",
+            uri,
+        ) from None
     if not container.streams.video:
         container.close()
         raise BadInput("undecodable_video", f"{uri}: the file has no video stream", uri)
     stream = container.streams.video[0]
     entries, size = stream.index_entries, os.path.getsize(path)
-    n = len(entries)   # MP4: the sample index; its last samples must lie inside the file (else: truncated)
+    n = len(entries)  # MP4: the sample index; its last samples must lie inside the file (else: truncated)
     end = max((entries[i].pos + entries[i].size for i in range(max(0, n - 64), n)), default=0) if n > 1 else 0
     if end > size:
         container.close()
-        raise BadInput("undecodable_video", f"{uri}: truncated: the sample index refers to byte {end} but the file "
-                       f"has {size} bytes", uri)
+        raise BadInput(
+            "undecodable_video",
+            f"{uri}: truncated: the sample index refers to byte {end} but the file has {size} bytes",
+            uri,
+        )
     return container, stream
 
 
@@ -133,7 +140,7 @@ def _read_times(path: str, uri: str) -> np.ndarray:
         pts, missing = [], 0
         try:
             for packet in container.demux(stream):
-                if packet.size == 0:       # the demuxer's end-of-stream flush packet
+                if packet.size == 0:  # the demuxer's end-of-stream flush packet
                     continue
                 if packet.pts is None:
                     missing += 1
@@ -173,8 +180,7 @@ def probe(uri: str, *, check_tail: bool = True) -> VideoInfo:
         except BadInput:
             raise
         except Exception as exc:
-            raise BadInput("undecodable_video", f"{uri}: cannot decode ({type(exc).__name__}: {exc})",
-                           uri) from None
+            raise BadInput("undecodable_video", f"{uri}: cannot decode ({type(exc).__name__}: {exc})", uri) from None
         finally:
             container.close()
 
@@ -202,8 +208,7 @@ def _probe(uri: str, path: str, v: Version, container, stream, check_tail: bool)
     width, height = int(first.width), int(first.height)
     clock = Clock(stream)
     tb = float(stream.time_base) if stream.time_base else 0.0
-    declared = (stream.duration * tb if stream.duration else
-                (container.duration / 1e6 if container.duration else 0.0))
+    declared = stream.duration * tb if stream.duration else (container.duration / 1e6 if container.duration else 0.0)
     duration = declared
     if check_tail:
         target = clock.t0 + (stream.duration - 1 if stream.duration else int(declared / tb) if tb else 0)
@@ -224,5 +229,6 @@ def _probe(uri: str, path: str, v: Version, container, stream, check_tail: bool)
     num_frames = int(stream.frames) if stream.frames else len(times_of(v, path))
     if num_frames == 0:
         raise bad("no frames")
-    return VideoInfo(fps=fps, num_frames=num_frames, width=width, height=height,
-                     duration_s=float(duration), codec=str(ctx.name))
+    return VideoInfo(
+        fps=fps, num_frames=num_frames, width=width, height=height, duration_s=float(duration), codec=str(ctx.name)
+    )

@@ -10,6 +10,7 @@ the decoder's BadInput, raised by the callers in :mod:`pipeline.video.probe` and
 Messages always name ``uri``, never the cache path (:func:`local_path` rewrites the BadInput raised
 inside its block).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -35,7 +36,7 @@ class Version:
 def version(uri: str) -> Version:
     """The file's size and modification time; BadInput ``missing_file`` / ``zero_byte`` before any decoder sees it."""
     if storage.is_remote(uri):
-        info = storage.info(uri)                           # StorageError when the store cannot answer
+        info = storage.info(uri)  # StorageError when the store cannot answer
         if info.type != pafs.FileType.File:
             raise BadInput("missing_file", f"{uri}: video file not found", uri)
         size, mtime = int(info.size), int(info.mtime_ns or 0)
@@ -59,12 +60,13 @@ def local_path(uri: str) -> Iterator[str]:
     with contextlib.ExitStack() as stack:
         try:
             path = stack.enter_context(storage.local_copy(uri))
-        except FileNotFoundError:                           # deleted between the HEAD and the GET
+        except FileNotFoundError:  # deleted between the HEAD and the GET
             raise BadInput("missing_file", f"{uri}: video file not found", uri) from None
         try:
             yield path
-        except BadInput as exc:   # decoder messages quote the file they opened: name the URI instead
+        except BadInput as exc:  # decoder messages quote the file they opened: name the URI instead
             if path not in exc.message and path not in exc.path:
                 raise
-            raise BadInput(exc.reason, exc.message.replace(path, uri), exc.path.replace(path, uri),
-                           exc.episode) from None
+            raise BadInput(
+                exc.reason, exc.message.replace(path, uri), exc.path.replace(path, uri), exc.episode
+            ) from None

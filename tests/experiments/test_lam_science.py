@@ -16,6 +16,7 @@ The proprio-FDM and context comparisons are not asserted anywhere: they need the
 the visual FDM ignores the latent for the first ~1000 steps (``latent_gain`` stays 0), see
 experiments/lam_science_results.md.
 """
+
 from __future__ import annotations
 
 import json
@@ -60,8 +61,9 @@ def test_recorded_actions_are_the_true_motion_in_each_embodiments_convention(nam
 
 
 def test_human_clips_have_no_proprio_and_travel_through_the_data_path(tmp_path):
-    samples = (make_samples(EMBODIMENTS["synth_human"], 2, 4, 2, seed=0)
-               + make_samples(EMBODIMENTS["synth_arm_b"], 1, 4, 2, 0))
+    samples = make_samples(EMBODIMENTS["synth_human"], 2, 4, 2, seed=0) + make_samples(
+        EMBODIMENTS["synth_arm_b"], 1, 4, 2, 0
+    )
     assert all(s["state"].shape[1] == 0 and s["true_action"] is None for s in samples[:4])
     index = ShardIndex(write_shards(samples, str(tmp_path)))
     read = [index.read(i) for i in range(len(index))]
@@ -104,7 +106,8 @@ def test_probe_protocol_finds_information_and_invents_none(smoke_world):
     mix = rng.normal(size=(3, 16))
     # the true mean action, linearly mixed into 16 dims, plus noise: the probe must recover most of it
     informative = _transition_features(
-        parts, lambda s: s["true_action"] @ mix + rng.normal(0, 0.1, (len(s["true_action"]), 16)))
+        parts, lambda s: s["true_action"] @ mix + rng.normal(0, 0.1, (len(s["true_action"]), 16))
+    )
     noise = _transition_features(parts, lambda s: rng.normal(size=(len(s["true_action"]), 16)))
     good = probe_l1(informative, parts, world["stats"], cfg)
     bad = probe_l1(noise, parts, world["stats"], cfg)

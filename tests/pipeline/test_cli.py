@@ -1,4 +1,5 @@
 """`villax` as a process: usage errors and bad input become one line, not a traceback."""
+
 from __future__ import annotations
 
 import subprocess
@@ -31,9 +32,16 @@ def test_bad_input_is_one_error_line_and_exit_1(tmp_path):
     assert out.returncode == 1 and out.stderr.strip() == f"error: --root {tmp_path / 'missing'}: no such folder"
 
 
-@pytest.mark.parametrize("path,config", [(("ingest",), IngestConfig), (("quality", "run"), QualityStageConfig),
-                                         (("mixture", "build"), MixtureConfig), (("lam", "train"), LamTrainConfig),
-                                         (("label",), LabelConfig)])
+@pytest.mark.parametrize(
+    "path,config",
+    [
+        (("ingest",), IngestConfig),
+        (("quality", "run"), QualityStageConfig),
+        (("mixture", "build"), MixtureConfig),
+        (("lam", "train"), LamTrainConfig),
+        (("label",), LabelConfig),
+    ],
+)
 def test_a_stage_command_has_one_option_per_config_field(path, config):
     """Every option of a stage's command is a field of its config (plus the shared run options), and every
     field the user sets is an option: a setting is declared once, in the config."""
@@ -41,8 +49,11 @@ def test_a_stage_command_has_one_option_per_config_field(path, config):
     for name in path:
         cmd = cmd.commands[name]
     options = {o for p in cmd.params for o in p.opts} - {"--help"}
-    fields = {n for n, f in config.model_fields.items()
-              if not (isinstance(f.json_schema_extra, dict) and f.json_schema_extra.get("cli") is False)}
+    fields = {
+        n
+        for n, f in config.model_fields.items()
+        if not (isinstance(f.json_schema_extra, dict) and f.json_schema_extra.get("cli") is False)
+    }
     assert options == {option_name(n) for n in fields} | {"--address", "--registry", "--quiet"}
     for p in cmd.params:
         if p.name in fields:

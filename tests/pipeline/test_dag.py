@@ -1,4 +1,5 @@
 """DAG validation and the runner's skip / force / until semantics, with a small real stage."""
+
 import json
 from pathlib import Path
 
@@ -23,6 +24,7 @@ class WriteConfig(StageConfig):
 @register
 class WriteFileStage(Stage):
     """Appends to a log so tests can see exactly which nodes did work."""
+
     name = "test_write"
     Config = WriteConfig
 
@@ -30,8 +32,9 @@ class WriteFileStage(Stage):
         storage.write_text(config.out, config.text)
         with open(Path(ctx.workdir) / "work.log", "a") as f:
             f.write(config.out + "\n")
-        return StageResult(count_in=1, count_out=1, throughput=1.0, throughput_unit="files/s",
-                           details={"out": config.out})
+        return StageResult(
+            count_in=1, count_out=1, throughput=1.0, throughput_unit="files/s", details={"out": config.out}
+        )
 
 
 DAG = """
@@ -76,28 +79,48 @@ def test_rerun_skips_complete_nodes_and_force_until_work(tmp_path):
 def test_failed_node_is_recorded_and_dependants_not_run(tmp_path):
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "a").mkdir()  # a directory where the file should go: the write fails
-    rows = run_dag(load_dag(_write(tmp_path, DAG), str(tmp_path)), RunContext(workdir=str(tmp_path)),
-                   log=lambda m: None)
+    rows = run_dag(
+        load_dag(_write(tmp_path, DAG), str(tmp_path)), RunContext(workdir=str(tmp_path)), log=lambda m: None
+    )
     assert [r["status"] for r in rows] == ["failed", "not_run", "not_run"]
     assert rows[0]["error"]
 
 
-@pytest.mark.parametrize("text,field,problem", [
-    ("name: t\nnodes:\n  a: {stage: nope}\n", "nodes.a.stage", "unknown stage 'nope'"),
-    ("name: t\nnodes:\n  a: {stage: test_write, inputs: [zz], params: {out: o}}\n", "nodes.a.inputs",
-     "'zz' is not a node"),
-    ("name: t\nnodes:\n  a: {stage: test_write, inputs: [b], params: {out: o}}\n"
-     "  b: {stage: test_write, inputs: [a], params: {out: o}}\n", "nodes.a.inputs", "cycle: a -> b -> a"),
-    ("name: t\nnodes:\n  a: {stage: test_write, params: {out: o, colour: red}}\n", "nodes.a.params.colour",
-     "Extra inputs"),
-    ("name: t\nnodes:\n  a: {stage: test_write, params: {}}\n", "nodes.a.params.out", "Field required"),
-    ("name: t\nnodes:\n  a: {stage: test_write, params: {out: '${nowhere}'}}\n", "nodes.a.params.out",
-     "unknown parameter"),
-    ("name: t\nparams: {src: null}\nnodes:\n  a: {stage: test_write, params: {out: '${src}'}}\n",
-     "nodes.a.params.out", "--param src="),
-    ("name: t\nnodes: [1, 2\n", "<yaml>", "not valid YAML"),
-    ("nodes: {}\n", "name", "required"),
-])
+@pytest.mark.parametrize(
+    "text,field,problem",
+    [
+        ("name: t\nnodes:\n  a: {stage: nope}\n", "nodes.a.stage", "unknown stage 'nope'"),
+        (
+            "name: t\nnodes:\n  a: {stage: test_write, inputs: [zz], params: {out: o}}\n",
+            "nodes.a.inputs",
+            "'zz' is not a node",
+        ),
+        (
+            "name: t\nnodes:\n  a: {stage: test_write, inputs: [b], params: {out: o}}\n"
+            "  b: {stage: test_write, inputs: [a], params: {out: o}}\n",
+            "nodes.a.inputs",
+            "cycle: a -> b -> a",
+        ),
+        (
+            "name: t\nnodes:\n  a: {stage: test_write, params: {out: o, colour: red}}\n",
+            "nodes.a.params.colour",
+            "Extra inputs",
+        ),
+        ("name: t\nnodes:\n  a: {stage: test_write, params: {}}\n", "nodes.a.params.out", "Field required"),
+        (
+            "name: t\nnodes:\n  a: {stage: test_write, params: {out: '${nowhere}'}}\n",
+            "nodes.a.params.out",
+            "unknown parameter",
+        ),
+        (
+            "name: t\nparams: {src: null}\nnodes:\n  a: {stage: test_write, params: {out: '${src}'}}\n",
+            "nodes.a.params.out",
+            "--param src=",
+        ),
+        ("name: t\nnodes: [1, 2\n", "<yaml>", "not valid YAML"),
+        ("nodes: {}\n", "name", "required"),
+    ],
+)
 def test_malformed_dags_name_file_and_field(tmp_path, text, field, problem):
     with pytest.raises(ConfigError) as err:
         load_dag(_write(tmp_path, text), str(tmp_path))
@@ -118,8 +141,9 @@ def _required_params(path):
 def test_editing_a_config_file_in_place_reruns_the_node(tmp_path):
     cfg = tmp_path / "cfg.yaml"
     cfg.write_text("a: 1\n")
-    path = _write(tmp_path, f"name: t\nnodes:\n  a: {{stage: test_write, params: {{out: '{tmp_path}/o', "
-                            f"settings: '{cfg}'}}}}\n")
+    path = _write(
+        tmp_path, f"name: t\nnodes:\n  a: {{stage: test_write, params: {{out: '{tmp_path}/o', settings: '{cfg}'}}}}\n"
+    )
     ctx = RunContext(workdir=str(tmp_path))
     run_dag(load_dag(path, str(tmp_path)), ctx, log=lambda m: None)
     assert run_dag(load_dag(path, str(tmp_path)), ctx, log=lambda m: None)[0]["status"] == "skipped"

@@ -1,4 +1,5 @@
 """The store layout: the one place paths are built, and docs/store.md drawing exactly that."""
+
 from __future__ import annotations
 
 import re
@@ -46,10 +47,16 @@ def test_media_keeps_a_relative_source_path_but_refuses_escapes():
 
 def test_no_other_module_spells_a_store_path():
     """Paths under a root come from pipeline/layout.py only: no other module names the store's folders."""
-    spelled = re.compile(r"""["'](_units|_done\.json|shard_markers|_quarantine|_work)["']|"""
-                         r"""storage\.join\([\w.]+,\s*["'](episodes|quality|mixtures|labels|lam|_cache)["']""")
+    spelled = re.compile(
+        r"""["'](_units|_done\.json|shard_markers|_quarantine|_work)["']|"""
+        r"""storage\.join\([\w.]+,\s*["'](episodes|quality|mixtures|labels|lam|_cache)["']"""
+    )
     pkg = Path(__file__).parents[2]
     sources = [p for base in ("pipeline", "villax_models") for p in (pkg / base).rglob("*.py") if p.name != "layout.py"]
-    offenders = [f"{p.relative_to(pkg)}:{i}" for p in sources
-                 for i, line in enumerate(p.read_text().splitlines(), 1) if spelled.search(line)]
+    offenders = [
+        f"{p.relative_to(pkg)}:{i}"
+        for p in sources
+        for i, line in enumerate(p.read_text().splitlines(), 1)
+        if spelled.search(line)
+    ]
     assert offenders == []

@@ -7,8 +7,17 @@ import pytest
 from pipeline import schema
 from pipeline.errors import SchemaError
 
-ALL = ["episode", "step", "quarantine", "quality", "segment", "shard_sample", "latent_label", "mixture_manifest",
-       "run_record"]
+ALL = [
+    "episode",
+    "step",
+    "quarantine",
+    "quality",
+    "segment",
+    "shard_sample",
+    "latent_label",
+    "mixture_manifest",
+    "run_record",
+]
 
 
 @pytest.mark.parametrize("sid", ALL)
@@ -25,8 +34,20 @@ def test_parse_nested_types():
 
 
 def _step_rows():
-    return [dict(dataset_id="d", episode_id="e", step_index=i, timestamp=i / 5, state=[1.0, 2.0], action=None,
-                 is_first=i == 0, is_last=i == 2, is_terminal=False) for i in range(3)]
+    return [
+        dict(
+            dataset_id="d",
+            episode_id="e",
+            step_index=i,
+            timestamp=i / 5,
+            state=[1.0, 2.0],
+            action=None,
+            is_first=i == 0,
+            is_last=i == 2,
+            is_terminal=False,
+        )
+        for i in range(3)
+    ]
 
 
 def test_write_stamps_metadata_and_reads_back(tmp_path):
@@ -52,8 +73,9 @@ def test_errors_name_source_column_and_problem(tmp_path):
     with pytest.raises(SchemaError, match="column 'timestamp': missing"):
         schema.validate(t, "step", "f.parquet")
     t = schema.table_from_rows(_step_rows(), "step", "src")
-    t = t.set_column(t.schema.get_field_index("dataset_id"), pa.field("dataset_id", pa.string()),
-                     pa.array([None, "d", "d"]))
+    t = t.set_column(
+        t.schema.get_field_index("dataset_id"), pa.field("dataset_id", pa.string()), pa.array([None, "d", "d"])
+    )
     with pytest.raises(SchemaError, match="1 null value"):
         schema.validate(t, "step", "f.parquet")
 
@@ -78,9 +100,22 @@ def test_reader_accepts_older_minor_and_refuses_newer(tmp_path, monkeypatch):
 
 
 def test_validate_record_for_json_documents():
-    rec = dict(sample_key="k", mixture="m", split="train", dataset_id="d", dataset_index=3, control_hz=5.0, stride=2,
-               language="pick", has_proprio=True, episode_id="e", segment_index=0, frame_indices=[0, 2, 4],
-               state_dim=7, action_dim=7)
+    rec = dict(
+        sample_key="k",
+        mixture="m",
+        split="train",
+        dataset_id="d",
+        dataset_index=3,
+        control_hz=5.0,
+        stride=2,
+        language="pick",
+        has_proprio=True,
+        episode_id="e",
+        segment_index=0,
+        frame_indices=[0, 2, 4],
+        state_dim=7,
+        action_dim=7,
+    )
     assert schema.validate_record(rec, "shard_sample", "s.json")["frame_indices"] == [0, 2, 4]
     with pytest.raises(SchemaError, match="dataset_index"):
         schema.validate_record({**rec, "dataset_index": "three"}, "shard_sample", "s.json")

@@ -1,4 +1,5 @@
 """pipeline.video: probe, decode with decord / PyAV (same frames, fallback), clip semantics, streaming, encode."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -75,7 +76,7 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path, store_mp4):
     with pytest.raises(RuntimeError, match="unplugged"):
         video.encode_mp4(dies(), str(target), fps=10)
     assert not target.exists() and os.listdir(target.parent) == []
-    video.encode_mp4(frames[:8], str(target), fps=10)          # an existing file survives a failed rewrite
+    video.encode_mp4(frames[:8], str(target), fps=10)  # an existing file survives a failed rewrite
     before = target.read_bytes()
     with pytest.raises(RuntimeError):
         video.encode_mp4(dies(), str(target), fps=10)
@@ -89,8 +90,8 @@ def test_decord_and_pyav_give_the_same_frames(x264):
         assert (a.decoder, b.decoder) == ("decord", "pyav")
         assert a.frames.shape == b.frames.shape and np.array_equal(a.frames, b.frames)
         assert np.array_equal(a.timestamps, b.timestamps) and np.array_equal(a.indices, b.indices)
-    assert video.read_frames(x264.path).decoder == "pyav"             # sequential: the faster one
-    assert video.read_frames(x264.path, [3, 9]).decoder == "decord"   # random access
+    assert video.read_frames(x264.path).decoder == "pyav"  # sequential: the faster one
+    assert video.read_frames(x264.path, [3, 9]).decoder == "decord"  # random access
     assert video.read_frames(x264.path, [3]).fallback_reason is None
 
 
@@ -128,15 +129,16 @@ def test_fallback_to_pyav_is_recorded_when_decord_cannot_read(tmp_path):
 @pytest.mark.parametrize("decoder", ["pyav", "decord"])
 def test_clip_time_range_semantics(x264, store_mp4, decoder):
     idx = None if decoder == "pyav" else range(10)
-    for path in (x264.path, store_mp4[1].path):                     # one keyframe / keyframe every 10
+    for path in (x264.path, store_mp4[1].path):  # one keyframe / keyframe every 10
         clip = video.read_frames(path, idx, start_s=1.0, end_s=2.0, decoder=decoder)  # frames at 1.0 .. 1.9
         np.testing.assert_allclose(clip.timestamps, np.arange(10, 20) / 10)
         full = video.read_frames(path, range(10, 20), decoder=decoder)
         assert np.array_equal(clip.frames, full.frames)
     p = x264.path
     assert video.read_frames(p, [0], start_s=1.05, end_s=1.25, decoder=decoder).timestamps[0] == pytest.approx(1.1)
-    assert len(video.read_frames(p, None if decoder == "pyav" else [0], start_s=2.85,
-                                 decoder=decoder).frames) == 1  # end None: to the end
+    assert (
+        len(video.read_frames(p, None if decoder == "pyav" else [0], start_s=2.85, decoder=decoder).frames) == 1
+    )  # end None: to the end
     sel = video.read_frames(p, [9, 0], start_s=1.0, end_s=2.0, size=(32, 48), decoder=decoder)
     assert sel.frames.shape == (2, 32, 48, 3) and list(sel.indices) == [9, 0]
     np.testing.assert_allclose(sel.timestamps, [1.9, 1.0])
@@ -163,8 +165,8 @@ def test_iter_frames_streams_with_bounded_memory(tmp_path):
     count = sum(1 for _ in video.iter_frames(path))
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    assert count == n and peak < 20 * base.nbytes, peak   # all 300 frames would be 300 * 18 kB
-    with video.iter_frames(path) as s:                    # early stop releases the file
+    assert count == n and peak < 20 * base.nbytes, peak  # all 300 frames would be 300 * 18 kB
+    with video.iter_frames(path) as s:  # early stop releases the file
         assert next(s)[0] == 0
 
 
@@ -177,8 +179,11 @@ def test_probe_and_read_errors_name_the_file(tmp_path, store_mp4):
         damage_file(p, how)
         cases.append((reason, p))
     for reason, p in cases:
-        for call in (lambda p=p: video.probe(p), lambda p=p: video.read_frames(p),
-                     lambda p=p: video.read_frames(p, [0, 39])):
+        for call in (
+            lambda p=p: video.probe(p),
+            lambda p=p: video.read_frames(p),
+            lambda p=p: video.read_frames(p, [0, 39]),
+        ):
             with pytest.raises(BadInput) as ei:
                 call()
             assert ei.value.reason == reason and p in ei.value.message, (p, ei.value)
@@ -193,6 +198,7 @@ def test_probe_and_read_errors_name_the_file(tmp_path, store_mp4):
 
 
 # --- object storage (a real S3 server on loopback) ------------------------------------------------
+
 
 @pytest.fixture()
 def small_cache(tmp_path, monkeypatch):
@@ -214,14 +220,16 @@ def test_remote_videos_decode_like_local_ones(s3_root, x264, store_mp4, small_ca
             a, b = video.read_frames(path, idx, start_s=0.5), video.read_frames(uri, idx, start_s=0.5)
             assert a.decoder == b.decoder and np.array_equal(a.frames, b.frames)
             assert np.array_equal(a.timestamps, b.timestamps)
-        assert np.array_equal(np.stack([f for _, f in video.iter_frames(uri, every=3)]),
-                              np.stack([f for _, f in video.iter_frames(path, every=3)]))
-    enc = video.encode_mp4(frames, f"{s3_root}/videos/encoded.mp4", fps=10)     # encoded locally, uploaded
+        assert np.array_equal(
+            np.stack([f for _, f in video.iter_frames(uri, every=3)]),
+            np.stack([f for _, f in video.iter_frames(path, every=3)]),
+        )
+    enc = video.encode_mp4(frames, f"{s3_root}/videos/encoded.mp4", fps=10)  # encoded locally, uploaded
     assert enc.path == f"{s3_root}/videos/encoded.mp4" and storage.size(enc.path) == enc.bytes
     got = video.read_frames(enc.path).frames
     assert got.shape == frames.shape and _err(got, frames).mean() <= MAE_TOL
     cached = sum(p.stat().st_size for p in small_cache.iterdir() if p.suffix == ".mp4")
-    assert 0 < cached <= 60000                                                    # the cache stays bounded
+    assert 0 < cached <= 60000  # the cache stays bounded
 
 
 def test_remote_errors_bad_content_vs_unreachable_store(s3_root, store_mp4, small_cache, tmp_path, monkeypatch):
@@ -232,13 +240,21 @@ def test_remote_errors_bad_content_vs_unreachable_store(s3_root, store_mp4, smal
     truncated.write_bytes(open(info.path, "rb").read())
     damage_file(str(truncated), "truncate")
     storage.upload(str(truncated), f"{s3_root}/bad/cut.mp4")
-    cases = [("missing_file", "nope.mp4"), ("zero_byte", "zero.mp4"), ("undecodable_video", "garbage.mp4"),
-             ("undecodable_video", "cut.mp4")]
-    for reason, name in cases:                  # the content is bad: BadInput naming the URI, not the cache
+    cases = [
+        ("missing_file", "nope.mp4"),
+        ("zero_byte", "zero.mp4"),
+        ("undecodable_video", "garbage.mp4"),
+        ("undecodable_video", "cut.mp4"),
+    ]
+    for reason, name in cases:  # the content is bad: BadInput naming the URI, not the cache
         uri = f"{s3_root}/bad/{name}"
-        calls = [lambda u=uri: video.probe(u), lambda u=uri: video.read_frames(u),
-                 lambda u=uri: video.read_frames(u, [0]), lambda u=uri: list(video.iter_frames(u))]
-        if reason != "undecodable_video":       # check_file looks at existence and size only
+        calls = [
+            lambda u=uri: video.probe(u),
+            lambda u=uri: video.read_frames(u),
+            lambda u=uri: video.read_frames(u, [0]),
+            lambda u=uri: list(video.iter_frames(u)),
+        ]
+        if reason != "undecodable_video":  # check_file looks at existence and size only
             calls.append(lambda u=uri: video.check_file(u))
         for call in calls:
             with pytest.raises(BadInput) as ei:
@@ -246,10 +262,15 @@ def test_remote_errors_bad_content_vs_unreachable_store(s3_root, store_mp4, smal
             assert ei.value.reason == reason and uri in ei.value.message and str(small_cache) not in ei.value.message
     good = f"{s3_root}/good.mp4"
     storage.upload(info.path, good)
-    monkeypatch.setenv("VILLAX_STORAGE_RETRIES", "1")       # retrying is pipeline.storage's (tests/pipeline/storage)
-    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")                  # the store cannot be reached
-    for call in (lambda: video.probe(good), lambda: video.read_frames(good, [0]), lambda: video.frame_times(good),
-                 lambda: video.iter_frames(good), lambda: video.check_file(good)):
-        with pytest.raises(storage.StorageError) as ei:                           # never BadInput
+    monkeypatch.setenv("VILLAX_STORAGE_RETRIES", "1")  # retrying is pipeline.storage's (tests/pipeline/storage)
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")  # the store cannot be reached
+    for call in (
+        lambda: video.probe(good),
+        lambda: video.read_frames(good, [0]),
+        lambda: video.frame_times(good),
+        lambda: video.iter_frames(good),
+        lambda: video.check_file(good),
+    ):
+        with pytest.raises(storage.StorageError) as ei:  # never BadInput
             call()
         assert good in str(ei.value)

@@ -7,6 +7,7 @@ per process (measured on the 2-core CI machine), while the configs (``config.py`
 need only pydantic. Code that only declares settings, such as the ``lam_train`` DAG stage's config
 that every pipeline process imports, therefore does not pay for torch.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -18,11 +19,16 @@ if TYPE_CHECKING:
     from .model import LatentActionModel
     from .windows import IdmWindow, assemble_transitions, idm_window_plan
 
-_HOME = {"CheckpointError": "checkpoint", "LamConfig": "config", "LatentActionModel": "model",
-         "IdmWindow": "windows", "assemble_transitions": "windows", "idm_window_plan": "windows"}
+_HOME = {
+    "CheckpointError": "checkpoint",
+    "LamConfig": "config",
+    "LatentActionModel": "model",
+    "IdmWindow": "windows",
+    "assemble_transitions": "windows",
+    "idm_window_plan": "windows",
+}
 
-__all__ = ["CheckpointError", "IdmWindow", "LamConfig", "LatentActionModel", "assemble_transitions",
-           "idm_window_plan"]
+__all__ = ["CheckpointError", "IdmWindow", "LamConfig", "LatentActionModel", "assemble_transitions", "idm_window_plan"]
 
 
 def __getattr__(name: str) -> Any:

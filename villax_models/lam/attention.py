@@ -9,6 +9,7 @@
 Fused-projection channel order (matters for loading weights): `qkv` rows are (which, head, head_dim),
 i.e. [0, D) q, [D, 2D) k, [2D, 3D) v with heads as contiguous blocks; `kv` rows are k then v.
 """
+
 from __future__ import annotations
 
 import torch

@@ -10,6 +10,7 @@ then False). Only safetensors are read: pickles (`.bin`, `.pt`, `.pth`, or a pic
 model.safetensors) are refused, never unpickled. Every problem raises `CheckpointError` naming the
 file and the key.
 """
+
 from __future__ import annotations
 
 import json
@@ -78,8 +79,7 @@ def read_config(ckpt_dir: Path) -> tuple[LamConfig, dict[str, Any]]:
     if not isinstance(meta, dict):
         raise CheckpointError(f"{file}: top level must be an object, got {type(meta).__name__}")
     if meta.get("architecture") != ARCHITECTURE:
-        raise CheckpointError(f"{file}: key 'architecture' is {meta.get('architecture')!r}, "
-                              f"expected {ARCHITECTURE!r}")
+        raise CheckpointError(f"{file}: key 'architecture' is {meta.get('architecture')!r}, expected {ARCHITECTURE!r}")
     raw = meta.get("config")
     if not isinstance(raw, dict):
         raise CheckpointError(f"{file}: key 'config' must be an object, got {type(raw).__name__}")
@@ -97,16 +97,19 @@ def read_config(ckpt_dir: Path) -> tuple[LamConfig, dict[str, Any]]:
 def read_tensors(file: Path) -> dict[str, torch.Tensor]:
     """Load a safetensors file, refusing anything else (in particular pickles) with a clear error."""
     if not file.is_file():
-        pickles = sorted(p.name for p in file.parent.iterdir() if p.suffix in PICKLE_SUFFIXES) \
-            if file.parent.is_dir() else []
+        pickles = (
+            sorted(p.name for p in file.parent.iterdir() if p.suffix in PICKLE_SUFFIXES) if file.parent.is_dir() else []
+        )
         hint = f"; found pickle file(s) {pickles}, which are never loaded" if pickles else ""
         raise CheckpointError(f"{file}: missing{hint}")
     with open(file, "rb") as fh:
         head = fh.read(9)
     size = file.stat().st_size
     if head[:4] == b"PK\x03\x04" or head[:1] == b"\x80":
-        raise CheckpointError(f"{file}: is a pickle/torch.save file, not safetensors; pickles are never "
-                              "loaded (they can run code). Convert it with safetensors in a trusted place.")
+        raise CheckpointError(
+            f"{file}: is a pickle/torch.save file, not safetensors; pickles are never "
+            "loaded (they can run code). Convert it with safetensors in a trusted place."
+        )
     header_len = int.from_bytes(head[:8], "little") if len(head) >= 8 else -1
     if header_len <= 0 or header_len > size - 8 or head[8:9] != b"{":
         raise CheckpointError(f"{file}: not a safetensors file (bad header)")
@@ -116,8 +119,9 @@ def read_tensors(file: Path) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{file}: unreadable safetensors ({exc})") from exc
 
 
-def load_strict(model: torch.nn.Module, tensors: dict[str, torch.Tensor], file: Path,
-                select: Callable[[str], bool]) -> None:
+def load_strict(
+    model: torch.nn.Module, tensors: dict[str, torch.Tensor], file: Path, select: Callable[[str], bool]
+) -> None:
     """Copy `tensors` into the model's selected state entries; key sets and shapes must match exactly."""
     targets = {k: v for k, v in model.state_dict(keep_vars=True).items() if select(k)}
     missing = sorted(set(targets) - set(tensors))
@@ -127,14 +131,17 @@ def load_strict(model: torch.nn.Module, tensors: dict[str, torch.Tensor], file: 
         if missing:
             parts.append(f"missing key(s) {missing[:5]}{' ...' if len(missing) > 5 else ''} ({len(missing)})")
         if unexpected:
-            parts.append(f"unexpected key(s) {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''} "
-                         f"({len(unexpected)})")
+            parts.append(
+                f"unexpected key(s) {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''} ({len(unexpected)})"
+            )
         raise CheckpointError(f"{file}: " + "; ".join(parts))
     for key, param in targets.items():
         value = tensors[key]
         if tuple(value.shape) != tuple(param.shape):
-            raise CheckpointError(f"{file}: key {key!r} has shape {tuple(value.shape)} but the config in "
-                                  f"{CONFIG_FILE} needs {tuple(param.shape)}")
+            raise CheckpointError(
+                f"{file}: key {key!r} has shape {tuple(value.shape)} but the config in "
+                f"{CONFIG_FILE} needs {tuple(param.shape)}"
+            )
         if not value.is_floating_point():
             raise CheckpointError(f"{file}: key {key!r} has dtype {value.dtype}, expected a float tensor")
     with torch.no_grad():
@@ -150,8 +157,11 @@ def load_pretrained(build: Callable[[LamConfig], torch.nn.Module], path: str | o
     if cfg.use_proprio_fdm and not has_ext:
         log.info("%s: no %s, loading without proprio-FDM/embodiment context", ckpt_dir, EXTENSIONS_FILE)
     if cfg.use_xformers:
-        log.warning("%s: use_xformers is set; attention runs through torch SDPA, which differs from the "
-                    "release's xformers path by ~1e-6", ckpt_dir)
+        log.warning(
+            "%s: use_xformers is set; attention runs through torch SDPA, which differs from the "
+            "release's xformers path by ~1e-6",
+            ckpt_dir,
+        )
     cfg = cfg.model_copy(update={"use_proprio_fdm": has_ext})
     weights = read_tensors(ckpt_dir / WEIGHTS_FILE)
     model = build(cfg)  # from the stored config, never from defaults
@@ -170,8 +180,9 @@ def _atomic_write(final: Path, write: Callable[[Path], None]) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def save_pretrained(model: torch.nn.Module, cfg: LamConfig, path: str | os.PathLike, *, version: int = 0,
-                    description: str = "") -> Path:
+def save_pretrained(
+    model: torch.nn.Module, cfg: LamConfig, path: str | os.PathLike, *, version: int = 0, description: str = ""
+) -> Path:
     """Write the official layout (+ extensions.safetensors when the model has extension modules)."""
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
@@ -183,8 +194,12 @@ def save_pretrained(model: torch.nn.Module, cfg: LamConfig, path: str | os.PathL
         _atomic_write(out / EXTENSIONS_FILE, lambda p: save_file(extensions, str(p)))
     else:
         (out / EXTENSIONS_FILE).unlink(missing_ok=True)  # a stale one would not match this model
-    meta = {"architecture": ARCHITECTURE, "description": description, "version": version,
-            "config": cfg.model_copy(update={"use_proprio_fdm": bool(extensions)}).model_dump(mode="json")}
+    meta = {
+        "architecture": ARCHITECTURE,
+        "description": description,
+        "version": version,
+        "config": cfg.model_copy(update={"use_proprio_fdm": bool(extensions)}).model_dump(mode="json"),
+    }
     # The config goes last: a reader that sees the new config also sees the new weights.
     _atomic_write(out / CONFIG_FILE, lambda p: p.write_text(json.dumps(meta, indent=4) + "\n"))
     return out

@@ -4,6 +4,7 @@ The official release stores this object under `config` in `model_config.json`. I
 `extra="ignore"`, so the extension fields we add below are silently dropped by the official loader and
 our checkpoints stay loadable there. We ignore unknown keys the same way, so any official config loads.
 """
+
 from __future__ import annotations
 
 from typing import Any, Literal
@@ -16,23 +17,63 @@ from pydantic import BaseModel, ConfigDict, model_validator
 PRESETS: dict[str, dict[str, Any]] = {
     # A training step in well under a second on one CPU core: 32 px, 4x4 patches of 8 px, width 64.
     "tiny": dict(
-        resolution=32, patch_size=8, d_t=4, encoder_depth=1, encoder_embed_dim=64, encoder_n_heads=4,
-        action_latent_dim=16, num_learned_tokens=2, map_heads=4, decoder_depth=1, decoder_embed_dim=64,
-        decoder_n_heads=4, n_codes=16, mlp_ratio=2.0, max_stride=4, proprio_state_dim=8,
-        proprio_action_dim=8, num_datasets=16, context_dim=16, proprio_hidden_dim=64,
+        resolution=32,
+        patch_size=8,
+        d_t=4,
+        encoder_depth=1,
+        encoder_embed_dim=64,
+        encoder_n_heads=4,
+        action_latent_dim=16,
+        num_learned_tokens=2,
+        map_heads=4,
+        decoder_depth=1,
+        decoder_embed_dim=64,
+        decoder_n_heads=4,
+        n_codes=16,
+        mlp_ratio=2.0,
+        max_stride=4,
+        proprio_state_dim=8,
+        proprio_action_dim=8,
+        num_datasets=16,
+        context_dim=16,
+        proprio_hidden_dim=64,
     ),
     # CPU-minutes experiments (64 px frames such as Bridge's).
     "small": dict(
-        resolution=64, patch_size=8, d_t=8, encoder_depth=4, encoder_embed_dim=192, encoder_n_heads=6,
-        action_latent_dim=32, num_learned_tokens=4, map_heads=6, decoder_depth=4, decoder_embed_dim=192,
-        decoder_n_heads=6, n_codes=32, proprio_hidden_dim=256, color_jitter=0.2, hue_jitter=0.05,
+        resolution=64,
+        patch_size=8,
+        d_t=8,
+        encoder_depth=4,
+        encoder_embed_dim=192,
+        encoder_n_heads=6,
+        action_latent_dim=32,
+        num_learned_tokens=4,
+        map_heads=6,
+        decoder_depth=4,
+        decoder_embed_dim=192,
+        decoder_n_heads=6,
+        n_codes=32,
+        proprio_hidden_dim=256,
+        color_jitter=0.2,
+        hue_jitter=0.05,
     ),
     # Paper appendix A: 8x224x224 clips, patch 14, 12 ST blocks of width 768 with 32 heads, codebook 32,
     # a 12-layer ViT-base FDM (ViT-base: width 768, 12 heads). n = 4, d = 128 as in the release.
     "paper": dict(
-        resolution=224, patch_size=14, d_t=8, encoder_depth=12, encoder_embed_dim=768, encoder_n_heads=32,
-        action_latent_dim=128, num_learned_tokens=4, decoder_depth=12, decoder_embed_dim=768,
-        decoder_n_heads=12, n_codes=32, color_jitter=0.2, hue_jitter=0.05,
+        resolution=224,
+        patch_size=14,
+        d_t=8,
+        encoder_depth=12,
+        encoder_embed_dim=768,
+        encoder_n_heads=32,
+        action_latent_dim=128,
+        num_learned_tokens=4,
+        decoder_depth=12,
+        decoder_embed_dim=768,
+        decoder_n_heads=12,
+        n_codes=32,
+        color_jitter=0.2,
+        hue_jitter=0.05,
     ),
 }
 
@@ -89,14 +130,19 @@ class LamConfig(BaseModel):
             if not ok:
                 raise ValueError(f"LamConfig.{field}: {why}")
 
-        need(self.resolution % self.patch_size == 0, "resolution",
-             f"{self.resolution} is not divisible by patch_size {self.patch_size}")
+        need(
+            self.resolution % self.patch_size == 0,
+            "resolution",
+            f"{self.resolution} is not divisible by patch_size {self.patch_size}",
+        )
         # Derived fields are recomputed, like the official model_post_init does.
         self.grid_size = self.resolution // self.patch_size
-        self.embed_tokens = self.grid_size ** 2
-        for field, dim, heads in (("encoder_n_heads", self.encoder_embed_dim, self.encoder_n_heads),
-                                  ("map_heads", self.encoder_embed_dim, self.map_heads),
-                                  ("decoder_n_heads", self.decoder_embed_dim, self.decoder_n_heads)):
+        self.embed_tokens = self.grid_size**2
+        for field, dim, heads in (
+            ("encoder_n_heads", self.encoder_embed_dim, self.encoder_n_heads),
+            ("map_heads", self.encoder_embed_dim, self.map_heads),
+            ("decoder_n_heads", self.decoder_embed_dim, self.decoder_n_heads),
+        ):
             need(heads > 0 and dim % heads == 0, field, f"{heads} does not divide width {dim}")
         need(self.encoder_embed_dim % 4 == 0, "encoder_embed_dim", "2-D sin-cos PE needs a multiple of 4")
         need(self.decoder_embed_dim % 4 == 0, "decoder_embed_dim", "2-D sin-cos PE needs a multiple of 4")

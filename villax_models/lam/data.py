@@ -24,6 +24,7 @@ dataset with the mixture's ``stats.json`` (the formula of ``pipeline/mixture/rea
 previous step trains; batch contents are a pure function of (seed, step, rank), so prefetching
 changes nothing.
 """
+
 from __future__ import annotations
 
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -92,8 +93,10 @@ class Normaliser:
             return x
         mean, std = np.asarray(s["mean"], np.float32), np.asarray(s["std"], np.float32)
         if mean.shape[-1] != x.shape[-1]:
-            raise ClipDataError(f"stats for {dataset_id}/{key} have {mean.shape[-1]} dims, the sample has "
-                                 f"{x.shape[-1]}: stats.json does not belong to these shards")
+            raise ClipDataError(
+                f"stats for {dataset_id}/{key} have {mean.shape[-1]} dims, the sample has "
+                f"{x.shape[-1]}: stats.json does not belong to these shards"
+            )
         return ((x - mean) / np.maximum(std, 1e-6)).astype(np.float32)
 
 
@@ -102,9 +105,17 @@ def clip_window(num_frames: int, d_t: int) -> int:
     return min(num_frames, d_t)
 
 
-def collate(samples: list[dict[str, Any]], d_t: int, max_stride: int, state_dim: int, action_dim: int,
-            norm: Normaliser, offsets: list[int], num_datasets: int | None = None,
-            context: bool = True) -> dict[str, torch.Tensor]:
+def collate(
+    samples: list[dict[str, Any]],
+    d_t: int,
+    max_stride: int,
+    state_dim: int,
+    action_dim: int,
+    norm: Normaliser,
+    offsets: list[int],
+    num_datasets: int | None = None,
+    context: bool = True,
+) -> dict[str, torch.Tensor]:
     """Stack samples into the ``training_losses`` batch.
 
     Sample b contributes frames ``offsets[b] .. offsets[b]+T-1`` (T = min(F, d_t)) and the native-rate
@@ -117,8 +128,9 @@ def collate(samples: list[dict[str, Any]], d_t: int, max_stride: int, state_dim:
     B = len(samples)
     states, actions = torch.zeros(B, S, state_dim), torch.zeros(B, S - 1, action_dim)
     video = []
-    cols: dict[str, list] = {k: [] for k in ("state_dim", "action_dim", "stride", "has_proprio", "dataset_index",
-                                              "control_hz")}
+    cols: dict[str, list] = {
+        k: [] for k in ("state_dim", "action_dim", "stride", "has_proprio", "dataset_index", "control_hz")
+    }
     T = None
     for b, (s, o) in enumerate(zip(samples, offsets)):
         m = s["meta"]
@@ -131,7 +143,7 @@ def collate(samples: list[dict[str, Any]], d_t: int, max_stride: int, state_dim:
             raise ClipDataError(f"{name}: clip of {len(s['frames'])} frames; a batch needs equal clips of >= 2")
         if not 0 <= o <= len(s["frames"]) - T:
             raise ValueError(f"{name}: offset {o} outside the clip")
-        video.append(torch.from_numpy(np.ascontiguousarray(s["frames"][o:o + T])))
+        video.append(torch.from_numpy(np.ascontiguousarray(s["frames"][o : o + T])))
         st = s.get("state", np.zeros((0, 0), np.float32))
         ac = s.get("action", np.zeros((0, 0), np.float32))
         has = bool(m["has_proprio"]) and (st.size > 0 or ac.size > 0)
@@ -140,23 +152,32 @@ def collate(samples: list[dict[str, Any]], d_t: int, max_stride: int, state_dim:
             if K < 1 or K > max_stride:
                 raise ClipDataError(f"{name}: stride {K} outside [1, max_stride={max_stride}] of the model")
             if ds > state_dim or da > action_dim:
-                raise ClipDataError(f"{name}: state/action dims {ds}/{da} exceed the model's "
-                                     f"proprio_state_dim/proprio_action_dim {state_dim}/{action_dim}")
+                raise ClipDataError(
+                    f"{name}: state/action dims {ds}/{da} exceed the model's "
+                    f"proprio_state_dim/proprio_action_dim {state_dim}/{action_dim}"
+                )
             need = (len(s["frames"]) - 1) * K + 1
             if (ds and len(st) < need) or (da and len(ac) < need - 1):
-                raise ClipDataError(f"{name}: state/action have {len(st)}/{len(ac)} rows, the clip needs "
-                                     f"{need}/{need - 1}")
+                raise ClipDataError(
+                    f"{name}: state/action have {len(st)}/{len(ac)} rows, the clip needs {need}/{need - 1}"
+                )
             if ds:
-                win = norm(m["dataset_id"], "state", st[o * K:(o + T - 1) * K + 1])
-                states[b, :len(win), :ds] = torch.from_numpy(np.ascontiguousarray(win, np.float32))
+                win = norm(m["dataset_id"], "state", st[o * K : (o + T - 1) * K + 1])
+                states[b, : len(win), :ds] = torch.from_numpy(np.ascontiguousarray(win, np.float32))
             if da:
-                win = norm(m["dataset_id"], "action", ac[o * K:(o + T - 1) * K])
-                actions[b, :len(win), :da] = torch.from_numpy(np.ascontiguousarray(win, np.float32))
+                win = norm(m["dataset_id"], "action", ac[o * K : (o + T - 1) * K])
+                actions[b, : len(win), :da] = torch.from_numpy(np.ascontiguousarray(win, np.float32))
         index = int(m["dataset_index"]) if context else 0
         if num_datasets is not None and not 0 <= index < num_datasets:
             raise ClipDataError(f"{name}: dataset_index {index} >= the model's num_datasets {num_datasets}")
-        for k, v in (("state_dim", ds), ("action_dim", da), ("stride", max(K, 1)), ("has_proprio", has),
-                     ("dataset_index", index), ("control_hz", float(m["control_hz"]) if context else 0.0)):
+        for k, v in (
+            ("state_dim", ds),
+            ("action_dim", da),
+            ("stride", max(K, 1)),
+            ("has_proprio", has),
+            ("dataset_index", index),
+            ("control_hz", float(m["control_hz"]) if context else 0.0),
+        ):
             cols[k].append(v)
     out = {"video": torch.stack(video), "states": states, "actions": actions}
     out.update({k: torch.tensor(v, dtype=torch.float32 if k == "control_hz" else None) for k, v in cols.items()})
@@ -170,14 +191,35 @@ class BatchLoader:
     of step+1 with training on step (OpenCV releases the GIL while decoding).
     """
 
-    def __init__(self, clips: ClipSource, *, batch_size: int, seed: int, rank: int, world: int, d_t: int,
-                 max_stride: int, state_dim: int, action_dim: int, norm: Normaliser,
-                 num_datasets: int | None = None, context: bool = True, prefetch: bool = True):
+    def __init__(
+        self,
+        clips: ClipSource,
+        *,
+        batch_size: int,
+        seed: int,
+        rank: int,
+        world: int,
+        d_t: int,
+        max_stride: int,
+        state_dim: int,
+        action_dim: int,
+        norm: Normaliser,
+        num_datasets: int | None = None,
+        context: bool = True,
+        prefetch: bool = True,
+    ):
         if len(clips) == 0:
             raise ClipDataError("no training clips")
         self.clips, self.batch_size, self.seed, self.rank, self.world = clips, batch_size, seed, rank, world
-        self.kw = dict(d_t=d_t, max_stride=max_stride, state_dim=state_dim, action_dim=action_dim, norm=norm,
-                       num_datasets=num_datasets, context=context)
+        self.kw = dict(
+            d_t=d_t,
+            max_stride=max_stride,
+            state_dim=state_dim,
+            action_dim=action_dim,
+            norm=norm,
+            num_datasets=num_datasets,
+            context=context,
+        )
         self.d_t = d_t
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="lam-batch") if prefetch else None
         self._pending: dict[int, Future] = {}

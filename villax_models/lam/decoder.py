@@ -3,6 +3,7 @@
 Predicts the *absolute* next frame in normalised pixel space as patches of p*p*C values in
 (row-in-patch, column-in-patch, channel) order; see `preprocess.patchify` / `unpatchify`.
 """
+
 from __future__ import annotations
 
 import torch
@@ -43,8 +44,7 @@ class ImageFdm(nn.Module):
         self.embed = PatchEmbed(cfg.patch_size, 3, dim)  # the release never passes in_channels: always RGB
         self.action_embed = nn.Linear(cfg.latent_dim, dim)
         self.layers = nn.ModuleList(
-            AttnBlock(dim, cfg.decoder_n_heads, cfg.mlp_ratio, cfg.use_qk_norm)
-            for _ in range(cfg.decoder_depth)
+            AttnBlock(dim, cfg.decoder_n_heads, cfg.mlp_ratio, cfg.use_qk_norm) for _ in range(cfg.decoder_depth)
         )
         self.norm = RMSNorm(dim)
         self.pred_head = nn.Linear(dim, cfg.patch_size**2 * cfg.in_channels)

@@ -3,6 +3,7 @@
 One encoder pass over a clip of T frames yields T-1 latent actions (pre-VQ); the windowing rule for
 long videos lives in `windows.py`, the model-level API in `model.py`.
 """
+
 from __future__ import annotations
 
 import torch
@@ -47,12 +48,10 @@ class IdmEncoder(nn.Module):
         self.pe_temporal = nn.Parameter(torch.zeros(1, cfg.d_t, dim), requires_grad=False)
         self.embed = PatchEmbed(cfg.patch_size, 3, dim)  # the release never passes in_channels: always RGB
         self.layers = nn.ModuleList(
-            STBlock(dim, cfg.encoder_n_heads, cfg.mlp_ratio, cfg.st_use_qk_norm)
-            for _ in range(cfg.encoder_depth)
+            STBlock(dim, cfg.encoder_n_heads, cfg.mlp_ratio, cfg.st_use_qk_norm) for _ in range(cfg.encoder_depth)
         )
         self.norm = RMSNorm(dim)
-        self.map_block = MAPBlock(dim, cfg.num_learned_tokens, cfg.action_latent_dim, cfg.map_heads,
-                                  cfg.mlp_ratio)
+        self.map_block = MAPBlock(dim, cfg.num_learned_tokens, cfg.action_latent_dim, cfg.map_heads, cfg.mlp_ratio)
         self.d_t = cfg.d_t
         self.latent_dim = cfg.latent_dim
 

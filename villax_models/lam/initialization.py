@@ -6,6 +6,7 @@ Linear: Xavier-uniform weight, zero bias. Patch-embed conv: Xavier-uniform on th
 Codebook ~ U(-1/K, 1/K). Position embeddings: the fixed sin-cos tables.
 Extensions (not in the release): their Linears as above, dataset embedding ~ N(0, 0.02^2).
 """
+
 from __future__ import annotations
 
 import torch

@@ -3,6 +3,7 @@
 Parameter names (`g`, `gamma`, `project`, `fc1`/`fc2`, `proj`) are the official ones, because the
 checkpoint keys are derived from them.
 """
+
 from __future__ import annotations
 
 import numpy as np

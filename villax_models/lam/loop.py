@@ -7,6 +7,7 @@
 Every draw is a function of (seed, step, rank), so the loop resumed from a checkpoint computes the
 same steps as an uninterrupted one (see ``train.py``).
 """
+
 from __future__ import annotations
 
 import json
@@ -38,8 +39,22 @@ from .sessions import LocalSession, RaySession
 from .train_config import TrainConfig, lr_at
 
 # What decides the data order and the update rule: a resumed run must agree on these.
-RESUME_KEYS = ("preset", "overrides", "batch_size", "lr", "warmup_steps", "schedule", "weight_decay", "grad_clip",
-               "dead_code_every", "dead_code_threshold", "seed", "num_workers", "embodiment_context", "shards")
+RESUME_KEYS = (
+    "preset",
+    "overrides",
+    "batch_size",
+    "lr",
+    "warmup_steps",
+    "schedule",
+    "weight_decay",
+    "grad_clip",
+    "dead_code_every",
+    "dead_code_threshold",
+    "seed",
+    "num_workers",
+    "embodiment_context",
+    "shards",
+)
 SCALARS = ("loss", "image_loss", "proprio_loss", "proprio_state_loss", "proprio_action_loss", "vq_loss")
 _NO_DECAY = ("vq.embedding.weight", "embodiment.dataset_embed.weight", "map_block.latents", "scale_shift_table")
 
@@ -54,8 +69,8 @@ class _State:
     opt: torch.optim.Optimizer
     lam_cfg: LamConfig
     device: torch.device
-    start: int                   # steps done before this attempt
-    usage: torch.Tensor | None   # code counts since the last restart (rank 0: summed over ranks)
+    start: int  # steps done before this attempt
+    usage: torch.Tensor | None  # code counts since the last restart (rank 0: summed over ranks)
     recent: torch.Tensor | None  # rank 0's recent pre-VQ latents (restart candidates)
 
 
@@ -70,11 +85,21 @@ def run_loop(cfg: TrainConfig, data: TrainData, folder: RunFolder, session: Sess
     st = _start(cfg, data, folder, session)
     ddp = session.prepare(st.model)
     amp = _amp(st.device, cfg.precision)
-    loader = BatchLoader(data.clips, batch_size=cfg.batch_size, seed=cfg.seed, rank=session.rank,
-                         world=session.world, d_t=st.lam_cfg.d_t, max_stride=st.lam_cfg.max_stride,
-                         state_dim=st.lam_cfg.proprio_state_dim, action_dim=st.lam_cfg.proprio_action_dim,
-                         norm=Normaliser(data.stats), context=cfg.embodiment_context, prefetch=cfg.prefetch,
-                         num_datasets=st.lam_cfg.num_datasets if st.model.has_proprio_fdm else None)
+    loader = BatchLoader(
+        data.clips,
+        batch_size=cfg.batch_size,
+        seed=cfg.seed,
+        rank=session.rank,
+        world=session.world,
+        d_t=st.lam_cfg.d_t,
+        max_stride=st.lam_cfg.max_stride,
+        state_dim=st.lam_cfg.proprio_state_dim,
+        action_dim=st.lam_cfg.proprio_action_dim,
+        norm=Normaliser(data.stats),
+        context=cfg.embodiment_context,
+        prefetch=cfg.prefetch,
+        num_datasets=st.lam_cfg.num_datasets if st.model.has_proprio_fdm else None,
+    )
     logs = None
     if session.rank == 0:
         _clean_leftovers(folder)
@@ -133,16 +158,18 @@ def config_record(cfg: TrainConfig, data: TrainData, folder: RunFolder) -> dict[
     return {**cfg.model_dump(mode="json"), "out": folder.uri, "shards": sorted(data.names)}
 
 
-def check_resumable(ckpt: str, cfg: TrainConfig, data: TrainData, folder: RunFolder, lam_cfg: LamConfig,
-                    model_cfg: LamConfig) -> None:
+def check_resumable(
+    ckpt: str, cfg: TrainConfig, data: TrainData, folder: RunFolder, lam_cfg: LamConfig, model_cfg: LamConfig
+) -> None:
     """Refuse to continue a run with a different model or data order (name the differing fields)."""
     mine, theirs = lam_cfg.model_dump(mode="json"), model_cfg.model_dump(mode="json")
     diff = sorted(k for k in mine if mine[k] != theirs.get(k) and k != "use_proprio_fdm")
     if mine.get("use_proprio_fdm") != theirs.get("use_proprio_fdm"):
         diff.append("use_proprio_fdm")
     if diff:
-        raise ValueError(f"{folder.uri}: cannot resume: its model config differs in {diff}; use a new out folder "
-                         "or the same config")
+        raise ValueError(
+            f"{folder.uri}: cannot resume: its model config differs in {diff}; use a new out folder or the same config"
+        )
     path = os.path.join(ckpt, CONFIG_FILE)
     if not os.path.exists(path):
         return
@@ -151,11 +178,16 @@ def check_resumable(ckpt: str, cfg: TrainConfig, data: TrainData, folder: RunFol
     new = config_record(cfg, data, folder)
     bad = [k for k in RESUME_KEYS if k in old and old[k] != new[k]]
     if bad:
-        raise ValueError(f"{folder.uri}: cannot resume exactly: {CONFIG_FILE} differs in {bad} "
-                         f"(was {[old[k] for k in bad]}, now {[new[k] for k in bad]}); use a new out folder")
+        raise ValueError(
+            f"{folder.uri}: cannot resume exactly: {CONFIG_FILE} differs in {bad} "
+            f"(was {[old[k] for k in bad]}, now {[new[k] for k in bad]}); use a new out folder"
+        )
     if old.get("steps") != cfg.steps and cfg.schedule == "cosine":
-        warnings.warn(f"{folder.uri}: resuming with steps={cfg.steps} (was {old.get('steps')}): the cosine "
-                      "schedule changes, so the result is not the one of an uninterrupted run", stacklevel=2)
+        warnings.warn(
+            f"{folder.uri}: resuming with steps={cfg.steps} (was {old.get('steps')}): the cosine "
+            "schedule changes, so the result is not the one of an uninterrupted run",
+            stacklevel=2,
+        )
 
 
 def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict[str, Any]]:
@@ -200,8 +232,16 @@ def _all_reduce(t: torch.Tensor, world: int) -> torch.Tensor:
     return t
 
 
-def _step(cfg: TrainConfig, st: _State, ddp: torch.nn.Module, amp: bool, batch: dict[str, torch.Tensor], step: int,
-          session: Session, t0: float) -> dict[str, Any]:
+def _step(
+    cfg: TrainConfig,
+    st: _State,
+    ddp: torch.nn.Module,
+    amp: bool,
+    batch: dict[str, torch.Tensor],
+    step: int,
+    session: Session,
+    t0: float,
+) -> dict[str, Any]:
     """One optimiser step; returns its metrics row (losses averaged over ranks)."""
     batch = {k: v.to(st.device, non_blocking=True) for k, v in batch.items()}
     g = step_generator(cfg.seed, step, session.rank, stream=2)  # augmentation + dead-code draws
@@ -218,7 +258,7 @@ def _step(cfg: TrainConfig, st: _State, ddp: torch.nn.Module, amp: bool, batch: 
     counts = losses["code_counts"].detach().float()
     st.usage = counts if st.usage is None else st.usage + counts
     rows = losses["latents"].detach().float()
-    st.recent = (rows if st.recent is None else torch.cat([st.recent, rows]))[-st.model.vq.recent_rows:]
+    st.recent = (rows if st.recent is None else torch.cat([st.recent, rows]))[-st.model.vq.recent_rows :]
     restarted = 0
     if cfg.dead_code_every and (step + 1) % cfg.dead_code_every == 0:
         restarted = int(st.model.restart_dead_codes(st.recent, st.usage, cfg.dead_code_threshold, generator=g))
@@ -227,30 +267,52 @@ def _step(cfg: TrainConfig, st: _State, ddp: torch.nn.Module, amp: bool, batch: 
     # code statistics from the counts summed over ranks
     vec = torch.stack([losses[k].detach().float() for k in SCALARS])
     vec = _all_reduce(torch.cat([vec, counts]), session.world)
-    mean, total_counts = (vec[:len(SCALARS)] / session.world).tolist(), vec[len(SCALARS):]
+    mean, total_counts = (vec[: len(SCALARS)] / session.world).tolist(), vec[len(SCALARS) :]
     p = total_counts / total_counts.sum().clamp(min=1)
     perplexity = float(torch.exp(-(p * torch.log(p.clamp(min=1e-12))).sum()))
-    return {"step": step + 1, "lr": lr, "grad_norm": float(gnorm), **dict(zip(SCALARS, mean)),
-            "perplexity": perplexity, "codes_used": int((total_counts > 0).sum()), "codes_restarted": restarted,
-            "samples": (step + 1) * cfg.batch_size * session.world, "wall_s": round(time.monotonic() - t0, 4)}
+    return {
+        "step": step + 1,
+        "lr": lr,
+        "grad_norm": float(gnorm),
+        **dict(zip(SCALARS, mean)),
+        "perplexity": perplexity,
+        "codes_used": int((total_counts > 0).sum()),
+        "codes_restarted": restarted,
+        "samples": (step + 1) * cfg.batch_size * session.world,
+        "wall_s": round(time.monotonic() - t0, 4),
+    }
 
 
 # ---------------------------------------------------------------------------------------------- checkpoints
-def _save(cfg: TrainConfig, data: TrainData, folder: RunFolder, st: _State, session: Session, n: int,
-          row: dict[str, Any], logs: RunLogs | None) -> None:
+def _save(
+    cfg: TrainConfig,
+    data: TrainData,
+    folder: RunFolder,
+    st: _State,
+    session: Session,
+    n: int,
+    row: dict[str, Any],
+    logs: RunLogs | None,
+) -> None:
     """Checkpoint step ``n``: every rank joins the usage all-reduce and the report; rank 0 writes."""
-    saved_usage = _all_reduce(st.usage.clone() if st.usage is not None else
-                              torch.zeros(st.lam_cfg.n_codes, device=st.device), session.world)
+    saved_usage = _all_reduce(
+        st.usage.clone() if st.usage is not None else torch.zeros(st.lam_cfg.n_codes, device=st.device), session.world
+    )
     ckpt_dir = None
     if session.rank == 0:
         logs.flush()
         # Inside a local run folder (renamed into place), else a local temporary folder to upload.
         ckpt_dir = tempfile.mkdtemp(prefix=f".{step_dir_name(n)}.", dir=folder.path if folder.local else None)
         st.model.save_pretrained(ckpt_dir, description=f"villax-pipeline LAM, step {n}")
-        torch.save({"step": torch.tensor(n), "optimizer": st.opt.state_dict(),
-                    "usage": saved_usage.cpu() if st.usage is not None else torch.zeros(0),
-                    "recent": st.recent.cpu() if st.recent is not None else torch.zeros(0)},
-                   os.path.join(ckpt_dir, STATE_FILE))
+        torch.save(
+            {
+                "step": torch.tensor(n),
+                "optimizer": st.opt.state_dict(),
+                "usage": saved_usage.cpu() if st.usage is not None else torch.zeros(0),
+                "recent": st.recent.cpu() if st.recent is not None else torch.zeros(0),
+            },
+            os.path.join(ckpt_dir, STATE_FILE),
+        )
         _write_json(os.path.join(ckpt_dir, CONFIG_FILE), config_record(cfg, data, folder), indent=1, sort_keys=True)
         _write_json(os.path.join(ckpt_dir, NORMALISATION_FILE), data.stats, indent=1, sort_keys=True)
         files = {name: os.path.getsize(os.path.join(ckpt_dir, name)) for name in sorted(os.listdir(ckpt_dir))}
@@ -272,8 +334,7 @@ def _fault(cfg: TrainConfig, folder: RunFolder, st: _State, session: Session, n:
         return
     with tempfile.TemporaryDirectory() as tmp:
         name = f"step-{n}-from-{st.start}-rank-{session.rank}.safetensors"
-        save_file({k: v.detach().cpu().contiguous() for k, v in st.model.state_dict().items()},
-                  os.path.join(tmp, name))
+        save_file({k: v.detach().cpu().contiguous() for k, v in st.model.state_dict().items()}, os.path.join(tmp, name))
         if folder.local:
             os.makedirs(folder.join("_fault"), exist_ok=True)
         folder.upload(os.path.join(tmp, name), f"_fault/{name}")

@@ -22,6 +22,7 @@ actions[b, jK : jK+K]. Losses: image MSE in normalised pixel space (the release'
 proprio MSE, the VQ loss (beta 0.25); total = w_img * image + w_proprio * proprio + w_vq * vq, with
 w_img = w_proprio = 1 by default because the paper weights the visual and proprio FDMs equally.
 """
+
 from __future__ import annotations
 
 from typing import Protocol
@@ -35,8 +36,7 @@ from .preprocess import preprocess
 from .proprio import masked_proprio_mse, proprio_targets
 from .vq import VectorQuantizer, code_statistics
 
-PROPRIO_KEYS = ("states", "actions", "state_dim", "action_dim", "stride", "has_proprio", "dataset_index",
-                "control_hz")
+PROPRIO_KEYS = ("states", "actions", "state_dim", "action_dim", "stride", "has_proprio", "dataset_index", "control_hz")
 
 
 class LossModel(Protocol):
@@ -61,8 +61,9 @@ class LossModel(Protocol):
 def _check_proprio(batch: dict[str, torch.Tensor], b: int, t: int, cfg) -> dict[str, torch.Tensor]:
     missing = [k for k in PROPRIO_KEYS if k not in batch]
     if missing:
-        raise ValueError(f"training batch: proprio keys {missing} missing (give all of {list(PROPRIO_KEYS)} "
-                         "or only 'video')")
+        raise ValueError(
+            f"training batch: proprio keys {missing} missing (give all of {list(PROPRIO_KEYS)} or only 'video')"
+        )
     out = {k: torch.as_tensor(batch[k]) for k in PROPRIO_KEYS}
     for k in PROPRIO_KEYS[2:]:
         if tuple(out[k].shape) != (b,):
@@ -71,31 +72,41 @@ def _check_proprio(batch: dict[str, torch.Tensor], b: int, t: int, cfg) -> dict[
         out[k] = out[k].long()
     states, actions = out["states"].float(), out["actions"].float()
     if states.ndim != 3 or states.shape[0] != b or states.shape[2] != cfg.proprio_state_dim:
-        raise ValueError(f"training batch: 'states' must be [B={b}, S, {cfg.proprio_state_dim}], "
-                         f"got {tuple(states.shape)}")
+        raise ValueError(
+            f"training batch: 'states' must be [B={b}, S, {cfg.proprio_state_dim}], got {tuple(states.shape)}"
+        )
     if tuple(actions.shape) != (b, states.shape[1] - 1, cfg.proprio_action_dim):
-        raise ValueError(f"training batch: 'actions' must be [B={b}, S-1={states.shape[1] - 1}, "
-                         f"{cfg.proprio_action_dim}], got {tuple(actions.shape)}")
+        raise ValueError(
+            f"training batch: 'actions' must be [B={b}, S-1={states.shape[1] - 1}, "
+            f"{cfg.proprio_action_dim}], got {tuple(actions.shape)}"
+        )
     has = out["has_proprio"].bool()
     stride = out["stride"]
     if has.any():
         k = stride[has]
         if k.min() < 1 or k.max() > cfg.max_stride:
-            raise ValueError(f"training batch: 'stride' must lie in [1, max_stride={cfg.max_stride}], "
-                             f"got {k.tolist()}")
+            raise ValueError(f"training batch: 'stride' must lie in [1, max_stride={cfg.max_stride}], got {k.tolist()}")
         if (t - 1) * int(k.max()) + 1 > states.shape[1]:
-            raise ValueError(f"training batch: 'states' has S={states.shape[1]} steps but stride "
-                             f"{int(k.max())} over {t} frames needs {(t - 1) * int(k.max()) + 1}")
+            raise ValueError(
+                f"training batch: 'states' has S={states.shape[1]} steps but stride "
+                f"{int(k.max())} over {t} frames needs {(t - 1) * int(k.max()) + 1}"
+            )
         for key, cap in (("state_dim", cfg.proprio_state_dim), ("action_dim", cfg.proprio_action_dim)):
             if out[key][has].max() > cap or out[key][has].min() < 0:
                 raise ValueError(f"training batch: {key!r} must lie in [0, {cap}], got {out[key].tolist()}")
-    out.update(states=states, actions=actions, has_proprio=has, control_hz=out["control_hz"].float(),
-               stride=stride.clamp(min=1))  # stride of no-proprio samples is irrelevant but must index
+    out.update(
+        states=states,
+        actions=actions,
+        has_proprio=has,
+        control_hz=out["control_hz"].float(),
+        stride=stride.clamp(min=1),
+    )  # stride of no-proprio samples is irrelevant but must index
     return out
 
 
-def training_losses(model: LossModel, batch: dict[str, torch.Tensor],
-                    generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+def training_losses(
+    model: LossModel, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
+) -> dict[str, torch.Tensor]:
     """-> scalars loss, image_loss, proprio_loss, proprio_state_loss, proprio_action_loss, vq_loss,
     perplexity, codes_used; and for the trainer `code_counts` [K] and `latents` [M, d] (pre-VQ rows,
     detached; feed them to `restart_dead_codes`)."""
@@ -111,10 +122,17 @@ def training_losses(model: LossModel, batch: dict[str, torch.Tensor],
 
     augment = model.training and cfg.augment_type == "resize_crop"
     with torch.autocast(device_type=dev.type, enabled=False):  # resize + rounding must stay float32
-        clips = preprocess(video, cfg.resolution, augment=augment, crop_scale=tuple(cfg.random_crop_scale),
-                           crop_ratio=tuple(cfg.random_crop_ratio), level=cfg.augment_level,
-                           jitter=cfg.color_jitter if model.training else 0.0,
-                           hue=cfg.hue_jitter if model.training else 0.0, generator=generator)
+        clips = preprocess(
+            video,
+            cfg.resolution,
+            augment=augment,
+            crop_scale=tuple(cfg.random_crop_scale),
+            crop_ratio=tuple(cfg.random_crop_ratio),
+            level=cfg.augment_level,
+            jitter=cfg.color_jitter if model.training else 0.0,
+            hue=cfg.hue_jitter if model.training else 0.0,
+            generator=generator,
+        )
     z = model.encoder(clips)  # [B, T-1, 1, n*d] pre-VQ
     z_q, vq_loss, indices = model.vq(z)  # straight-through: the FDMs see ~codebook centres
     pred, labels = model.decoder(clips, z_q.flatten(0, 1))
@@ -130,11 +148,21 @@ def training_losses(model: LossModel, batch: dict[str, torch.Tensor],
         pred_s, pred_a = model.proprio_fdm(targets["q"], z_q[:, :, 0], context)
         proprio = masked_proprio_mse(pred_s, pred_a, targets)
 
-    total = (cfg.loss_weight_image * image_loss + cfg.loss_weight_proprio * proprio["proprio_loss"]
-             + cfg.loss_weight_vq * vq_loss)
+    total = (
+        cfg.loss_weight_image * image_loss
+        + cfg.loss_weight_proprio * proprio["proprio_loss"]
+        + cfg.loss_weight_vq * vq_loss
+    )
     counts, perplexity, used = code_statistics(indices, cfg.n_codes)
     if model.training:
         model.vq.observe(indices, z)  # for restart_dead_codes() without arguments
-    return {"loss": total, "image_loss": image_loss, **proprio, "vq_loss": vq_loss,
-            "perplexity": perplexity, "codes_used": used, "code_counts": counts,
-            "latents": z.detach().reshape(-1, cfg.action_latent_dim)}
+    return {
+        "loss": total,
+        "image_loss": image_loss,
+        **proprio,
+        "vq_loss": vq_loss,
+        "perplexity": perplexity,
+        "codes_used": used,
+        "code_counts": counts,
+        "latents": z.detach().reshape(-1, cfg.action_latent_dim),
+    }

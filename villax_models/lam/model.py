@@ -8,6 +8,7 @@ separate file (see `checkpoint.py`).
     la = model.idm(video_uint8)                                    # [B, T-1, 1, n*d] post-VQ
     nxt = model.apply_latent_action(frame_uint8, la[0, 0])         # uint8 [3, res, res]
 """
+
 from __future__ import annotations
 
 import os
@@ -99,8 +100,11 @@ class LatentActionModel(nn.Module):
         b, tm1 = tokens.shape[:2]
         vq_tokens, _, indices = self.vq(tokens)
         if return_dict:
-            return {"tokens": list(tokens.unbind(0)), "vq_tokens": vq_tokens,
-                    "indices": indices.view(b, tm1, self.config.num_learned_tokens)}
+            return {
+                "tokens": list(tokens.unbind(0)),
+                "vq_tokens": vq_tokens,
+                "indices": indices.view(b, tm1, self.config.num_learned_tokens),
+            }
         return vq_tokens if return_vq_tokens else list(tokens.unbind(0))
 
     @torch.inference_mode()
@@ -122,12 +126,13 @@ class LatentActionModel(nn.Module):
         if not plan:
             tokens = x.new_zeros(x.shape[0], 0, 1, self.config.latent_dim)
         else:
-            tokens = assemble_transitions(plan, [self._encode(x[:, w.start:w.stop]) for w in plan], dim=1)
+            tokens = assemble_transitions(plan, [self._encode(x[:, w.start : w.stop]) for w in plan], dim=1)
         return self._idm_result(tokens, return_dict, return_vq_tokens)
 
     @torch.inference_mode()
-    def idm_windows(self, windows: Any, *, batch_size: int | None = None,
-                    preprocessed: bool = False) -> dict[str, torch.Tensor]:
+    def idm_windows(
+        self, windows: Any, *, batch_size: int | None = None, preprocessed: bool = False
+    ) -> dict[str, torch.Tensor]:
         """Many independent windows in batched encoder passes (for labelers batching across episodes).
 
         windows: uint8 [W, L, H, W, 3] (or channel-first), 2 <= L <= d_t, all the same L; or
@@ -138,18 +143,21 @@ class LatentActionModel(nn.Module):
         """
         x = torch.as_tensor(windows).to(self.device) if preprocessed else self._video(windows)
         if x.ndim != 5 or not 2 <= x.shape[1] <= self.config.d_t:
-            raise ValueError(f"windows must be [W, L, ...] with 2 <= L <= d_t={self.config.d_t}, "
-                             f"got {tuple(x.shape)}")
+            raise ValueError(f"windows must be [W, L, ...] with 2 <= L <= d_t={self.config.d_t}, got {tuple(x.shape)}")
         step = batch_size or max(x.shape[0], 1)
-        tokens = torch.cat([self._encode(x[i:i + step]) for i in range(0, x.shape[0], step)]) \
-            if x.shape[0] else x.new_zeros(0, x.shape[1] - 1, 1, self.config.latent_dim)
+        tokens = (
+            torch.cat([self._encode(x[i : i + step]) for i in range(0, x.shape[0], step)])
+            if x.shape[0]
+            else x.new_zeros(0, x.shape[1] - 1, 1, self.config.latent_dim)
+        )
         out = self._idm_result(tokens, True, True)
         out["tokens"] = tokens
         return out
 
     @torch.inference_mode()
-    def idm_batched(self, video: Any, *, batch_size: int = 64, return_dict: bool = False,
-                    return_vq_tokens: bool = True) -> Any:
+    def idm_batched(
+        self, video: Any, *, batch_size: int = 64, return_dict: bool = False, return_vq_tokens: bool = True
+    ) -> Any:
         """Same contract as `idm`, but the windows of all videos run in encoder passes of up to
         `batch_size` windows; equal to `idm` up to float rounding (tested to 1e-6), much faster for
         T > d_t. Memory: one batch of windows at a time (plus the preprocessed video)."""
@@ -161,7 +169,7 @@ class LatentActionModel(nn.Module):
         jobs = [(i, w) for i in range(b) for w in plan]  # windows are stacked one batch at a time
         outs = []
         for k in range(0, len(jobs), batch_size):
-            chunk = torch.stack([x[i, w.start:w.stop] for i, w in jobs[k:k + batch_size]])
+            chunk = torch.stack([x[i, w.start : w.stop] for i, w in jobs[k : k + batch_size]])
             outs.append(self._encode(chunk))  # [<=batch_size, L-1, 1, n*d]
         per_video = torch.cat(outs).view(b, len(plan), *outs[0].shape[1:])
         tokens = torch.stack([assemble_transitions(plan, per_video[i]) for i in range(b)])
@@ -185,24 +193,30 @@ class LatentActionModel(nn.Module):
         la = torch.as_tensor(la)
         if la.numel() != b * dim:
             raise ValueError(f"la must hold {b} x {dim} values ([B, 1, n*d]), got {tuple(la.shape)}")
-        pred = self.decoder.fdm(la.reshape(b, 1, dim).to(self.device, torch.float32),
-                                self._frames(x))
+        pred = self.decoder.fdm(la.reshape(b, 1, dim).to(self.device, torch.float32), self._frames(x))
         out = to_uint8(unpatchify(pred, self.config.patch_size, self.config.in_channels))
         return out[0] if single or (squeeze_single and b == 1) else out
 
     # ------------------------------------------------------------------ training
-    def training_losses(self, batch: dict[str, torch.Tensor],
-                        generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    def training_losses(
+        self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
         """See `losses.py` for the batch contract and the returned keys."""
         return training_losses(self, batch, generator)
 
-    def forward(self, batch: dict[str, torch.Tensor],
-                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
         """Alias of `training_losses`, so DDP/FSDP wrappers work (the release has no forward)."""
         return self.training_losses(batch, generator)
 
-    def restart_dead_codes(self, z_batch: torch.Tensor | None = None, usage: torch.Tensor | None = None,
-                           threshold: float = 0.0, generator: torch.Generator | None = None) -> int:
+    def restart_dead_codes(
+        self,
+        z_batch: torch.Tensor | None = None,
+        usage: torch.Tensor | None = None,
+        threshold: float = 0.0,
+        generator: torch.Generator | None = None,
+    ) -> int:
         """Re-seed codebook rows used <= threshold times with random pre-VQ rows of z_batch.
 
         Without arguments it uses the usage counts and latest latents that `training_losses`

@@ -13,6 +13,7 @@ Normalisation (float32): x / 255, minus ImageNet mean, divided by ImageNet std, 
 Post-processing of FDM output: patches in (row, col, channel) order -> image, de-normalise, clamp to
 [0, 255], cast to uint8 by truncation (not rounding).
 """
+
 from __future__ import annotations
 
 import math
@@ -31,8 +32,7 @@ def to_channel_first(x: torch.Tensor, channels: int = 3) -> torch.Tensor:
         return x.movedim(-1, -3)
     if x.ndim >= 3 and x.shape[-3] == channels:
         return x
-    raise ValueError(f"expected frames shaped [..., H, W, {channels}] or [..., {channels}, H, W], "
-                     f"got {tuple(x.shape)}")
+    raise ValueError(f"expected frames shaped [..., H, W, {channels}] or [..., {channels}, H, W], got {tuple(x.shape)}")
 
 
 def _check_pixels(x: torch.Tensor) -> None:
@@ -50,8 +50,7 @@ def resize(x: torch.Tensor, size: int) -> torch.Tensor:
     flat = x.reshape(-1, *x.shape[-3:])  # interpolate wants [M, C, H, W]
     # torchvision computes uint8 and half-precision input in float32 and casts back
     y = flat if x.dtype in (torch.float32, torch.float64) else flat.float()
-    y = F.interpolate(y.contiguous(), size=(size, size), mode="bilinear", align_corners=False,
-                      antialias=True)
+    y = F.interpolate(y.contiguous(), size=(size, size), mode="bilinear", align_corners=False, antialias=True)
     if x.dtype == torch.uint8:
         y = torch.round(y).clamp(0, 255).to(torch.uint8)
     elif y.dtype != x.dtype:
@@ -59,13 +58,15 @@ def resize(x: torch.Tensor, size: int) -> torch.Tensor:
     return y.reshape(*lead, *y.shape[-3:])
 
 
-def random_resized_crop_params(h: int, w: int, scale: tuple[float, float], ratio: tuple[float, float],
-                               generator: torch.Generator | None = None) -> tuple[int, int, int, int]:
+def random_resized_crop_params(
+    h: int, w: int, scale: tuple[float, float], ratio: tuple[float, float], generator: torch.Generator | None = None
+) -> tuple[int, int, int, int]:
     """torchvision's RandomResizedCrop rule -> (top, left, height, width).
 
     Up to 10 draws of (area fraction ~ U(scale), log aspect ~ U(log ratio)); first that fits wins;
     otherwise a centre crop with the aspect ratio clamped into `ratio`.
     """
+
     def uniform(lo: float, hi: float) -> float:
         return lo + (hi - lo) * torch.rand((), generator=generator).item()
 
@@ -90,9 +91,14 @@ def random_resized_crop_params(h: int, w: int, scale: tuple[float, float], ratio
     return (h - ch) // 2, (w - cw) // 2, ch, cw
 
 
-def random_resized_crop(clips: torch.Tensor, size: int, scale: tuple[float, float],
-                        ratio: tuple[float, float], level: str = "clip",
-                        generator: torch.Generator | None = None) -> torch.Tensor:
+def random_resized_crop(
+    clips: torch.Tensor,
+    size: int,
+    scale: tuple[float, float],
+    ratio: tuple[float, float],
+    level: str = "clip",
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """clips [B, T, C, H, W] -> [B, T, C, size, size]. One crop for all frames of a clip ("clip") or
     for the whole batch ("batch"), so the crop never looks like camera motion inside a clip."""
     h, w = clips.shape[-2:]
@@ -102,12 +108,13 @@ def random_resized_crop(clips: torch.Tensor, size: int, scale: tuple[float, floa
         if level == "clip" and b > 0:
             params = random_resized_crop_params(h, w, scale, ratio, generator)
         top, left, ch, cw = params
-        out.append(resize(clips[b, :, :, top:top + ch, left:left + cw], size))
+        out.append(resize(clips[b, :, :, top : top + ch, left : left + cw], size))
     return torch.stack(out)
 
 
-def color_jitter(clips: torch.Tensor, strength: float, generator: torch.Generator | None = None,
-                 hue: float = 0.0) -> torch.Tensor:
+def color_jitter(
+    clips: torch.Tensor, strength: float, generator: torch.Generator | None = None, hue: float = 0.0
+) -> torch.Tensor:
     """clips [B, T, C, H, W] in 0..255 -> float32 jittered: brightness, contrast and saturation
     factors in [1 - strength, 1 + strength], then a hue rotation by up to +-``hue`` of a turn (the
     paper's four adjustments). One draw per clip, so the jitter is constant in time and cannot be
@@ -129,8 +136,7 @@ def color_jitter(clips: torch.Tensor, strength: float, generator: torch.Generato
     if hue > 0:  # rotate the chroma plane of YIQ, which keeps luma: a hue shift without HSV round trips
         theta = (2 * math.pi * hue * uniform()).view(b)
         cos, sin = torch.cos(theta), torch.sin(theta)
-        to_yiq = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]],
-                              device=x.device)
+        to_yiq = torch.tensor([[0.299, 0.587, 0.114], [0.596, -0.274, -0.322], [0.211, -0.523, 0.312]], device=x.device)
         rot = torch.zeros(b, 3, 3, device=x.device)
         rot[:, 0, 0] = 1
         rot[:, 1, 1], rot[:, 1, 2], rot[:, 2, 1], rot[:, 2, 2] = cos, -sin, sin, cos
@@ -147,10 +153,18 @@ def normalize(x: torch.Tensor) -> torch.Tensor:
     return ((x / 255 - mean) / std).movedim(-1, -3).contiguous()
 
 
-def preprocess(clips: torch.Tensor, resolution: int, *, augment: bool = False,
-               crop_scale: tuple[float, float] = (0.8, 1.0), crop_ratio: tuple[float, float] = (0.75, 4 / 3),
-               level: str = "clip", jitter: float = 0.0, hue: float = 0.0,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+def preprocess(
+    clips: torch.Tensor,
+    resolution: int,
+    *,
+    augment: bool = False,
+    crop_scale: tuple[float, float] = (0.8, 1.0),
+    crop_ratio: tuple[float, float] = (0.75, 4 / 3),
+    level: str = "clip",
+    jitter: float = 0.0,
+    hue: float = 0.0,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """Frames/clips (channel-last or -first, uint8 or 0..255 float) -> normalised [..., C, res, res].
 
     augment=False is the release's inference path (plain resize). augment=True needs [B, T, ...]

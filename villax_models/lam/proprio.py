@@ -12,6 +12,7 @@
   proprio. Masked entries are replaced by zeros *before* any arithmetic, so NaN padding is harmless.
 States and actions are expected already normalised (the mixture manifest holds the statistics).
 """
+
 from __future__ import annotations
 
 import torch
@@ -27,15 +28,18 @@ class EmbodimentContext(nn.Module):
         self.num_datasets = cfg.num_datasets
         self.hz_feature_dim = cfg.hz_feature_dim
         self.dataset_embed = nn.Embedding(cfg.num_datasets, cfg.context_dim)
-        self.hz_mlp = nn.Sequential(nn.Linear(cfg.hz_feature_dim, cfg.context_dim), nn.SiLU(),
-                                    nn.Linear(cfg.context_dim, cfg.context_dim))
+        self.hz_mlp = nn.Sequential(
+            nn.Linear(cfg.hz_feature_dim, cfg.context_dim), nn.SiLU(), nn.Linear(cfg.context_dim, cfg.context_dim)
+        )
         self.out_dim = 2 * cfg.context_dim
 
     def forward(self, dataset_index: torch.Tensor, control_hz: torch.Tensor) -> torch.Tensor:
         """dataset_index [B] int64, control_hz [B] float -> c_e [B, 2 * context_dim]."""
         if dataset_index.numel() and (dataset_index.min() < 0 or dataset_index.max() >= self.num_datasets):
-            raise ValueError(f"dataset_index must lie in [0, {self.num_datasets}) (config num_datasets), "
-                             f"got values in [{int(dataset_index.min())}, {int(dataset_index.max())}]")
+            raise ValueError(
+                f"dataset_index must lie in [0, {self.num_datasets}) (config num_datasets), "
+                f"got values in [{int(dataset_index.min())}, {int(dataset_index.max())}]"
+            )
         hz = self.hz_mlp(sincos_features(control_hz, self.hz_feature_dim))
         return torch.cat([self.dataset_embed(dataset_index), hz], dim=-1)
 
@@ -45,8 +49,9 @@ class ProprioFdm(nn.Module):
         super().__init__()
         self.k_max, self.ds, self.da = cfg.max_stride, cfg.proprio_state_dim, cfg.proprio_action_dim
         hidden = cfg.proprio_hidden_dim
-        self.mlp = nn.Sequential(nn.Linear(self.ds + cfg.latent_dim + context_dim, hidden), nn.GELU(),
-                                 nn.Linear(hidden, hidden), nn.GELU())
+        self.mlp = nn.Sequential(
+            nn.Linear(self.ds + cfg.latent_dim + context_dim, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU()
+        )
         self.state_head = nn.Linear(hidden, self.k_max * self.ds)
         self.action_head = nn.Linear(hidden, self.k_max * self.da)
 
@@ -89,14 +94,18 @@ def proprio_targets(batch: dict[str, torch.Tensor], n_transitions: int, k_max: i
     tgt_a = take(actions, base[..., None] + i)  # [B, J, K, Da]
     zero = states.new_zeros(())
     return {
-        "q": torch.where(q_mask, q, zero), "q_mask": q_mask,
-        "states": torch.where(state_mask, tgt_s, zero), "state_mask": state_mask.expand_as(tgt_s),
-        "actions": torch.where(action_mask, tgt_a, zero), "action_mask": action_mask.expand_as(tgt_a),
+        "q": torch.where(q_mask, q, zero),
+        "q_mask": q_mask,
+        "states": torch.where(state_mask, tgt_s, zero),
+        "state_mask": state_mask.expand_as(tgt_s),
+        "actions": torch.where(action_mask, tgt_a, zero),
+        "action_mask": action_mask.expand_as(tgt_a),
     }
 
 
-def masked_proprio_mse(pred_states: torch.Tensor, pred_actions: torch.Tensor,
-                       targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def masked_proprio_mse(
+    pred_states: torch.Tensor, pred_actions: torch.Tensor, targets: dict[str, torch.Tensor]
+) -> dict[str, torch.Tensor]:
     """MSE over all valid state and action entries (one pool); 0 when nothing is valid."""
     zero = pred_states.new_zeros(())
     err_s = torch.where(targets["state_mask"], (pred_states - targets["states"]) ** 2, zero)

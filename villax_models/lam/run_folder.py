@@ -20,6 +20,7 @@ configured from the AWS_* variables) or, without one, from pyarrow's defaults fo
 the same variables. No retries here: a storage error fails the worker, and Ray Train's FailureConfig
 restarts it from the latest complete checkpoint.
 """
+
 from __future__ import annotations
 
 import json
@@ -63,7 +64,7 @@ class RunFolder:
         if is_remote(out):
             fs = filesystem or pafs.FileSystem.from_uri(out)[0]
             return cls(out.rstrip("/"), fs, out.split("://", 1)[1].rstrip("/"))
-        path = os.path.abspath(out[len("file://"):] if out.startswith("file://") else out)
+        path = os.path.abspath(out[len("file://") :] if out.startswith("file://") else out)
         return cls(path, filesystem or pafs.LocalFileSystem(), path)
 
     @property
@@ -79,8 +80,10 @@ class RunFolder:
 
     def split(self) -> tuple[RunFolder, str]:
         """(the parent folder, this folder's name)."""
-        return (RunFolder(posixpath.dirname(self.uri), self.fs, posixpath.dirname(self.path)),
-                posixpath.basename(self.path))
+        return (
+            RunFolder(posixpath.dirname(self.uri), self.fs, posixpath.dirname(self.path)),
+            posixpath.basename(self.path),
+        )
 
     # ---- queries
     def exists(self, rel: str) -> bool:
@@ -110,8 +113,9 @@ class RunFolder:
 
     def upload(self, local_path: str, rel: str) -> None:
         """Copy a local file or folder to ``rel``."""
-        pafs.copy_files(local_path, self.join(rel), source_filesystem=pafs.LocalFileSystem(),
-                        destination_filesystem=self.fs)
+        pafs.copy_files(
+            local_path, self.join(rel), source_filesystem=pafs.LocalFileSystem(), destination_filesystem=self.fs
+        )
 
     def fetch(self, rel: str, local_dir: str, files: tuple[str, ...] | None = None) -> str:
         """Copy folder ``rel`` (or only ``files`` of it) into ``local_dir``; returns ``local_dir``."""
@@ -120,8 +124,12 @@ class RunFolder:
         if files is None:
             pafs.copy_files(self.join(rel), local_dir, source_filesystem=self.fs, destination_filesystem=local)
         for name in files or ():
-            pafs.copy_files(self.join(rel, name), os.path.join(local_dir, name), source_filesystem=self.fs,
-                            destination_filesystem=local)
+            pafs.copy_files(
+                self.join(rel, name),
+                os.path.join(local_dir, name),
+                source_filesystem=self.fs,
+                destination_filesystem=local,
+            )
         return local_dir
 
     def delete_tree(self, rel: str) -> None:
@@ -176,8 +184,9 @@ def finalise(folder: RunFolder, name: str) -> str:
         os.replace(tmp, final)
         return final
     folder.delete_tree(FINAL)
-    files = sorted((n for n in folder.sizes(name) if n not in (STATE_FILE, MANIFEST_FILE)),
-                   key=lambda n: (n == _FINAL_LAST, n))
+    files = sorted(
+        (n for n in folder.sizes(name) if n not in (STATE_FILE, MANIFEST_FILE)), key=lambda n: (n == _FINAL_LAST, n)
+    )
     for n in files:  # server-side copies on object stores
         folder.fs.copy_file(folder.join(name, n), folder.join(FINAL, n))
     return folder.uri_of(FINAL)

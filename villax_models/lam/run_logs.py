@@ -9,6 +9,7 @@ recomputed, identically) and appends. TensorBoard events go to a new event file 
 ``.from-step-<j>``) that starts with ``purge_step = j + 1``, so TensorBoard discards the older files'
 events from step j + 1 on; the older files stay as they are (on an object store, next to the new one).
 """
+
 from __future__ import annotations
 
 import json
@@ -39,8 +40,9 @@ class RunLogs:
         os.replace(self.metrics_path + ".tmp", self.metrics_path)
         # tensorboardX names event files by the second they were opened: the start step keeps two
         # attempts of the same second apart (and orders them, as TensorBoard reads files by name).
-        self.writer = SummaryWriter(os.path.join(self.dir, TB_DIR), purge_step=start + 1,
-                                    filename_suffix=f".from-step-{start:06d}")
+        self.writer = SummaryWriter(
+            os.path.join(self.dir, TB_DIR), purge_step=start + 1, filename_suffix=f".from-step-{start:06d}"
+        )
 
     def write(self, row: dict[str, Any]) -> None:
         with open(self.metrics_path, "a") as f:

@@ -1,6 +1,7 @@
 """Where the training loop runs: in this process (:class:`LocalSession`) or as a Ray Train worker
 (:class:`RaySession`). A session says which rank this is, on which device, where to resume from, and
 how a finished checkpoint folder is persisted."""
+
 from __future__ import annotations
 
 import contextlib
@@ -54,7 +55,7 @@ class LocalSession:
             shutil.rmtree(target, ignore_errors=True)
             os.replace(ckpt_dir, target)  # same file system: ckpt_dir was made inside the run folder
             return
-        self.folder.delete_tree(name)   # a half-uploaded copy of an earlier attempt
+        self.folder.delete_tree(name)  # a half-uploaded copy of an earlier attempt
         self.folder.upload(ckpt_dir, name)
         shutil.rmtree(ckpt_dir, ignore_errors=True)
 

@@ -7,6 +7,7 @@ Quirks of the release that change numbers and are reproduced on purpose:
 * the temporal PE is added only in layer 0 and only to the temporal attention's input, never to the
   residual stream.
 """
+
 from __future__ import annotations
 
 import torch

@@ -35,6 +35,7 @@ is not the default there because it only pays off for large models (benchmarks/i
 tiny, ~1.5x faster for small, not faster for paper at batch <= 2 on this 2-core Xeon). The VQ and
 the preprocessing always run in float32 (see vq.py, losses.py).
 """
+
 from __future__ import annotations
 
 import posixpath
@@ -100,19 +101,26 @@ def fit(cfg: TrainConfig, data: TrainData, out: str, filesystem: pafs.FileSystem
     cfg = cfg.model_copy(update={"use_gpu": use_gpu})
     folder.makedirs()
     trainer = TorchTrainer(
-        train_loop, train_loop_config={"config": cfg.model_dump(), "data": data, "folder": folder},
+        train_loop,
+        train_loop_config={"config": cfg.model_dump(), "data": data, "folder": folder},
         scaling_config=ScalingConfig(num_workers=cfg.num_workers, use_gpu=use_gpu),
-        run_config=RunConfig(storage_path=posixpath.dirname(folder.path), name=posixpath.basename(folder.path),
-                             storage_filesystem=None if folder.local else folder.fs,
-                             failure_config=FailureConfig(max_failures=cfg.max_failures),
-                             checkpoint_config=CheckpointConfig(num_to_keep=None)))
+        run_config=RunConfig(
+            storage_path=posixpath.dirname(folder.path),
+            name=posixpath.basename(folder.path),
+            storage_filesystem=None if folder.local else folder.fs,
+            failure_config=FailureConfig(max_failures=cfg.max_failures),
+            checkpoint_config=CheckpointConfig(num_to_keep=None),
+        ),
+    )
     trainer.fit()  # raises ray.train.TrainingFailedError when the run fails for good
     last = latest_checkpoint_name(folder)
     if last is None:
         raise RuntimeError(f"{folder.uri}: the run reported no checkpoint")
     if checkpoint_step_of(folder, last) != cfg.steps:
-        raise RuntimeError(f"{folder.uri_of(last)}: the last checkpoint is at step "
-                           f"{checkpoint_step_of(folder, last)}, expected {cfg.steps}")
+        raise RuntimeError(
+            f"{folder.uri_of(last)}: the last checkpoint is at step "
+            f"{checkpoint_step_of(folder, last)}, expected {cfg.steps}"
+        )
     return finalise(folder, last)
 
 
@@ -164,5 +172,17 @@ def read_metrics(out: str, filesystem: pafs.FileSystem | None = None) -> list[di
     return read_metrics_rows(RunFolder.at(out, filesystem))
 
 
-__all__ = ["METRICS_FILE", "STATE_FILE", "TrainConfig", "TrainData", "checkpoint_complete", "checkpoint_step",
-           "fit", "latest_checkpoint", "lr_at", "read_metrics", "train_local", "train_loop"]
+__all__ = [
+    "METRICS_FILE",
+    "STATE_FILE",
+    "TrainConfig",
+    "TrainData",
+    "checkpoint_complete",
+    "checkpoint_step",
+    "fit",
+    "latest_checkpoint",
+    "lr_at",
+    "read_metrics",
+    "train_local",
+    "train_loop",
+]

@@ -4,6 +4,7 @@ Each of the n latent tokens (rows of length d) is quantised independently agains
 The returned vector is the straight-through expression z + sg(e - z): numerically it differs from the
 codebook row e by float rounding (<= ~6e-8), which the release keeps and so do we.
 """
+
 from __future__ import annotations
 
 import torch
@@ -29,8 +30,7 @@ class VectorQuantizer(nn.Module):
         flat = z.reshape(-1, self.code_dim)  # [M, d]
         weight = self.embedding.weight  # [K, d]
         # Expanded squared distance ||z||^2 + ||e||^2 - 2 z.e, as released (not torch.cdist).
-        dist = (flat.pow(2).sum(1, keepdim=True) + weight.pow(2).sum(1)
-                - 2 * torch.einsum("bd,dn->bn", flat, weight.t()))
+        dist = flat.pow(2).sum(1, keepdim=True) + weight.pow(2).sum(1) - 2 * torch.einsum("bd,dn->bn", flat, weight.t())
         return torch.argmin(dist, dim=1)
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -53,11 +53,16 @@ class VectorQuantizer(nn.Module):
         rows = z.detach().reshape(-1, self.code_dim).float()
         self._usage = counts if self._usage is None else self._usage.to(counts.device) + counts
         recent = rows if self._recent is None else torch.cat([self._recent.to(rows.device), rows])
-        self._recent = recent[-self.recent_rows:]
+        self._recent = recent[-self.recent_rows :]
 
     @torch.no_grad()
-    def restart_dead_codes(self, z_rows: torch.Tensor | None = None, usage: torch.Tensor | None = None,
-                           threshold: float = 0.0, generator: torch.Generator | None = None) -> int:
+    def restart_dead_codes(
+        self,
+        z_rows: torch.Tensor | None = None,
+        usage: torch.Tensor | None = None,
+        threshold: float = 0.0,
+        generator: torch.Generator | None = None,
+    ) -> int:
         """Re-seed codes whose usage <= threshold with random pre-VQ rows; returns how many were reset.
 
         z_rows: [M, d] (or [..., m*d]) pre-VQ vectors; usage: [K] counts. Either defaults to what
@@ -82,8 +87,12 @@ class VectorQuantizer(nn.Module):
             return 0
         rows = z_rows.detach().reshape(-1, self.code_dim).to(weight)
         if rows.shape[0]:
-            pick = torch.randint(rows.shape[0], (dead.numel(),), generator=generator,
-                                 device=generator.device if generator is not None else "cpu")
+            pick = torch.randint(
+                rows.shape[0],
+                (dead.numel(),),
+                generator=generator,
+                device=generator.device if generator is not None else "cpu",
+            )
             weight[dead] = rows[pick.to(rows.device)]
         if distributed:
             dist.broadcast(weight, src=0)

@@ -15,6 +15,7 @@ chunks follow this plan; `idm_window_plan` + `assemble_transitions` make that me
 
 All windows of one plan have the same length L = min(T, d_t).
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -26,8 +27,9 @@ from ..idm_windows import IdmWindow, idm_window_plan
 __all__ = ["IdmWindow", "assemble_transitions", "idm_window_plan"]
 
 
-def assemble_transitions(plan: Sequence[IdmWindow], window_outputs: Sequence[torch.Tensor] | torch.Tensor,
-                         dim: int = 0) -> torch.Tensor:
+def assemble_transitions(
+    plan: Sequence[IdmWindow], window_outputs: Sequence[torch.Tensor] | torch.Tensor, dim: int = 0
+) -> torch.Tensor:
     """Per-window outputs (each with length-1 transitions along `dim`) -> the segment's [T-1, ...].
 
     `window_outputs[i]` belongs to `plan[i]`; pass a stacked [W, L-1, ...] tensor or a sequence.

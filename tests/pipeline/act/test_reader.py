@@ -1,5 +1,6 @@
 """ACT readers checked element by element against the tables they read, on a local root and on the
 loopback S3 server."""
+
 from __future__ import annotations
 
 import json
@@ -23,8 +24,15 @@ def make_env(root: str) -> dict:
     w = F.make_world(root)
     cb = F.make_codebook(seed=1)
     rows = F.label_world(w, "v1", codebook=cb)
-    mix = F.build_mixture(root, "mix", [dict(dataset_id="bridge", weight=2), dict(dataset_id="jaco_play", weight=1),
-                                        dict(dataset_id="demo_ego", weight=1)])
+    mix = F.build_mixture(
+        root,
+        "mix",
+        [
+            dict(dataset_id="bridge", weight=2),
+            dict(dataset_id="jaco_play", weight=1),
+            dict(dataset_id="demo_ego", weight=1),
+        ],
+    )
     stats = json.loads(storage.read_text(storage.join(mix, "stats.json")))["datasets"]
     ds = ActDataset.pretrain(root, "mix", "v1")
     return dict(root=root, world=w, cb=cb, rows=rows, stats=stats, ds=ds)
@@ -76,8 +84,8 @@ def check_sample(s: dict, env: dict, cfg: ActConfig | None = None, stats: dict |
     Ds, Da = dims
     if spec.state_dim:
         want = _norm(F.state_for(k, spec.lengths[k], spec.state_dim)[t], st["state"])
-        np.testing.assert_allclose(s["state"][:spec.state_dim].numpy(), want, rtol=1e-5, atol=1e-5)
-    assert s["state"].shape == (Ds,) and not s["state"][spec.state_dim:].any()
+        np.testing.assert_allclose(s["state"][: spec.state_dim].numpy(), want, rtol=1e-5, atol=1e-5)
+    assert s["state"].shape == (Ds,) and not s["state"][spec.state_dim :].any()
     assert s["state_mask"].tolist() == [i < spec.state_dim for i in range(Ds)]
     assert s["actions"].shape == (cfg.chunk, Da)
     acts = F.action_for(k, spec.lengths[k], spec.action_dim) if spec.action_dim else None
@@ -85,9 +93,10 @@ def check_sample(s: dict, env: dict, cfg: ActConfig | None = None, stats: dict |
         inside = spec.action_dim > 0 and t + i < b
         assert s["action_mask"][i].tolist() == [inside and d < spec.action_dim for d in range(Da)], (ds, t, i)
         if inside:
-            np.testing.assert_allclose(s["actions"][i, :spec.action_dim].numpy(), _norm(acts[t + i], st["action"]),
-                                       rtol=1e-5, atol=1e-5)
-        assert not s["actions"][i, spec.action_dim if inside else 0:].any()
+            np.testing.assert_allclose(
+                s["actions"][i, : spec.action_dim].numpy(), _norm(acts[t + i], st["action"]), rtol=1e-5, atol=1e-5
+            )
+        assert not s["actions"][i, spec.action_dim if inside else 0 :].any()
     idx = reg.get(ds).index
     for j in range(cfg.n_latents):
         tj = t + j * K
@@ -125,7 +134,7 @@ def test_human_video_has_latents_but_no_actions(env):
     for i in range(a, b):
         s = ds[i]
         assert s["dataset_id"] == "demo_ego" and not s["action_mask"].any() and not s["state_mask"].any()
-        assert s["latent_mask"][0]                                  # every human sample has z_t
+        assert s["latent_mask"][0]  # every human sample has z_t
 
 
 def test_mixture_sampler_follows_the_shares_and_is_seeded(env):
@@ -136,12 +145,12 @@ def test_mixture_sampler_follows_the_shares_and_is_seeded(env):
     freq = {d: np.mean([a <= i < b for i in idx]) for d, (a, b) in spans.items()}
     for d, share in SHARES.items():
         assert abs(freq[d] - share) < 0.03, freq
-    assert list(MixtureSampler(ds, 50, seed=3)) == list(MixtureSampler(ds, 50, seed=3))     # seeded
+    assert list(MixtureSampler(ds, 50, seed=3)) == list(MixtureSampler(ds, 50, seed=3))  # seeded
     assert list(MixtureSampler(ds, 50, seed=3)) != list(MixtureSampler(ds, 50, seed=4))
     s1 = MixtureSampler(ds, num_samples=50, seed=3)
-    e0, e1 = list(s1), list(s1)                   # successive epochs differ ...
+    e0, e1 = list(s1), list(s1)  # successive epochs differ ...
     s1.set_epoch(0)
-    assert e0 != e1 and list(s1) == e0            # ... and set_epoch replays one
+    assert e0 != e1 and list(s1) == e0  # ... and set_epoch replays one
 
 
 def test_dataloader_two_workers(env):
@@ -159,8 +168,9 @@ def test_dataloader_two_workers(env):
             got.append((batch["episode_id"][j], int(batch["t"][j])))
             check_sample({k: (v[j] if not isinstance(v, list) else v[j]) for k, v in batch.items()}, env)
     assert got == [(ds.index.episodes[ds.index.sample(i)[0]]["episode_id"], ds.index.sample(i)[1]) for i in want]
-    it = torch.utils.data.DataLoader(ActIterable(ds, seed=0, samples_per_worker=5), batch_size=5, num_workers=2,
-                                     timeout=120)
+    it = torch.utils.data.DataLoader(
+        ActIterable(ds, seed=0, samples_per_worker=5), batch_size=5, num_workers=2, timeout=120
+    )
     batches = list(it)
     assert len(batches) == 2 and all(len(b["t"]) == 5 for b in batches)
 
@@ -179,10 +189,10 @@ def test_finetune_uses_its_own_statistics(env):
     root, w = env["root"], env["world"]
     ft = ActDataset.finetune(root, "jaco_play", "v1", val_ratio=0.0)
     assert [d.dataset_id for d in ft.index.datasets] == ["jaco_play"] and len(ft) == 25
-    assert ft.index.max_state_dim == 4 and ft.index.max_action_dim == 3 and ft.size is None     # native frames
+    assert ft.index.max_state_dim == 4 and ft.index.max_action_dim == 3 and ft.size is None  # native frames
     spec = w.specs["jaco_play"]
     steps = [(F.state_for(k, n, 4), F.action_for(k, n, 3)) for k, n in enumerate(spec.lengths)]
-    st = np.concatenate([s for s, _ in steps]).astype(np.float64)        # both episodes fully kept, all train
+    st = np.concatenate([s for s, _ in steps]).astype(np.float64)  # both episodes fully kept, all train
     ac = np.concatenate([a for _, a in steps]).astype(np.float64)
     stats = ft.index.datasets[0].stats
     np.testing.assert_allclose(stats["state"]["mean"], st.mean(0), rtol=1e-9)
@@ -206,7 +216,7 @@ def test_split_by_episode(env):
     va = ActDataset.finetune(root, "bridge", "v1", val_ratio=0.5, seed=2, split="val")
     e_tr = {e["episode_id"] for e in tr.index.episodes}
     e_va = {e["episode_id"] for e in va.index.episodes}
-    assert not e_tr & e_va and e_tr | e_va == set(env["world"].ids["bridge"][:3])        # ep 3 has no kept segment
+    assert not e_tr & e_va and e_tr | e_va == set(env["world"].ids["bridge"][:3])  # ep 3 has no kept segment
     assert len(tr) + len(va) == 29
 
 

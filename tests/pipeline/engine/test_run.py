@@ -1,4 +1,5 @@
 """The work-unit engine: skip what matches, redo what does not, commit marker-last, fail loudly."""
+
 from __future__ import annotations
 
 import json
@@ -36,8 +37,11 @@ class Work:
         part = storage.join(self.root, "table", f"part-{unit.id}.json")
         storage.write_text(part, json.dumps(dict(key=unit.key, fp=unit.fingerprint)))
         bad = unit.key.startswith("bad")
-        return UnitOutcome(files={"table": [part]}, counts=Counts(read=1, written=int(not bad), quarantined=int(bad)),
-                           items=unit.payload["n"])
+        return UnitOutcome(
+            files={"table": [part]},
+            counts=Counts(read=1, written=int(not bad), quarantined=int(bad)),
+            items=unit.payload["n"],
+        )
 
 
 @pytest.fixture(params=["local", "s3"])
@@ -53,8 +57,9 @@ def test_runs_skips_redoes_and_reconciles(root):
     assert first.counts == Counts(read=3, written=2, quarantined=1)
     again = run_units(_units(["a", "b", "bad1"]), work, ledger, InProcess(), description="t", quiet=True)
     assert again.ran == [] and len(again.skipped) == 3 and again.counts == first.counts
-    changed = run_units(_units(["a", "b"], "v2") + _units(["bad1"]), work, ledger, InProcess(), description="t",
-                        quiet=True)
+    changed = run_units(
+        _units(["a", "b"], "v2") + _units(["bad1"]), work, ledger, InProcess(), description="t", quiet=True
+    )
     assert len(changed.ran) == 2
     files = ledger.files("table")
     assert len(files) == 3 and all(storage.exists(f) for f in files)
@@ -64,7 +69,7 @@ def test_a_unit_without_marker_is_invisible_and_redone(root):
     ledger = UnitLedger(storage.join(root, "_units"))
     run_units(_units(["a", "b"]), Work(root), ledger, InProcess(), description="t", quiet=True)
     b = _units(["b"])[0]
-    ledger.begin(b)      # what a kill after begin / before publish leaves: files there, no marker
+    ledger.begin(b)  # what a kill after begin / before publish leaves: files there, no marker
     assert storage.exists(storage.join(root, "table", f"part-{b.id}.json"))
     assert [storage.basename(f) for f in ledger.files("table")] == [f"part-{_units(['a'])[0].id}.json"]
     rerun = run_units(_units(["a", "b"]), Work(root), ledger, InProcess(), description="t", quiet=True)
@@ -93,8 +98,7 @@ def test_counts_that_do_not_add_up_are_a_bug(tmp_path):
         return UnitOutcome(counts=Counts(read=2, written=1))
 
     with pytest.raises(UnitFailed, match="do not reconcile"):
-        run_units(_units(["a"]), wrong, UnitLedger(str(tmp_path / "_units")), InProcess(), description="t",
-                  quiet=True)
+        run_units(_units(["a"]), wrong, UnitLedger(str(tmp_path / "_units")), InProcess(), description="t", quiet=True)
     with pytest.raises(ReconcileError):
         Counts(read=1).check("x")
 
@@ -105,8 +109,9 @@ def test_ray_tasks_on_s3(ray_cluster, s3_root):
     r = run_units(_units(keys), Work(s3_root), ledger, RayTasks(num_cpus=0.5), description="t", quiet=True)
     assert r.counts == Counts(read=7, written=6, quarantined=1) and r.items_run == sum(len(k) for k in keys)
     with pytest.raises(UnitFailed, match="boom in k3"):
-        run_units(_units(keys, "v2"), Work(s3_root, fail_on="k3"), ledger, RayTasks(num_cpus=0.5), description="t",
-                  quiet=True)
+        run_units(
+            _units(keys, "v2"), Work(s3_root, fail_on="k3"), ledger, RayTasks(num_cpus=0.5), description="t", quiet=True
+        )
 
 
 def test_prune_keeps_files_that_a_kept_unit_also_lists(tmp_path):

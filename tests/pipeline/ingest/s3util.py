@@ -1,4 +1,5 @@
 """Helpers for ingest tests on the loopback S3 server: upload a local fixture folder, compare two ingests."""
+
 from __future__ import annotations
 
 import json

@@ -1,4 +1,5 @@
 """AgiBot World raw reader: round trips against the fixture's truth, and one test per bad input."""
+
 from __future__ import annotations
 
 import json
@@ -61,14 +62,14 @@ def test_round_trip(dataset):
         for cam, ref in ep.videos.items():
             assert ref.uri == os.path.realpath(fx.video_path(root, ep.source_key, cam))
             assert ref.start_s == 0.0 and ref.end_s is None
-        check_episode(ep)                       # what the store writer enforces
-        json.loads(json.dumps(ep.extra))        # extra is plain JSON
+        check_episode(ep)  # what the store writer enforces
+        json.loads(json.dumps(ep.extra))  # extra is plain JSON
 
 
 def test_reader_pickles(dataset):
     root, truth = dataset
     reader = AgibotReader(_spec())
-    units = reader.list_units(str(root))        # fills the task_info cache
+    units = reader.list_units(str(root))  # fills the task_info cache
     clone = pickle.loads(pickle.dumps(reader))
     np.testing.assert_array_equal(_read_one(clone, units[0]).states, truth["327/648642"].state)
 
@@ -78,7 +79,7 @@ def test_fill_from_state_at_non_indexed_frames(dataset):
     ep = _read_one(AgibotReader(_spec()), f"{root}#327/648642")
     raw = truth["327/648642"].raw
     commanded = set(raw["action/effector/index"].tolist())
-    for i in range(ep.num_steps):   # action column 9 = left gripper (canonical 1 = open)
+    for i in range(ep.num_steps):  # action column 9 = left gripper (canonical 1 = open)
         if i in commanded:
             src = raw["action/effector/position"][sorted(commanded).index(i), 0]
         else:
@@ -90,7 +91,7 @@ def test_empty_end_index_falls_back_to_joint_index(tmp_path):
     truth = fx.write_agibot(tmp_path, episodes={327: [9]}, cameras=("head_color",), num_steps=10)
     raw = truth["327/9"].raw
     idx = np.arange(0, 10, 2)
-    with h5py.File(fx.h5_path(tmp_path, "327/9"), "a") as f:   # end commands only at even frames, its index lost
+    with h5py.File(fx.h5_path(tmp_path, "327/9"), "a") as f:  # end commands only at even frames, its index lost
         del f["action/end/position"], f["action/joint/index"]
         f["action/end/position"] = raw["action/end/position"][idx]
         f["action/joint/index"] = idx
@@ -114,18 +115,29 @@ def test_video_frames_decode_to_fixture(dataset):
 def test_misspelled_label_info_and_quaternion_layout(tmp_path):
     truth = fx.write_agibot(tmp_path, episodes={410: [1]}, cameras=("head_color",), misspell_label=True)
     t = truth["410/1"]
-    reader = AgibotReader(_spec({"state": ["state/end/position", {"key": "state/end/orientation", "kind": "quat_xyzw"},
-                                          "state/joint/position[7:14]"],
-                                 "action": ["action/joint/position"]}, cameras=["head_color"]))
+    reader = AgibotReader(
+        _spec(
+            {
+                "state": [
+                    "state/end/position",
+                    {"key": "state/end/orientation", "kind": "quat_xyzw"},
+                    "state/joint/position[7:14]",
+                ],
+                "action": ["action/joint/position"],
+            },
+            cameras=["head_color"],
+        )
+    )
     ep = _read_one(reader, reader.list_units(str(tmp_path))[0])
     assert ep.extra["segments"] == t.segments and ep.language == t.language
     q = t.raw["state/end/orientation"].astype(np.float64)
     euler = Rotation.from_quat(q.reshape(-1, 4)).as_euler("xyz").reshape(len(q), 6)
-    want = np.concatenate([t.raw["state/end/position"].reshape(len(q), 6), euler,
-                           t.raw["state/joint/position"][:, 7:]], 1)
+    want = np.concatenate(
+        [t.raw["state/end/position"].reshape(len(q), 6), euler, t.raw["state/joint/position"][:, 7:]], 1
+    )
     np.testing.assert_allclose(ep.states, want, atol=1e-5)
     np.testing.assert_array_equal(ep.actions, t.raw["action/joint/position"])
-    yaw_06 = np.array([0.0, 0.0, np.sin(0.3), np.cos(0.3)])        # 0.6 rad about z
+    yaw_06 = np.array([0.0, 0.0, np.sin(0.3), np.cos(0.3)])  # 0.6 rad about z
     np.testing.assert_allclose(quat_xyzw_to_euler(yaw_06), [0, 0, 0.6], atol=1e-12)
 
 

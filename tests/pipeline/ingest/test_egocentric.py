@@ -1,4 +1,5 @@
 """Egocentric readers: each format round-trips (clips, captions, exact time ranges) and bad input is named."""
+
 from __future__ import annotations
 
 import json
@@ -19,8 +20,16 @@ FORMATS = ["ego4d", "epic_kitchens", "ssv2", "video_manifest"]
 
 
 def _spec(fmt: str, **reader) -> DatasetSpec:
-    return DatasetSpec(dataset_id=f"t_{fmt}", index=990, kind="human", source_format=fmt, control_hz=30,
-                       embodiment="human", cameras=["ego"], reader=reader)
+    return DatasetSpec(
+        dataset_id=f"t_{fmt}",
+        index=990,
+        kind="human",
+        source_format=fmt,
+        control_hz=30,
+        embodiment="human",
+        cameras=["ego"],
+        reader=reader,
+    )
 
 
 def _read(fmt: str, root: str, **opts):
@@ -36,10 +45,12 @@ def _bad(items) -> list[BadInput]:
 @pytest.fixture(scope="module")
 def datasets(tmp_path_factory):
     base = tmp_path_factory.mktemp("ego")
-    out = {fmt: write_egocentric_dataset(str(base / fmt), fmt, num_videos=2, clips_per_video=3, seed=7)
-           for fmt in FORMATS}
-    out["jsonl"] = write_egocentric_dataset(str(base / "jsonl"), "video_manifest", 1, 2, seed=8,
-                                            manifest_format="jsonl")
+    out = {
+        fmt: write_egocentric_dataset(str(base / fmt), fmt, num_videos=2, clips_per_video=3, seed=7) for fmt in FORMATS
+    }
+    out["jsonl"] = write_egocentric_dataset(
+        str(base / "jsonl"), "video_manifest", 1, 2, seed=8, manifest_format="jsonl"
+    )
     return out
 
 
@@ -66,10 +77,10 @@ def test_format_round_trip(datasets, fmt):
     for c in ds.clips:
         e = got[f"{c.video}#{c.clip_id}"]
         ref = e.videos["ego"]
-        assert (ref.start_s, ref.end_s) == (c.start_s, c.end_s)            # exact, as annotated
+        assert (ref.start_s, ref.end_s) == (c.start_s, c.end_s)  # exact, as annotated
         assert ref.uri == os.path.join(os.path.realpath(ds.root), c.video)
         assert e.language == c.caption and e.states is None and e.actions is None
-        assert e.fps == ds.fps and e.fps != 30                              # probed, not the registry's
+        assert e.fps == ds.fps and e.fps != 30  # probed, not the registry's
         a, b = video.clip_range(grid, c.start_s, c.end_s)
         assert len(e.timestamps) == b - a == e.extra["num_frames"] > 0
         np.testing.assert_allclose(e.timestamps, grid[a:b] - grid[a], atol=1e-3)  # WebM: 1 ms time base
@@ -77,7 +88,7 @@ def test_format_round_trip(datasets, fmt):
         json.dumps(e.extra)
         for k, v in c.extra.items():
             assert e.extra[k] == v
-    e = eps[0]                                                              # frame i of the episode = clip frame i
+    e = eps[0]  # frame i of the episode = clip frame i
     out = video.read_frames(e.videos["ego"].uri, start_s=e.videos["ego"].start_s, end_s=e.videos["ego"].end_s)
     assert len(out.frames) == len(e.timestamps)
 
@@ -96,15 +107,17 @@ def test_ego4d_options(datasets, tmp_path):
     doc = json.loads((root / "annotations" / "narration.json").read_text())
     uid = sorted(doc)[0]
     narr = doc[uid]["narration_pass_1"]["narrations"]
-    narr[0].update(clip_start=0.3, clip_end=1.7)                            # EgoClip style
-    narr[1].update(timestamp_sec=2.9)                                       # window clamps to the video end
-    narr[2].update(timestamp_sec=7.5)                                       # after the end
+    narr[0].update(clip_start=0.3, clip_end=1.7)  # EgoClip style
+    narr[1].update(timestamp_sec=2.9)  # window clamps to the video end
+    narr[2].update(timestamp_sec=7.5)  # after the end
     (root / "annotations" / "narration.json").write_text(json.dumps(doc))
     _, eps = _read("ego4d", str(root))
     by = {e.source_key: e for e in eps if not isinstance(e, BadInput)}
     key = f"full_scale/{uid}.mp4#narration_pass_1/"
-    assert (by[key + narr[0]["annotation_uid"]].videos["ego"].start_s,
-            by[key + narr[0]["annotation_uid"]].videos["ego"].end_s) == (0.3, 1.7)
+    assert (
+        by[key + narr[0]["annotation_uid"]].videos["ego"].start_s,
+        by[key + narr[0]["annotation_uid"]].videos["ego"].end_s,
+    ) == (0.3, 1.7)
     assert by[key + narr[1]["annotation_uid"]].videos["ego"].end_s == pytest.approx(3.0)
     [bad] = _bad(eps)
     assert bad.reason == "bad_range" and bad.episode == key + narr[2]["annotation_uid"] and uid in bad.message
@@ -125,8 +138,15 @@ def _write_rows(root, lines: list[str]) -> None:
     (root / "manifest.csv").write_text("\n".join(lines) + "\n")
 
 
-@pytest.mark.parametrize("kind,reason", [("missing", "missing_file"), ("zero", "zero_byte"),
-                                         ("truncate", "undecodable_video"), ("garbage", "undecodable_video")])
+@pytest.mark.parametrize(
+    "kind,reason",
+    [
+        ("missing", "missing_file"),
+        ("zero", "zero_byte"),
+        ("truncate", "undecodable_video"),
+        ("garbage", "undecodable_video"),
+    ],
+)
 def test_bad_video_fails_each_of_its_clips(manifest_ds, kind, reason):
     target = manifest_ds / "videos" / "vid_000.mp4"
     if kind == "missing":
@@ -142,17 +162,21 @@ def test_bad_video_fails_each_of_its_clips(manifest_ds, kind, reason):
 
 def test_bad_rows_fail_only_themselves(manifest_ds):
     lines = _rows(manifest_ds)
-    lines[1] = "videos/vid_000.mp4,1.0,9.5,runs past the end"                  # bad_range
-    lines[2] = "videos/vid_000.mp4,3.5,,starts after the end"                 # bad_range
-    lines[3] = "videos/vid_000.mp4,2.0,1.0,inverted"                          # non_monotonic_time
-    lines[4] = "videos/vid_001.mp4,1.01,1.05,between two frames"              # bad_range: no frame
-    lines[5] = "videos/vid_001.mp4,abc,1.0,not a number"                      # bad_value
+    lines[1] = "videos/vid_000.mp4,1.0,9.5,runs past the end"  # bad_range
+    lines[2] = "videos/vid_000.mp4,3.5,,starts after the end"  # bad_range
+    lines[3] = "videos/vid_000.mp4,2.0,1.0,inverted"  # non_monotonic_time
+    lines[4] = "videos/vid_001.mp4,1.01,1.05,between two frames"  # bad_range: no frame
+    lines[5] = "videos/vid_001.mp4,abc,1.0,not a number"  # bad_value
     _write_rows(manifest_ds, lines)
     _, items = _read("video_manifest", str(manifest_ds))
     reasons = {b.episode: b.reason for b in _bad(items)}
-    assert reasons == {"videos/vid_000.mp4#0": "bad_range", "videos/vid_000.mp4#1": "bad_range",
-                       "videos/vid_000.mp4#2": "non_monotonic_time", "videos/vid_001.mp4#0": "bad_range",
-                       "videos/vid_001.mp4#1": "bad_value"}
+    assert reasons == {
+        "videos/vid_000.mp4#0": "bad_range",
+        "videos/vid_000.mp4#1": "bad_range",
+        "videos/vid_000.mp4#2": "non_monotonic_time",
+        "videos/vid_001.mp4#0": "bad_range",
+        "videos/vid_001.mp4#1": "bad_value",
+    }
     assert len(items) - len(reasons) == 1
     assert all("vid_00" in b.message or "manifest.csv" in b.message for b in _bad(items))
 
@@ -160,7 +184,7 @@ def test_bad_rows_fail_only_themselves(manifest_ds):
 def test_invalid_utf8_fails_the_row_and_names_the_byte_offset(manifest_ds, datasets, tmp_path):
     path = manifest_ds / "manifest.csv"
     data = path.read_bytes()
-    cut = data.index(b"the person", data.index(b"\n") + 1)                   # first data row's caption
+    cut = data.index(b"the person", data.index(b"\n") + 1)  # first data row's caption
     path.write_bytes(data[:cut] + b"caf\xe9 " + data[cut:])
     _, items = _read("video_manifest", str(manifest_ds))
     [bad] = _bad(items)
@@ -218,7 +242,7 @@ def test_manifest_level_problems_raise_from_list_units(manifest_ds, datasets, tm
     csv_path = root / "EPIC_100_train.csv"
     lines = csv_path.read_text().splitlines()
     cells = lines[1].split(",")
-    cells[4], cells[5] = cells[5], cells[4]                                   # stop before start
+    cells[4], cells[5] = cells[5], cells[4]  # stop before start
     lines[1] = ",".join(cells)
     csv_path.write_text("\n".join(lines) + "\n")
     _, items = _read("epic_kitchens", str(root))
@@ -230,7 +254,7 @@ def test_layout_variants_and_jsonl_rows(datasets, tmp_path):
     root = tmp_path / "epic"
     shutil.copytree(datasets["epic_kitchens"].root, root)
     first = root / datasets["epic_kitchens"].videos[0]
-    first.rename(first.with_suffix(".mp4"))                                  # lower-case extension is found
+    first.rename(first.with_suffix(".mp4"))  # lower-case extension is found
     _, items = _read("epic_kitchens", str(root))
     assert not _bad(items) and any(e.videos["ego"].uri.endswith("P01_01.mp4") for e in items)
     _, items = _read("ssv2", datasets["ssv2"].root, labels="something-something-v2-labels.json")
@@ -245,4 +269,4 @@ def test_layout_variants_and_jsonl_rows(datasets, tmp_path):
     _, items = _read("video_manifest", str(jl))
     bad = sorted(_bad(items), key=lambda b: b.reason)
     assert [b.reason for b in bad] == ["bad_encoding", "bad_value"]
-    assert f"byte offset {lines[0].index(bytes([0xe9]))}" in bad[0].message and "line 2" in bad[1].message
+    assert f"byte offset {lines[0].index(bytes([0xE9]))}" in bad[0].message and "line 2" in bad[1].message

@@ -1,4 +1,5 @@
 """LeRobot v3.0 / v2.1 reader: round trips (incl. clips inside concatenated v3 mp4s) and bad inputs."""
+
 from __future__ import annotations
 
 import json
@@ -59,7 +60,7 @@ def test_round_trip(dataset):
 def test_v3_clips_decode_to_their_episode(dataset):
     root, truth, version = dataset
     reader = LerobotReader(_spec())
-    t = truth[1]                                  # second episode of file-000: from_timestamp > 0
+    t = truth[1]  # second episode of file-000: from_timestamp > 0
     (ep,) = list(reader.read_unit(f"{root}#1"))
     ref = ep.videos["wrist"]
     assert ref.start_s > 0
@@ -81,13 +82,13 @@ def test_image_features_become_frames(tmp_path):
     truth = fx.write_lerobot_v21(tmp_path, lengths=(5,), cameras=("top",), image_cameras=("wrist",))
     (ep,) = list(LerobotReader(_spec()).read_unit(f"{tmp_path}#0"))
     assert list(ep.videos) == ["top"] and list(ep.frames) == ["wrist"]
-    np.testing.assert_array_equal(ep.frames["wrist"], truth[0].frames["wrist"])   # PNG is lossless
+    np.testing.assert_array_equal(ep.frames["wrist"], truth[0].frames["wrist"])  # PNG is lossless
 
 
 def test_reader_pickles(dataset):
     root, truth, _ = dataset
     reader = LerobotReader(_spec())
-    reader.list_units(str(root))                    # fills the metadata cache
+    reader.list_units(str(root))  # fills the metadata cache
     clone = pickle.loads(pickle.dumps(reader))
     (ep,) = list(clone.read_unit(f"{root}#2"))
     np.testing.assert_array_equal(ep.actions, truth[2].action)
@@ -100,6 +101,7 @@ def test_options_are_validated():
 
 
 # --- bad inputs ---------------------------------------------------------------------------------------
+
 
 def _bad(root, episode: int) -> BadInput:
     with pytest.raises(BadInput) as exc:
@@ -120,7 +122,7 @@ def test_v21_video_shorter_than_data(tmp_path):
 
 def test_v3_clip_length_mismatch(tmp_path):
     fx.write_lerobot_v3(tmp_path, lengths=(6, 7, 5), cameras=("top",))
-    fx.stretch_episode_v3(tmp_path, 0, "top", extra_s=0.3)    # 9 frames of clip for 6 rows
+    fx.stretch_episode_v3(tmp_path, 0, "top", extra_s=0.3)  # 9 frames of clip for 6 rows
     err = _bad(tmp_path, 0)
     assert err.reason == "length_mismatch" and "clip has 9 frames" in err.message
 

@@ -1,4 +1,5 @@
 """ROS 2 MCAP reader: alignment onto the control grid checked against an independent computation."""
+
 from __future__ import annotations
 
 import json
@@ -53,8 +54,12 @@ def _one(reader, path):
 def test_round_trip_header_stamps_two_cameras_and_command(tmp_path):
     truth = fx.write_mcap(tmp_path / "run" / "ep0.mcap", seed=1, command_hz=25.0, wrist_encoding="rgb8")
     cams = {"camera": fx.CAMERA_TOPIC, "wrist": fx.WRIST_TOPIC}
-    reader = McapReader(_spec({"cameras": cams, "joint_state_topic": fx.JOINT_TOPIC, "action_topic": fx.COMMAND_TOPIC},
-                              cameras=["camera", "wrist"]))
+    reader = McapReader(
+        _spec(
+            {"cameras": cams, "joint_state_topic": fx.JOINT_TOPIC, "action_topic": fx.COMMAND_TOPIC},
+            cameras=["camera", "wrist"],
+        )
+    )
     assert reader.format == "mcap"
     ep = _one(reader, tmp_path)
     assert ep.source_key == "run/ep0.mcap" and ep.language == truth.language and ep.control_hz is None
@@ -70,8 +75,8 @@ def test_round_trip_header_stamps_two_cameras_and_command(tmp_path):
     cam = [_previous(s[fx.CAMERA_TOPIC].stamps_ns, g) for g in grid]
     wr = [_previous(s[fx.WRIST_TOPIC].stamps_ns, g) for g in grid]
     assert ep.frames["camera"].shape == (len(grid), 64, 64, 3) and ep.frames["camera"].dtype == np.uint8
-    assert np.abs(ep.frames["camera"].astype(int) - s[fx.CAMERA_TOPIC].frames[cam]).mean() < 2.0   # JPEG
-    np.testing.assert_array_equal(ep.frames["wrist"], s[fx.WRIST_TOPIC].frames[wr])                # raw rgb8
+    assert np.abs(ep.frames["camera"].astype(int) - s[fx.CAMERA_TOPIC].frames[cam]).mean() < 2.0  # JPEG
+    np.testing.assert_array_equal(ep.frames["wrist"], s[fx.WRIST_TOPIC].frames[wr])  # raw rgb8
     assert ep.extra["action"] == "command" and ep.extra["joint_names"] == list(fx.JOINTS)
     check_episode(ep)
     json.loads(json.dumps(ep.extra))
@@ -79,7 +84,7 @@ def test_round_trip_header_stamps_two_cameras_and_command(tmp_path):
 
 def test_log_time_inferred_rate_and_delta_action(tmp_path):
     truth = fx.write_mcap(tmp_path / "a.mcap", seed=2, wrist_hz=None, jitter_ms=3.0)
-    reader = McapReader(_spec({"time_source": "log_time", "control_hz": "infer"}))   # auto camera + joint topics
+    reader = McapReader(_spec({"time_source": "log_time", "control_hz": "infer"}))  # auto camera + joint topics
     ep = _one(reader, tmp_path / "a.mcap")
     assert ep.control_hz == 10.0
     s = truth.streams
@@ -114,6 +119,7 @@ def test_options_are_validated():
 
 # --- bad inputs ---------------------------------------------------------------------------------------
 
+
 def _bad(path, reader_opts=None) -> BadInput:
     reader = McapReader(_spec(reader_opts))
     with pytest.raises(BadInput) as exc:
@@ -141,7 +147,7 @@ def test_missing_topic(tmp_path):
 
 
 def test_ambiguous_cameras_need_configuration(tmp_path):
-    fx.write_mcap(tmp_path / "two.mcap", duration_s=1.0)         # two image topics, one registry camera
+    fx.write_mcap(tmp_path / "two.mcap", duration_s=1.0)  # two image topics, one registry camera
     err = _bad(tmp_path / "two.mcap")
     assert err.reason == "missing_key" and "reader.cameras" in err.message
 

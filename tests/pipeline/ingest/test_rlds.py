@@ -5,6 +5,7 @@ shards, NaN, length mismatch, bad options).
 Expected canonical values are computed here from the raw values the fixture wrote (scipy for the
 quaternion -> Euler conversion), independently of ``pipeline.ingest.rlds_standardize``.
 """
+
 from __future__ import annotations
 
 import json
@@ -34,12 +35,22 @@ from pipeline.registry import DatasetSpec, load_registry
 REAL_BRIDGE = Path(__file__).resolve().parents[3].parent / "shared/data/rlds/bridge_dataset/1.0.0"
 if not REAL_BRIDGE.is_dir():
     REAL_BRIDGE = Path("/work/shared/data/rlds/bridge_dataset/1.0.0")
-NINE = ["fractal20220817_data", "kuka", "bridge", "bridge_dataset", "taco_play", "jaco_play", "berkeley_autolab_ur5",
-        "language_table", "stanford_hydra_dataset_converted_externally_to_rlds", "droid"]
+NINE = [
+    "fractal20220817_data",
+    "kuka",
+    "bridge",
+    "bridge_dataset",
+    "taco_play",
+    "jaco_play",
+    "berkeley_autolab_ur5",
+    "language_table",
+    "stanford_hydra_dataset_converted_externally_to_rlds",
+    "droid",
+]
 LENGTHS = [4, 6, 5, 3]
 SIZE = (16, 20)
 SPLITS = {"bridge_dataset": {"train": 3, "val": 1}}
-SHARDED = {"bridge_dataset": 2}           # episodes per shard -> train has 2 shards
+SHARDED = {"bridge_dataset": 2}  # episodes per shard -> train has 2 shards
 
 
 @pytest.fixture(scope="module")
@@ -50,9 +61,12 @@ def registry():
 @pytest.fixture(scope="module")
 def fixtures(tmp_path_factory):
     out = tmp_path_factory.mktemp("rlds")
-    return {ds: write_rlds(ds, out, 4, LENGTHS, image_size=SIZE, seed=7, split_sizes=SPLITS.get(ds),
-                           episodes_per_shard=SHARDED.get(ds))
-            for ds in NINE + ["demo_rlds"]}
+    return {
+        ds: write_rlds(
+            ds, out, 4, LENGTHS, image_size=SIZE, seed=7, split_sizes=SPLITS.get(ds), episodes_per_shard=SHARDED.get(ds)
+        )
+        for ds in NINE + ["demo_rlds"]
+    }
 
 
 def read_all(reader: RldsReader, source) -> list:
@@ -60,6 +74,7 @@ def read_all(reader: RldsReader, source) -> list:
 
 
 # --- independent expectations ----------------------------------------------------------------------
+
 
 def stack(steps, *path):
     vals = []
@@ -107,8 +122,8 @@ def expected(ds: str, ep: dict) -> dict:
     if ds in ("bridge", "bridge_dataset", "demo_rlds"):
         keep = keep[1:]
         steps = steps[1:]
-    o = lambda *p: stack(steps, "observation", *p)       # noqa: E731
-    a = lambda *p: stack(steps, "action", *p)            # noqa: E731
+    o = lambda *p: stack(steps, "observation", *p)  # noqa: E731
+    a = lambda *p: stack(steps, "action", *p)  # noqa: E731
     if ds in ("fractal20220817_data", "kuka"):
         pose = o("clip_function_input/base_pose_tool_reached" if ds == "kuka" else "base_pose_tool_reached")
         s = np.hstack([pose[:, :3], euler(pose[:, 3:7]), 1 - o("gripper_closed")])
@@ -151,6 +166,7 @@ def expected(ds: str, ep: dict) -> dict:
 
 # --- round trips -----------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("ds", NINE + ["demo_rlds"])
 def test_round_trip(ds, fixtures, registry):
     spec = registry.get(ds)
@@ -165,7 +181,7 @@ def test_round_trip(ds, fixtures, registry):
     got_by_split = {}
     for e in got:
         got_by_split.setdefault(e.split, []).append(e)
-    per_shard = SHARDED.get(ds, 10 ** 6)
+    per_shard = SHARDED.get(ds, 10**6)
     for split, i, raw in want:
         e = got_by_split[split][i]
         exp = expected(ds, raw)
@@ -181,7 +197,7 @@ def test_round_trip(ds, fixtures, registry):
         np.testing.assert_allclose(e.timestamps, (exp["keep"] - exp["keep"][0]) / spec.control_hz)
         assert e.is_terminal is True
         assert e.extra["rlds"]["raw_num_steps"] == len(raw["steps"])
-        json.dumps(e.extra)                                                  # JSON-serialisable metadata
+        json.dumps(e.extra)  # JSON-serialisable metadata
         assert e.extra["rlds"]["dropped_steps"] == len(raw["steps"]) - n
         assert list(e.frames) == spec.cameras
         png = ds == "stanford_hydra_dataset_converted_externally_to_rlds"
@@ -192,8 +208,8 @@ def test_round_trip(ds, fixtures, registry):
             if png:
                 assert diff.max() == 0
             else:
-                psnr = 10 * np.log10(255.0 ** 2 / max(np.mean(diff.astype(float) ** 2), 1e-9))
-                assert diff.mean() < 6.0 and psnr > 24.0, (cam, diff.mean(), psnr)   # JPEG of 16x20 frames
+                psnr = 10 * np.log10(255.0**2 / max(np.mean(diff.astype(float) ** 2), 1e-9))
+                assert diff.mean() < 6.0 and psnr > 24.0, (cam, diff.mean(), psnr)  # JPEG of 16x20 frames
     if ds in ("bridge_dataset", "demo_rlds", "stanford_hydra_dataset_converted_externally_to_rlds", "droid"):
         assert got[0].extra["file_path"].startswith(f"/fixtures/{ds}/")
     if ds == "language_table":
@@ -217,14 +233,17 @@ def test_bridge_gripper_and_drops_exercised(fixtures, registry):
 
 # --- the real Bridge sample ------------------------------------------------------------------------
 
+
 def test_real_bridge_sample_read_completely(registry):
     if not REAL_BRIDGE.is_dir():
         pytest.skip(f"real Bridge sample not found at {REAL_BRIDGE}")
     spec = registry.get("bridge_dataset")
     reader = RldsReader(spec)
-    units = reader.list_units(str(REAL_BRIDGE.parent))        # a parent holding exactly one version dir
-    assert [Path(u).name for u in units] == ["bridge_dataset-train.tfrecord-00000-of-00001",
-                                             "bridge_dataset-val.tfrecord-00000-of-00001"]
+    units = reader.list_units(str(REAL_BRIDGE.parent))  # a parent holding exactly one version dir
+    assert [Path(u).name for u in units] == [
+        "bridge_dataset-train.tfrecord-00000-of-00001",
+        "bridge_dataset-val.tfrecord-00000-of-00001",
+    ]
     eps = [e for u in units for e in reader.read_unit(u)]
     assert all(isinstance(e, RawEpisode) for e in eps), [e for e in eps if isinstance(e, BadInput)]
     assert len(eps) == 50 and sorted({e.split for e in eps}) == ["train", "val"]
@@ -232,7 +251,7 @@ def test_real_bridge_sample_read_completely(registry):
     raw_steps = sum(e.extra["rlds"]["raw_num_steps"] for e in eps)
     assert raw_steps == sum(e.num_steps + e.extra["rlds"]["dropped_steps"] for e in eps) == 500
     for e in eps:
-        assert e.extra["rlds"]["dropped_steps"] == 1                       # only the all-zero first step
+        assert e.extra["rlds"]["dropped_steps"] == 1  # only the all-zero first step
         assert e.states.shape == (e.num_steps, 7) and e.actions.shape == (e.num_steps, 7)
         for cam in spec.cameras:
             assert e.frames[cam].shape == (e.num_steps, 64, 64, 3) and e.frames[cam].dtype == np.uint8
@@ -281,7 +300,10 @@ def test_reads_without_tensorflow(mode, fixtures):
     sources = [(ds, str(v)) for ds, v in fixtures.items()]
     if REAL_BRIDGE.is_dir():
         sources.append(("bridge_dataset", str(REAL_BRIDGE)))
-    code = "import sys\n" + _HIDE_TF[mode] + textwrap.dedent(f"""
+    code = (
+        "import sys\n"
+        + _HIDE_TF[mode]
+        + textwrap.dedent(f"""
         from pipeline.ingest.rlds import RldsReader
         from pipeline.registry import load_registry
         reg, n = load_registry(), 0
@@ -295,13 +317,20 @@ def test_reads_without_tensorflow(mode, fixtures):
         assert sys.modules.get("tensorflow") is None, "tensorflow got imported"
         print("episodes", n)
     """)
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                         cwd=Path(__file__).resolve().parents[3])
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=Path(__file__).resolve().parents[3],
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     assert int(res.stdout.split()[-1]) == 4 * len(fixtures) + (50 if REAL_BRIDGE.is_dir() else 0)
 
 
 # --- failure modes ---------------------------------------------------------------------------------
+
 
 def _copy_version_dir(src: Path, tmp_path: Path) -> Path:
     dst = tmp_path / src.parent.name / src.name
@@ -315,7 +344,7 @@ def test_corrupt_record_keeps_good_episodes(fixtures, registry, tmp_path):
     (shard,) = reader.list_units(str(vdir))
     offsets = record_offsets(shard)
     assert len(offsets) == 4
-    corrupt_tfrecord(shard, offsets[2][0] + 12 + offsets[2][1] // 2)      # a byte in record 2's data
+    corrupt_tfrecord(shard, offsets[2][0] + 12 + offsets[2][1] // 2)  # a byte in record 2's data
     items = list(reader.read_unit(shard))
     assert [type(i).__name__ for i in items] == ["RawEpisode", "RawEpisode", "BadInput", "BadInput"]
     bad, lost = items[2], items[3]
@@ -335,12 +364,12 @@ def test_truncated_shard(fixtures, registry, tmp_path):
     reader = RldsReader(registry.get("jaco_play"))
     (shard,) = reader.list_units(str(vdir))
     offsets = record_offsets(shard)
-    os.truncate(shard, offsets[3][0] + 40)                                   # mid-record
+    os.truncate(shard, offsets[3][0] + 40)  # mid-record
     items = list(reader.read_unit(shard))
     assert [type(i).__name__ for i in items] == ["RawEpisode"] * 3 + ["BadInput"]
     assert items[-1].reason == "corrupt_tfrecord" and "truncated" in items[-1].message
     assert f"byte offset {offsets[3][0]}" in items[-1].message
-    os.truncate(shard, offsets[3][0])                                        # on a record boundary
+    os.truncate(shard, offsets[3][0])  # on a record boundary
     items = list(reader.read_unit(shard))
     assert len(items) == 4 and items[-1].reason == "corrupt_tfrecord" and "3 of 4 episodes" in items[-1].message
 
@@ -349,13 +378,13 @@ def test_zero_byte_and_missing_shard(fixtures, registry, tmp_path):
     vdir = _copy_version_dir(fixtures["bridge_dataset"], tmp_path)
     reader = RldsReader(registry.get("bridge_dataset"))
     units = reader.list_units(str(vdir))
-    assert len(units) == 3                                                   # train 2 shards + val 1
+    assert len(units) == 3  # train 2 shards + val 1
     open(units[0], "wb").close()
     with pytest.raises(BadInput) as exc:
         list(reader.read_unit(units[0]))
     assert exc.value.reason == "zero_byte" and Path(units[0]).name in exc.value.message
     os.remove(units[1])
-    assert reader.list_units(str(vdir)) == units                             # still listed: dataset_info names it
+    assert reader.list_units(str(vdir)) == units  # still listed: dataset_info names it
     with pytest.raises(BadInput) as exc:
         list(reader.read_unit(units[1]))
     assert exc.value.reason == "missing_file" and Path(units[1]).name in exc.value.message
@@ -380,7 +409,7 @@ def test_nan_state_and_length_mismatch(fixtures, registry, tmp_path):
     (shard,) = reader.list_units(str(vdir))
 
     def nan_state(ex):
-        ex.features.feature["steps/observation/state"].float_list.value[27 + 1] = float("nan")   # step 1, y
+        ex.features.feature["steps/observation/state"].float_list.value[27 + 1] = float("nan")  # step 1, y
 
     def drop_frame(ex):
         del ex.features.feature["steps/observation/wrist_image"].bytes_list.value[-1]
@@ -403,19 +432,31 @@ def test_missing_camera_key_fails_the_unit(fixtures, registry):
 
 # --- options, listing, CRC -------------------------------------------------------------------------
 
+
 def _spec(reader: dict) -> DatasetSpec:
-    return DatasetSpec(dataset_id="my_rlds", index=999, kind="robot", source_format="rlds", control_hz=10,
-                       embodiment="x", cameras=["image"], reader=reader)
+    return DatasetSpec(
+        dataset_id="my_rlds",
+        index=999,
+        kind="robot",
+        source_format="rlds",
+        control_hz=10,
+        embodiment="x",
+        cameras=["image"],
+        reader=reader,
+    )
 
 
-@pytest.mark.parametrize("reader, field", [
-    ({"stat": []}, "my_rlds.reader.stat"),
-    ({"state": [{"key": "observation/state", "slice": [3, 1]}]}, "my_rlds.reader.state.0"),
-    ({"state": [{"key": "observation/x", "const": 1.0}]}, "my_rlds.reader.state.0"),
-    ({"language": "obs:foo"}, "my_rlds.reader"),
-    ({"action": [{"key": "action", "gripper": {"open_value": 1, "closed_value": 1}}]}, "my_rlds.reader.action"),
-    ({"image_keys": {"wrist": "wrist_image"}}, "my_rlds.reader.image_keys"),
-])
+@pytest.mark.parametrize(
+    "reader, field",
+    [
+        ({"stat": []}, "my_rlds.reader.stat"),
+        ({"state": [{"key": "observation/state", "slice": [3, 1]}]}, "my_rlds.reader.state.0"),
+        ({"state": [{"key": "observation/x", "const": 1.0}]}, "my_rlds.reader.state.0"),
+        ({"language": "obs:foo"}, "my_rlds.reader"),
+        ({"action": [{"key": "action", "gripper": {"open_value": 1, "closed_value": 1}}]}, "my_rlds.reader.action"),
+        ({"image_keys": {"wrist": "wrist_image"}}, "my_rlds.reader.image_keys"),
+    ],
+)
 def test_options_are_validated(reader, field):
     with pytest.raises(ConfigError) as exc:
         RldsReader(_spec(reader))
@@ -434,14 +475,16 @@ def test_list_units_source_forms(fixtures, registry, tmp_path):
     vdir = fixtures["bridge_dataset"]
     units = reader.list_units(str(vdir))
     assert reader.list_units(str(vdir.parent)) == units == reader.list_units(str(vdir.parent.parent / "bridge_dataset"))
-    assert [Path(u).name for u in units] == ["bridge_dataset-train.tfrecord-00000",
-                                             "bridge_dataset-train.tfrecord-00001",
-                                             "bridge_dataset-val.tfrecord-00000"]
+    assert [Path(u).name for u in units] == [
+        "bridge_dataset-train.tfrecord-00000",
+        "bridge_dataset-train.tfrecord-00001",
+        "bridge_dataset-val.tfrecord-00000",
+    ]
     with pytest.raises(ConfigError):
-        reader.list_units(str(vdir.parent.parent))                           # holds many version dirs
+        reader.list_units(str(vdir.parent.parent))  # holds many version dirs
     with pytest.raises(BadInput):
         reader.list_units(str(tmp_path / "nope"))
-    clone = pickle.loads(pickle.dumps(reader))                               # Ray ships readers to workers
+    clone = pickle.loads(pickle.dumps(reader))  # Ray ships readers to workers
     assert len(list(clone.read_unit(units[-1]))) == 1
 
 

@@ -5,6 +5,7 @@ the same files uploaded to S3 -> an S3 root, and (for formats whose videos are r
 local source -> S3 root, where the videos must be copied into the store. Episode and step rows must be
 equal up to where source and store live, and the frames must decode the same.
 """
+
 from __future__ import annotations
 
 import os
@@ -28,11 +29,19 @@ from pipeline.stages.ingest import IngestConfig, IngestStage
 from pipeline.store import EpisodeStore
 from tests.pipeline.ingest.s3util import episode_rows, step_rows, upload_tree
 
-DATASET = {"rlds": "demo_rlds", "mcap": "mcap_robot", "agibot": "agibot_world_beta", "lerobot_v21": "lerobot_dataset",
-           "lerobot_v30": "lerobot_dataset", "ego4d": "ego4d", "epic_kitchens": "epic_kitchens_100",
-           "ssv2": "something_something_v2", "video_manifest": "demo_ego"}
-ENCODED = ("rlds", "mcap")                    # image streams: encoded to MP4 under the root
-REFERENCED = tuple(f for f in DATASET if f not in ENCODED)   # existing videos: referenced in place
+DATASET = {
+    "rlds": "demo_rlds",
+    "mcap": "mcap_robot",
+    "agibot": "agibot_world_beta",
+    "lerobot_v21": "lerobot_dataset",
+    "lerobot_v30": "lerobot_dataset",
+    "ego4d": "ego4d",
+    "epic_kitchens": "epic_kitchens_100",
+    "ssv2": "something_something_v2",
+    "video_manifest": "demo_ego",
+}
+ENCODED = ("rlds", "mcap")  # image streams: encoded to MP4 under the root
+REFERENCED = tuple(f for f in DATASET if f not in ENCODED)  # existing videos: referenced in place
 _SOURCES: dict[str, str] = {}
 
 
@@ -48,7 +57,7 @@ def _write(fmt: str, base: Path) -> str:
     elif fmt == "lerobot_v21":
         write_lerobot_v21(base, seed=1, lengths=(5, 6), cameras=("top",), size=32)
     elif fmt == "lerobot_v30":
-        write_lerobot_v3(base, seed=1, lengths=(5, 6, 4), cameras=("top",), size=32)   # 2 of 3 share a file
+        write_lerobot_v3(base, seed=1, lengths=(5, 6, 4), cameras=("top",), size=32)  # 2 of 3 share a file
     else:
         write_egocentric_dataset(str(base), fmt, num_videos=1, clips_per_video=2, seed=3, size=(32, 48), seconds=2.5)
     return str(base)
@@ -61,8 +70,9 @@ def _source(fmt: str, tmp_path_factory) -> str:
 
 
 def _ingest(fmt: str, source: str, root: str):
-    config = IngestConfig(dataset=DATASET[fmt], source=source, root=root,
-                          format=fmt.split("_v")[0] if fmt.startswith("lerobot") else fmt)
+    config = IngestConfig(
+        dataset=DATASET[fmt], source=source, root=root, format=fmt.split("_v")[0] if fmt.startswith("lerobot") else fmt
+    )
     return IngestStage().run(config, RunContext(workdir=str(root), quiet=True))
 
 
@@ -92,12 +102,14 @@ def local_reference(tmp_path):
         r = _ingest(fmt, src, root)
         assert r.count_out > 0 and r.count_quarantined == 0, r.details
         return src, root
+
     return run
 
 
 @pytest.mark.parametrize("fmt", list(DATASET))
-def test_s3_source_and_s3_root_equal_a_local_ingest(fmt, local_reference, tmp_path_factory, s3_root, s3_server,
-                                                     ray_cluster):
+def test_s3_source_and_s3_root_equal_a_local_ingest(
+    fmt, local_reference, tmp_path_factory, s3_root, s3_server, ray_cluster
+):
     src, local_root = local_reference(fmt, tmp_path_factory)
     src_uri = upload_tree(src, f"{s3_root}/src")
     store = f"{s3_root}/store"
@@ -111,7 +123,7 @@ def test_s3_source_and_s3_root_equal_a_local_ingest(fmt, local_reference, tmp_pa
     assert got == want and want[0]
     uris = [v["uri"] for row in EpisodeStore(store).episodes(ds).to_pylist() for v in row["videos"]]
     assert uris and all(u.startswith(src_uri if fmt in REFERENCED else store) for u in uris)
-    assert not EpisodeStore(store).ledger(ds).files("media")      # a remote source is referenced in place
+    assert not EpisodeStore(store).ledger(ds).files("media")  # a remote source is referenced in place
     _assert_frames_equal(local_root, store, fmt)
     # A sanity bound (markers, parts, a HEAD or two and one GET per source file); that the count does not
     # grow with steps or frames is test_requests_per_unit_do_not_grow_with_steps.
@@ -119,8 +131,9 @@ def test_s3_source_and_s3_root_equal_a_local_ingest(fmt, local_reference, tmp_pa
 
 
 @pytest.mark.parametrize("fmt", ["agibot", "lerobot_v30", "ego4d", "rlds"])
-def test_local_source_into_s3_root_copies_referenced_videos(fmt, local_reference, tmp_path_factory, s3_root,
-                                                            ray_cluster):
+def test_local_source_into_s3_root_copies_referenced_videos(
+    fmt, local_reference, tmp_path_factory, s3_root, ray_cluster
+):
     src, local_root = local_reference(fmt, tmp_path_factory)
     store = f"{s3_root}/store"
     r = _ingest(fmt, src, store)
@@ -131,17 +144,17 @@ def test_local_source_into_s3_root_copies_referenced_videos(fmt, local_reference
     got = _rows(store, fmt, {media: "<SRC>", store: "<ROOT>", os.path.realpath(src): "<SRC>"})
     assert got == want
     uris = [v["uri"] for row in EpisodeStore(store).episodes(ds).to_pylist() for v in row["videos"]]
-    assert uris and all(u.startswith("s3://") for u in uris)     # nothing under an S3 root points at this disk
+    assert uris and all(u.startswith("s3://") for u in uris)  # nothing under an S3 root points at this disk
     copies = EpisodeStore(store).ledger(ds).files("media")
     if fmt in REFERENCED:
         assert sorted(set(uris)) == sorted(set(copies)) and all(u.startswith(media + "/") for u in uris)
-        for uri in copies:                                        # byte copies of the source files
-            rel = uri[len(media) + 1:]
+        for uri in copies:  # byte copies of the source files
+            rel = uri[len(media) + 1 :]
             assert Path(src, rel).stat().st_size == storage.size(uri)
     else:
-        assert not copies                                         # encoded streams are written to the store
+        assert not copies  # encoded streams are written to the store
     _assert_frames_equal(local_root, store, fmt)
-    again = _ingest(fmt, src, store)                              # idempotent: every unit's marker matches
+    again = _ingest(fmt, src, store)  # idempotent: every unit's marker matches
     assert again.details["units_run"] == 0 and again.count_out == r.count_out
 
 
@@ -150,9 +163,10 @@ def test_requests_per_unit_do_not_grow_with_steps(fmt, tmp_path, s3_root, s3_ser
     counts = []
     for steps in (4, 24):
         base = tmp_path / f"s{steps}"
-        if fmt == "rlds":   # one episode per shard: a unit's steps (and frames) grow, nothing else
-            src = str(write_rlds("demo_rlds", base, num_episodes=2, steps_per_episode=steps, seed=5,
-                                 episodes_per_shard=1))
+        if fmt == "rlds":  # one episode per shard: a unit's steps (and frames) grow, nothing else
+            src = str(
+                write_rlds("demo_rlds", base, num_episodes=2, steps_per_episode=steps, seed=5, episodes_per_shard=1)
+            )
         else:
             write_agibot(base, seed=2, episodes={327: [648642, 648643]}, num_steps=steps, size=32)
             src = str(base)
@@ -167,8 +181,9 @@ def test_requests_per_unit_do_not_grow_with_steps(fmt, tmp_path, s3_root, s3_ser
 def test_content_faults_on_s3_stay_bad_input(tmp_path, s3_root):
     """Over S3 as on a local disk, a bad file is BadInput naming its URI (quarantined), never a StorageError."""
     ego = tmp_path / "ego"
-    write_egocentric_dataset(str(ego), "video_manifest", num_videos=2, clips_per_video=1, seed=4, size=(32, 48),
-                             seconds=2.5)
+    write_egocentric_dataset(
+        str(ego), "video_manifest", num_videos=2, clips_per_video=1, seed=4, size=(32, 48), seconds=2.5
+    )
     damage_file(str(ego / "videos" / "vid_001.mp4"), "zero")
     with open(ego / "manifest.csv", "a") as f:
         f.write("../outside.mp4,0.0,1.0,escapes the root\n")
@@ -176,13 +191,14 @@ def test_content_faults_on_s3_stay_bad_input(tmp_path, s3_root):
     reader = reader_for(load_registry().get("demo_ego"))
     items = [e for u in reader.list_units(src) for e in reader.read_unit(u)]
     bad = {e.episode: e for e in items if isinstance(e, BadInput)}
-    assert {k: b.reason for k, b in bad.items()} == {"videos/vid_001.mp4#0": "zero_byte",
-                                                      "../outside.mp4#0": "path_escape"}
+    assert {k: b.reason for k, b in bad.items()} == {
+        "videos/vid_001.mp4#0": "zero_byte",
+        "../outside.mp4#0": "path_escape",
+    }
     assert f"{src}/videos/vid_001.mp4" in bad["videos/vid_001.mp4#0"].message
     assert [e.videos["ego"].uri for e in items if not isinstance(e, BadInput)] == [f"{src}/videos/vid_000.mp4"]
 
-    rlds = write_rlds("demo_rlds", tmp_path / "rlds", num_episodes=2, steps_per_episode=4, seed=5,
-                      episodes_per_shard=1)
+    rlds = write_rlds("demo_rlds", tmp_path / "rlds", num_episodes=2, steps_per_episode=4, seed=5, episodes_per_shard=1)
     shards = sorted(rlds.glob("*.tfrecord*"))
     shards[0].write_bytes(b"")
     corrupt_tfrecord(shards[1], record_offsets(shards[1])[0][0] + 20)

@@ -1,5 +1,6 @@
 """Labelling tests run torch single-threaded: on a loaded 2-core machine, 2 intra-op threads spin against
 each other and make the tiny model 10-100x slower (measured: 0.9 s vs 18 s for test_infer)."""
+
 from __future__ import annotations
 
 import pytest

@@ -13,6 +13,7 @@ ingest (quarantined at labelling time).
 encoded locally and uploaded, the human source video byte-copied under the root), so the same episodes,
 segments and frames exist locally and remotely.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -44,9 +45,9 @@ def frames(seed: int, n: int, h: int, w: int) -> np.ndarray:
     tex = cv2.GaussianBlur(rng.integers(0, 256, (h + 2 * n + 8, w + 2 * n + 8, 3), dtype=np.uint8), (0, 0), 2.0)
     out = np.empty((n, h, w, 3), np.uint8)
     for i in range(n):
-        f = tex[i:i + h, 2 * i:2 * i + w].copy()
+        f = tex[i : i + h, 2 * i : 2 * i + w].copy()
         y, x = (3 * i) % (h - 8), (5 * i + seed) % (w - 8)
-        f[y:y + 8, x:x + 8] = (255, 220, 40)
+        f[y : y + 8, x : x + 8] = (255, 220, 40)
         out[i] = f
     return out
 
@@ -57,9 +58,17 @@ def write_segments(root: str, dataset_id: str, rows: list[dict]) -> None:
     write_done(root, dataset_id, {"dataset_id": dataset_id, "test": True})
 
 
-def build_store(tmp: Path, n_robot: int = 4, robot_steps: int = 30, human_clips: int = 2,
-                broken: bool = True, short: bool = True, split: bool = True, units: int = 1,
-                root: str | None = None) -> dict:
+def build_store(
+    tmp: Path,
+    n_robot: int = 4,
+    robot_steps: int = 30,
+    human_clips: int = 2,
+    broken: bool = True,
+    short: bool = True,
+    split: bool = True,
+    units: int = 1,
+    root: str | None = None,
+) -> dict:
     """Returns dict(root, registry, ids: name -> episode_id, segments: dataset -> segment rows)."""
     tmp = Path(tmp)
     tmp.mkdir(parents=True, exist_ok=True)
@@ -86,16 +95,24 @@ def build_store(tmp: Path, n_robot: int = 4, robot_steps: int = 30, human_clips:
         eid = w.add(RawEpisode("lab_robot", name, f"mem://{name}", frames={"image": frames(i, n, 48, 64)}))
         ids[name] = eid
         if name == "split":
-            segs["lab_robot"] += [dict(dataset_id="lab_robot", episode_id=eid, segment_index=0, start_step=0,
-                                       end_step=13, reason="split"),
-                                  dict(dataset_id="lab_robot", episode_id=eid, segment_index=1, start_step=16,
-                                       end_step=n, reason="split")]
+            segs["lab_robot"] += [
+                dict(
+                    dataset_id="lab_robot", episode_id=eid, segment_index=0, start_step=0, end_step=13, reason="split"
+                ),
+                dict(
+                    dataset_id="lab_robot", episode_id=eid, segment_index=1, start_step=16, end_step=n, reason="split"
+                ),
+            ]
         elif name == "short":
-            segs["lab_robot"].append(dict(dataset_id="lab_robot", episode_id=eid, segment_index=0, start_step=0,
-                                          end_step=3, reason="trimmed"))
+            segs["lab_robot"].append(
+                dict(
+                    dataset_id="lab_robot", episode_id=eid, segment_index=0, start_step=0, end_step=3, reason="trimmed"
+                )
+            )
         else:
-            segs["lab_robot"].append(dict(dataset_id="lab_robot", episode_id=eid, segment_index=0, start_step=0,
-                                          end_step=n, reason="whole"))
+            segs["lab_robot"].append(
+                dict(dataset_id="lab_robot", episode_id=eid, segment_index=0, start_step=0, end_step=n, reason="whole")
+            )
     for k, w in enumerate(writers):
         store.commit_unit("lab_robot", f"robot-unit-{k}", w.episodes, w.steps, [], {"test": True}, videos=w.videos)
     if broken:
@@ -114,13 +131,25 @@ def build_store(tmp: Path, n_robot: int = 4, robot_steps: int = 30, human_clips:
         for c in range(human_clips):
             s0 = 0.5 + c * per / fps
             key = f"long.mp4#{c}"
-            eid = hw.add(RawEpisode("lab_human", key, str(src / "long.mp4"), timestamps=np.arange(per) / fps, fps=fps,
-                                    videos={"ego": VideoRef(str(src / "long.mp4"), s0, s0 + per / fps)}))
+            eid = hw.add(
+                RawEpisode(
+                    "lab_human",
+                    key,
+                    str(src / "long.mp4"),
+                    timestamps=np.arange(per) / fps,
+                    fps=fps,
+                    videos={"ego": VideoRef(str(src / "long.mp4"), s0, s0 + per / fps)},
+                )
+            )
             ids[f"clip{c}"] = eid
-            segs["lab_human"].append(dict(dataset_id="lab_human", episode_id=eid, segment_index=0, start_step=0,
-                                          end_step=per, reason="whole"))
-        store.commit_unit("lab_human", "human-unit-0", hw.episodes, hw.steps, [], {"test": True},
-                          videos=[*hw.videos, *hw.media])
+            segs["lab_human"].append(
+                dict(
+                    dataset_id="lab_human", episode_id=eid, segment_index=0, start_step=0, end_step=per, reason="whole"
+                )
+            )
+        store.commit_unit(
+            "lab_human", "human-unit-0", hw.episodes, hw.steps, [], {"test": True}, videos=[*hw.videos, *hw.media]
+        )
         write_segments(root, "lab_human", segs["lab_human"])
     return dict(root=root, registry=str(reg_file), ids=ids, segments=segs)
 

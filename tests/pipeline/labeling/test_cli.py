@@ -1,5 +1,6 @@
 """``villax label`` command-line behaviour that needs no Ray: options generated from LabelConfig, their
 parsing, and the bad-checkpoint error."""
+
 from __future__ import annotations
 
 import json
@@ -28,7 +29,7 @@ def test_every_field_is_an_option_and_phases_parse():
     for name in LabelConfig.model_fields:
         assert "--" + name.replace("_", "-") in help_text, name
     assert _label_config().phases is None
-    assert _label_config(phases=["0,2", "1"]).phases == [0, 2, 1]      # the plan sorts and de-duplicates
+    assert _label_config(phases=["0,2", "1"]).phases == [0, 2, 1]  # the plan sorts and de-duplicates
     assert _label_config(phases=["2"]).phases == [2]
     assert _label_config(phases=["all"]).phases == "all"
     assert _label_config(datasets=["a,b", "c"]).datasets == ["a", "b", "c"]
@@ -44,9 +45,25 @@ def test_checkpoint_that_does_not_load_is_one_error_line(tmp_path):
     (bad / "model_config.json").write_text(json.dumps({"architecture": "IgorModel", "config": {}}))
     (bad / "model.safetensors").write_bytes(b"PK\x03\x04 a torch.save zip, not safetensors")
     root = tmp_path / "root"
-    p = subprocess.run([sys.executable, "-m", "pipeline.cli", "label", "--checkpoint", str(bad), "--root", str(root),
-                        "--label-set", "x"], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
-                       capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipeline.cli",
+            "label",
+            "--checkpoint",
+            str(bad),
+            "--root",
+            str(root),
+            "--label-set",
+            "x",
+        ],
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert p.returncode == 1
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: checkpoint ") and "does not load" in lines[0], p.stderr

@@ -1,4 +1,5 @@
 """The IDM labeler against ``LatentActionModel.idm`` on the full-resolution frames (no Ray, no video)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -35,8 +36,9 @@ def _label(labeler, seqs, full, mode, max_chunk_frames=256, check=False):
         parts = sorted(by_seq[s.episode_id], key=lambda r: r["t"][0])
         t = np.concatenate([p["t"] for p in parts])
         codes = np.concatenate([np.reshape(p["codes"], (-1, n)) for p in parts])
-        vec = (np.concatenate([np.reshape(p["code_vectors"], (-1, dim)) for p in parts])
-               if labeler.store_vectors else None)
+        vec = (
+            np.concatenate([np.reshape(p["code_vectors"], (-1, dim)) for p in parts]) if labeler.store_vectors else None
+        )
         tok = np.concatenate([np.reshape(p["tokens"], (-1, dim)) for p in parts]) if labeler.store_tokens else None
         res.append((t, codes, vec, tok, parts))
     return res
@@ -71,7 +73,7 @@ def test_fast_mode_agreement_is_reported(ckpt):
         ref = labeler.model.idm(torch.from_numpy(f), return_dict=True)["indices"][0].numpy()
         assert t.tolist() == list(range(s.n_frames - 1))
         # the first d_t - 1 transitions use the same window in both modes
-        assert np.array_equal(codes[:d_t - 1], ref[:d_t - 1])
+        assert np.array_equal(codes[: d_t - 1], ref[: d_t - 1])
         (p,) = parts
         assert p["chk_transitions"] == s.n_frames - 1
         assert p["chk_transitions_agree"] == int((codes == ref).all(1).sum())
@@ -84,9 +86,27 @@ def test_fast_mode_agreement_is_reported(ckpt):
 def test_bad_rows_pass_through(ckpt):
     labeler = IdmLabeler(ckpt)
     s = LabelSequence("e", 0, 0, 9, 0, 1)
-    bad = dict(dataset_id="d", unit_id="u", episode_id="e", segment_index=0, phase=0, stride=1, t0=0, lo=0,
-               n_frames=0, seq_frames=9, resolution=32, frames=b"", windows=[], check=False, transitions=8,
-               status="bad", reason="undecodable_video", message="x.mp4: junk", source_uri="x.mp4")
+    bad = dict(
+        dataset_id="d",
+        unit_id="u",
+        episode_id="e",
+        segment_index=0,
+        phase=0,
+        stride=1,
+        t0=0,
+        lo=0,
+        n_frames=0,
+        seq_frames=9,
+        resolution=32,
+        frames=b"",
+        windows=[],
+        check=False,
+        transitions=8,
+        status="bad",
+        reason="undecodable_video",
+        message="x.mp4: junk",
+        source_uri="x.mp4",
+    )
     small = np.stack([resize_frame(x, 32) for x in make_frames(1, 9, 32, 32)])
     rows = rows_from_frames("d", "u", LabelSequence("f", 0, 0, 9, 0, 1), small, "exact", 4) + [bad]
     out = labeler.label(pa.Table.from_pylist(rows, schema=ROW_SCHEMA)).to_pylist()

@@ -6,6 +6,7 @@ folder and once from its copy in the bucket. The rows must be equal. An outage (
 SIGSTOP while the job runs) must fail the stage loudly, quarantine nothing, and leave a set that a rerun
 completes to exactly the uninterrupted rows.
 """
+
 from __future__ import annotations
 
 import threading
@@ -26,8 +27,12 @@ from pipeline.stages.label import LabelConfig, LabelStage
 from tests.pipeline.labeling.factory import build_store, tiny_checkpoint
 
 COLS = ("dataset_id", "episode_id", "segment_index", "phase", "t", "t_next", "codes")
-OUTAGE_ENV = dict(VILLAX_STORAGE_RETRIES="2", VILLAX_STORAGE_BACKOFF_S="0.05", VILLAX_S3_REQUEST_TIMEOUT_S="1",
-                  VILLAX_S3_CONNECT_TIMEOUT_S="1")
+OUTAGE_ENV = dict(
+    VILLAX_STORAGE_RETRIES="2",
+    VILLAX_STORAGE_BACKOFF_S="0.05",
+    VILLAX_S3_REQUEST_TIMEOUT_S="1",
+    VILLAX_S3_CONNECT_TIMEOUT_S="1",
+)
 
 
 def rows(root: str, label_set: str) -> list[tuple]:
@@ -54,13 +59,14 @@ def stores(tmp_path_factory, ray_cluster, s3_server):
 
 
 def label(w: dict, root: str, ckpt: str, label_set: str, **kw):
-    return LabelStage().run(LabelConfig(root=root, checkpoint=ckpt, label_set=label_set, episodes_per_unit=1, **kw),
-                            w["ctx"])
+    return LabelStage().run(
+        LabelConfig(root=root, checkpoint=ckpt, label_set=label_set, episodes_per_unit=1, **kw), w["ctx"]
+    )
 
 
 def test_s3_root_and_s3_checkpoint_give_the_local_rows(stores, s3_server):
     w = stores
-    assert checkpoint_hash(w["s3_ckpt"]) == checkpoint_hash(w["ckpt"])   # same files, same hash, wherever they are
+    assert checkpoint_hash(w["s3_ckpt"]) == checkpoint_hash(w["ckpt"])  # same files, same hash, wherever they are
     here = label(w, w["local"]["root"], w["ckpt"], "v1")
     n0 = len(s3_server.requests())
     there = label(w, w["s3"]["root"], w["s3_ckpt"], "v1")
@@ -68,8 +74,11 @@ def test_s3_root_and_s3_checkpoint_give_the_local_rows(stores, s3_server):
     assert rows(w["s3"]["root"], "v1") == rows(w["local"]["root"], "v1")
     assert there.count_out == here.count_out == 37 and there.count_in == here.count_in
     # a video that downloads but does not decode is bad data, on s3 as locally
-    assert quarantined(w["s3"]["root"], "v1") == quarantined(w["local"]["root"], "v1") \
+    assert (
+        quarantined(w["s3"]["root"], "v1")
+        == quarantined(w["local"]["root"], "v1")
         == [(w["s3"]["ids"]["broken"], "undecodable_video")]
+    )
     man = manifest.read(w["s3"]["root"], "v1")
     assert man["checkpoint"]["hash"] == manifest.read(w["local"]["root"], "v1")["checkpoint"]["hash"]
     assert man["checkpoint"]["path"] == w["s3_ckpt"]
@@ -112,7 +121,7 @@ def quarantined_or_none(root: str, label_set: str) -> list[tuple]:
 def test_outage_mid_run_fails_loudly_quarantines_nothing_and_a_rerun_completes(stores, s3_server, monkeypatch):
     w = stores
     root = w["s3"]["root"]
-    if not label_files(root, "v1"):   # the uninterrupted run (made by the first test when it ran)
+    if not label_files(root, "v1"):  # the uninterrupted run (made by the first test when it ran)
         label(w, root, w["s3_ckpt"], "v1")
     for k, v in OUTAGE_ENV.items():
         monkeypatch.setenv(k, v)
@@ -143,11 +152,12 @@ def test_outage_mid_run_fails_loudly_quarantines_nothing_and_a_rerun_completes(s
     assert "storage error" in str(ei.value) and "\n" not in str(ei.value), str(ei.value)
     committed = led.markers()
     assert 0 < len(committed) < len(ledger(root, "v1").markers())
-    assert all(m["counts"]["quarantined"] == 0 or m["details"]["reasons"] == {"undecodable_video": 1}
-               for m in committed.values())                      # nothing quarantined for the outage
+    assert all(
+        m["counts"]["quarantined"] == 0 or m["details"]["reasons"] == {"undecodable_video": 1}
+        for m in committed.values()
+    )  # nothing quarantined for the outage
     assert set(quarantined(root, "cut")) <= {(w["s3"]["ids"]["broken"], "undecodable_video")}
     monkeypatch.setenv(COMMIT_DELAY_ENV, "0")
     res = label(w, root, w["s3_ckpt"], "cut")
     assert 0 < res.details["units_run"] < res.details["units"]
     assert rows(root, "cut") == rows(root, "v1") and quarantined(root, "cut") == quarantined(root, "v1")
-

@@ -1,4 +1,5 @@
 """Planning and window arithmetic (pure Python, no Ray, no video)."""
+
 from __future__ import annotations
 
 import pytest
@@ -68,8 +69,9 @@ def test_missing_episode_is_planned_for_quarantine():
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 5, 8, 9, 17, 30])
 def test_window_plans(n, d_t):
     ex = window_plan("exact", n, d_t)  # the labeller's exact mode is the model's (release) rule
-    assert [(w.start, w.length, w.keep_from, w.first_transition) for w in ex] == \
-           [(w.start, w.length, w.keep_from, w.first_transition) for w in idm_window_plan(n, d_t)]
+    assert [(w.start, w.length, w.keep_from, w.first_transition) for w in ex] == [
+        (w.start, w.length, w.keep_from, w.first_transition) for w in idm_window_plan(n, d_t)
+    ]
     fa = fast_window_plan(n, d_t)
     for plan in (ex, fa):
         covered = [j for w in plan for j in range(w.first_transition, w.first_transition + w.count)]
@@ -81,8 +83,9 @@ def test_window_plans(n, d_t):
     for plan, max_frames in ((ex, d_t), (ex, 2 * d_t + 1), (fa, d_t + 3)):
         chunks = chunk_plan(plan, max_frames)
         assert [w for _, _, ws in chunks for w in ws] == plan
-        assert all(hi - lo <= max_frames and lo == ws[0].start and hi == max(w.stop for w in ws)
-                   for lo, hi, ws in chunks)
+        assert all(
+            hi - lo <= max_frames and lo == ws[0].start and hi == max(w.stop for w in ws) for lo, hi, ws in chunks
+        )
 
 
 def test_check_sample_is_deterministic():

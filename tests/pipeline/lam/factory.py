@@ -1,4 +1,5 @@
 """Inputs of the LAM training tests: a mixture built by pipeline.mixture.build, and the synthetic world's shards."""
+
 from __future__ import annotations
 
 import os
@@ -26,9 +27,13 @@ def real_mixture(tmp_path_factory) -> tuple[str, str]:
         make_store(root, [Ds("demo_rlds", [30] * 6), Ds("demo_ego", [40] * 4, proprio=False)])
         whole_segments(root, "demo_rlds")
         whole_segments(root, "demo_ego")
-        spec = write_spec(base / "lamtest.yaml", "lamtest", [dict(dataset_id="demo_rlds", weight=70),
-                                                              dict(dataset_id="demo_ego", weight=30)],
-                          shard_samples=8, split=dict(train=0.8, val=0.2))
+        spec = write_spec(
+            base / "lamtest.yaml",
+            "lamtest",
+            [dict(dataset_id="demo_rlds", weight=70), dict(dataset_id="demo_ego", weight=30)],
+            shard_samples=8,
+            split=dict(train=0.8, val=0.2),
+        )
         build_mixture(load_spec(spec, reg), reg, str(root), log=lambda m: None)
         _BUILT["m"] = (str(root), "lamtest")
     return _BUILT["m"]
@@ -36,8 +41,9 @@ def real_mixture(tmp_path_factory) -> tuple[str, str]:
 
 def world_samples() -> list[dict]:
     """A small synthetic world: two robot embodiments (K = 2, 4) and proprio-free human clips."""
-    return sum((make_samples(EMBODIMENTS[d], 4, 4, 3, seed=0) for d in ("synth_arm_a", "synth_arm_b", "synth_human")),
-               [])
+    return sum(
+        (make_samples(EMBODIMENTS[d], 4, 4, 3, seed=0) for d in ("synth_arm_a", "synth_arm_b", "synth_human")), []
+    )
 
 
 def world_data(shard_dir: str) -> TrainData:
@@ -48,6 +54,15 @@ def world_data(shard_dir: str) -> TrainData:
 
 
 def world_config(**kw) -> TrainConfig:
-    base = dict(overrides=OVERRIDES, steps=8, batch_size=3, lr=1e-3, warmup_steps=2, schedule="cosine",
-                checkpoint_every=3, dead_code_every=2, threads=1)
+    base = dict(
+        overrides=OVERRIDES,
+        steps=8,
+        batch_size=3,
+        lr=1e-3,
+        warmup_steps=2,
+        schedule="cosine",
+        checkpoint_every=3,
+        dead_code_every=2,
+        threads=1,
+    )
     return TrainConfig(**{**base, **kw})

@@ -11,6 +11,7 @@ processes killed) and a new empty node joins, as an autoscaler would replace it;
 FailureConfig then restarts the worker group from the latest checkpoint on S3. Prints one JSON line:
 what happened (for the test to check) and the final checkpoint's URI.
 """
+
 from __future__ import annotations
 
 import json
@@ -70,12 +71,12 @@ def main(shards: str, out: str) -> None:
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "_system_config": health})
     workers = [cluster.add_node(num_cpus=1) for _ in range(2)]
     cluster.wait_for_nodes()
-    ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": job_env()})
+    ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": job_env()})
     index = ShardIndex(storage.list_files(shards, ".tar"))
     marks = f"{out}-nodes"
-    data = TrainData(TracedClips(index, marks), dataset_stats(world_samples()),
-                     tuple(storage.basename(p) for p in index.paths))
+    data = TrainData(
+        TracedClips(index, marks), dataset_stats(world_samples()), tuple(storage.basename(p) for p in index.paths)
+    )
     log: dict = {"worker_nodes": [n.node_id for n in workers]}
     result: dict = {}
 
@@ -90,8 +91,11 @@ def main(shards: str, out: str) -> None:
     trainer.start()
     _lose_a_node(cluster, {n.node_id: n for n in workers}, out, marks, log)
     trainer.join()
-    log.update(result, wall_s=round(time.monotonic() - t0, 1),
-               nodes_used=sorted({storage.basename(u).split("-")[0] for u in storage.list_files(marks)}))
+    log.update(
+        result,
+        wall_s=round(time.monotonic() - t0, 1),
+        nodes_used=sorted({storage.basename(u).split("-")[0] for u in storage.list_files(marks)}),
+    )
     ray.shutdown()
     cluster.shutdown()
     print(json.dumps(log))

@@ -1,5 +1,6 @@
 """LAM training through the pipeline: `villax lam train` and the DAG stage on a built mixture, and runs whose
 shards and run folder are on an object store (the loopback S3 server), resumed exactly after a crash."""
+
 from __future__ import annotations
 
 import json
@@ -22,8 +23,9 @@ from villax_models.lam.train import checkpoint_step, latest_checkpoint, read_met
 
 from .factory import real_mixture, world_config, world_data
 
-STAGE_SETTINGS = dict(preset="tiny", steps=24, batch_size=4, lr=2e-3, warmup_steps=3, checkpoint_every=12,
-                      num_workers=1)
+STAGE_SETTINGS = dict(
+    preset="tiny", steps=24, batch_size=4, lr=2e-3, warmup_steps=3, checkpoint_every=12, num_workers=1
+)
 
 
 def _local_reference(root: str, name: str, out: str, **settings) -> str:
@@ -40,12 +42,33 @@ def test_cli_trains_on_a_real_mixture_like_the_in_process_loop(tmp_path_factory,
     the finished folder returns at once with the same checkpoint."""
     root, name = real_mixture(tmp_path_factory)
     out = tmp_path / "cli"
-    args = ["train", "--mixture", name, "--root", root, "--preset", "tiny", "--out", str(out), "--steps", "24",
-            "--num-workers", "1", "--batch-size", "4", "--lr", "2e-3", "--warmup-steps", "3",
-            "--checkpoint-every", "12", "--quiet"]
+    args = [
+        "train",
+        "--mixture",
+        name,
+        "--root",
+        root,
+        "--preset",
+        "tiny",
+        "--out",
+        str(out),
+        "--steps",
+        "24",
+        "--num-workers",
+        "1",
+        "--batch-size",
+        "4",
+        "--lr",
+        "2e-3",
+        "--warmup-steps",
+        "3",
+        "--checkpoint-every",
+        "12",
+        "--quiet",
+    ]
     res = CliRunner().invoke(lam_app, args)
     assert res.exit_code == 0, res.output
-    result = json.loads(res.output[res.output.index("{"):])
+    result = json.loads(res.output[res.output.index("{") :])
     d = result["details"]
     assert result["count_in"] == d["train_samples"] == 28  # every train clip of the mixture
     assert d["data_overrides"] == {"num_datasets": 902}  # tiny has 16 rows; the demo indices are 900, 901
@@ -58,8 +81,9 @@ def test_cli_trains_on_a_real_mixture_like_the_in_process_loop(tmp_path_factory,
     same_weights(os.path.join(out, "final"), _local_reference(root, name, local, **STAGE_SETTINGS))
     assert strip_timing(read_metrics(local)) == strip_timing(rows)
 
-    again = STAGES["lam_train"]().run(LamTrainConfig(root=root, mixture=name, out=str(out), **STAGE_SETTINGS),
-                                      RunContext(workdir=str(tmp_path)))
+    again = STAGES["lam_train"]().run(
+        LamTrainConfig(root=root, mixture=name, out=str(out), **STAGE_SETTINGS), RunContext(workdir=str(tmp_path))
+    )
     assert again.details["checkpoint"] == os.path.join(out, "final") and again.details["resumed_from_step"] == 24
     bad = CliRunner().invoke(lam_app, ["train", "--mixture", "nope", "--root", root, "--out", str(tmp_path / "x")])
     assert bad.exit_code == 1 and "not built" in bad.output and bad.output.startswith("error: ")
@@ -80,8 +104,12 @@ def test_object_store_run_resumes_exactly_from_the_store(tmp_path, s3_root):
     final = train_local(world_config(fault_step=5), data, out)
     assert final == f"{out}/final"
     assert sorted(storage.basename(u) for u in storage.list_files(final)) == [
-        "extensions.safetensors", "model.safetensors", "model_config.json", "normalisation.json",
-        "train_config.json"]
+        "extensions.safetensors",
+        "model.safetensors",
+        "model_config.json",
+        "normalisation.json",
+        "train_config.json",
+    ]
     assert {d for d in storage.list_dirs(out)} >= {"step-000003", "step-000006", "step-000008", "final", "tb"}
     with storage.local_tree(final) as got:
         same_weights(ref, got)
@@ -89,8 +117,9 @@ def test_object_store_run_resumes_exactly_from_the_store(tmp_path, s3_root):
     with storage.local_tree(f"{out}/step-000008") as got:
         a = torch.load(tmp_path / "ref" / "step-000008" / STATE_FILE, weights_only=True)
         b = torch.load(os.path.join(got, STATE_FILE), weights_only=True)
-        assert all(torch.equal(va[k], b["optimizer"]["state"][ka][k])
-                   for ka, va in a["optimizer"]["state"].items() for k in va)
+        assert all(
+            torch.equal(va[k], b["optimizer"]["state"][ka][k]) for ka, va in a["optimizer"]["state"].items() for k in va
+        )
     with storage.local_tree(f"{out}/tb") as tb:
         assert len(os.listdir(tb)) == 2  # one event file per attempt; the second purges steps >= 4
         steps = [s for s, _ in tb_scalars(tb)["train/loss"]]
@@ -106,8 +135,9 @@ def test_stage_on_the_object_store(tmp_path_factory, tmp_path, s3_root, ray_clus
     storage.copy_tree(StoreLayout(root).mixture_dir(name), StoreLayout(s3_root).mixture_dir(name))
     settings = dict(STAGE_SETTINGS, steps=10, checkpoint_every=4)
     out = f"{s3_root}/lam/run"
-    result = STAGES["lam_train"]().run(LamTrainConfig(root=s3_root, mixture=name, out=out, **settings),
-                                       RunContext(workdir=str(tmp_path)))
+    result = STAGES["lam_train"]().run(
+        LamTrainConfig(root=s3_root, mixture=name, out=out, **settings), RunContext(workdir=str(tmp_path))
+    )
     assert result.details["checkpoint"] == f"{out}/final" and result.details["metrics"] == f"{out}/metrics.jsonl"
     assert result.count_in == 28 and [r["step"] for r in read_metrics(out)] == list(range(1, 11))
     assert {"step-000004", "step-000008", "step-000010", "final", "tb"} <= set(storage.list_dirs(out))

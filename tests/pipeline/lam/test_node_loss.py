@@ -6,6 +6,7 @@ The cluster (``ray.cluster_utils.Cluster``: a head and two one-CPU worker nodes,
 replaces the lost one) runs in a subprocess, tests/pipeline/lam/node_loss_run.py: this test process
 already holds its own Ray.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,8 +33,14 @@ def test_training_on_a_cluster_survives_losing_a_node(tmp_path, s3_root, ray_clu
     world_data(shards)
     stdout, stderr = tmp_path / "run.out", tmp_path / "run.err"  # files: a full pipe would block the run
     with open(stdout, "w") as o, open(stderr, "w") as e:
-        proc = subprocess.Popen([sys.executable, "-m", "tests.pipeline.lam.node_loss_run", shards, out], cwd=REPO,
-                                env=dict(os.environ), stdout=o, stderr=e, start_new_session=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "tests.pipeline.lam.node_loss_run", shards, out],
+            cwd=REPO,
+            env=dict(os.environ),
+            stdout=o,
+            stderr=e,
+            start_new_session=True,
+        )
     try:  # the uninterrupted run meanwhile, in this process's Ray from local disk (same world size)
         ref = fit(world_config(**SETTINGS), world_data(str(tmp_path / "world")), str(tmp_path / "ref"))
         proc.wait(timeout=400)

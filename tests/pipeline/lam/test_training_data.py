@@ -1,5 +1,6 @@
 """A built mixture as LAM training data: what the training loop reads agrees with the mixture's own reader,
 and the stage finds the train shards through the manifest wherever the mixture lives (local or S3)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -36,8 +37,9 @@ def test_training_clips_agree_with_the_mixture_reader(mixture):
     assert facts["data_overrides"] == {"num_datasets": 902} and settings.overrides == {"num_datasets": 902}
     assert data.names == tuple(storage.basename(u) for u in shard_urls(mdir, "train"))
     dec = SampleDecoder.from_manifest(mdir, normalise=True)
-    theirs = {s["key"]: s for s in wds.WebDataset(shard_urls(mdir, "train"), shardshuffle=False,
-                                                  empty_check=False).map(dec)}
+    theirs = {
+        s["key"]: s for s in wds.WebDataset(shard_urls(mdir, "train"), shardshuffle=False, empty_check=False).map(dec)
+    }
     assert len(data.clips) == len(theirs) == sum(s["num_samples"] for s in m["shards"] if s["split"] == "train")
     d, kmax, ds, da = m["clip_frames"], m["max_stride"], m["max_state_dim"], m["max_action_dim"]
     samples = [data.clips.read(i) for i in range(len(data.clips))]
@@ -62,7 +64,7 @@ def test_training_clips_agree_with_the_mixture_reader(mixture):
     # the normalisation really happened (robot states are not raw any more)
     robot = [b for b, s in enumerate(samples) if s["meta"]["has_proprio"]]
     raw = samples[robot[0]]["state"]
-    assert not np.allclose(batch["states"][robot[0], :len(raw), :3].numpy(), raw)
+    assert not np.allclose(batch["states"][robot[0], : len(raw), :3].numpy(), raw)
 
 
 def test_a_mixture_on_s3_gives_the_same_training_data(mixture, s3_root):

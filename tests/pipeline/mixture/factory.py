@@ -5,6 +5,7 @@ Frames encode their step: every pixel of step i has value (8 * i + 40) % 256 in 
 decoded frame tells which step it shows (H.264 + JPEG keep it within a few levels). States and actions
 encode (episode number, step) so the proprio round trip can be checked element by element.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -52,7 +53,7 @@ def action_for(ep: int, n: int, dim: int = 2) -> np.ndarray:
 @dataclass
 class Ds:
     dataset_id: str
-    lengths: list[int]             # steps per episode
+    lengths: list[int]  # steps per episode
     proprio: bool = True
     state_dim: int = 3
     action_dim: int = 2
@@ -74,11 +75,17 @@ def make_store(root: str, datasets: list[Ds], units_per_dataset: int = 1) -> dic
             for k, n in enumerate(ds.lengths):
                 if k % units_per_dataset != u:
                     continue
-                by_k[k] = w.add(RawEpisode(dataset_id=ds.dataset_id, source_key=f"ep{k}", source_uri=f"mem://{ds.dataset_id}#{k}",
-                                 language=f"task {k} of {ds.dataset_id}",
-                                 states=state_for(k, n, ds.state_dim) if ds.proprio else None,
-                                 actions=action_for(k, n, ds.action_dim) if ds.proprio else None,
-                                 frames={cam: frames_for(n)}))
+                by_k[k] = w.add(
+                    RawEpisode(
+                        dataset_id=ds.dataset_id,
+                        source_key=f"ep{k}",
+                        source_uri=f"mem://{ds.dataset_id}#{k}",
+                        language=f"task {k} of {ds.dataset_id}",
+                        states=state_for(k, n, ds.state_dim) if ds.proprio else None,
+                        actions=action_for(k, n, ds.action_dim) if ds.proprio else None,
+                        frames={cam: frames_for(n)},
+                    )
+                )
             store.commit_unit(ds.dataset_id, unit, w.episodes, w.steps, [], dict(written=len(w.episodes)))
         ids[ds.dataset_id] = [by_k[k] for k in sorted(by_k)]
     return ids
@@ -87,8 +94,17 @@ def make_store(root: str, datasets: list[Ds], units_per_dataset: int = 1) -> dic
 def write_segments(root: str, dataset_id: str, rows: list[tuple[str, int, int, int]], part: str = "a") -> None:
     """Kept segments (episode_id, segment_index, start, end) committed as the quality stage commits them:
     a decide unit's parts and marker, then the dataset's completion record."""
-    recs = [dict(dataset_id=dataset_id, episode_id=e, segment_index=i, start_step=s, end_step=t,
-                 reason="whole" if i == 0 else "split") for e, i, s, t in rows]
+    recs = [
+        dict(
+            dataset_id=dataset_id,
+            episode_id=e,
+            segment_index=i,
+            start_step=s,
+            end_step=t,
+            reason="whole" if i == 0 else "split",
+        )
+        for e, i, s, t in rows
+    ]
     quality_results.commit_result(str(root), dataset_id, f"{dataset_id}/test-{part}", [], recs)
     quality_results.write_done(str(root), dataset_id, dict(fingerprint="test", episodes=len(rows), kept=len(rows)))
 
@@ -99,7 +115,13 @@ def whole_segments(root: str, dataset_id: str) -> None:
 
 
 def write_spec(path, name: str, datasets: list[dict], **top) -> str:
-    doc = dict(name=name, seed=top.pop("seed", 0), clip_frames=top.pop("clip_frames", 4),
-               image=top.pop("image", dict(size=[32, 32], encoding="jpeg", quality=90)), **top, datasets=datasets)
+    doc = dict(
+        name=name,
+        seed=top.pop("seed", 0),
+        clip_frames=top.pop("clip_frames", 4),
+        image=top.pop("image", dict(size=[32, 32], encoding="jpeg", quality=90)),
+        **top,
+        datasets=datasets,
+    )
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return str(path)

@@ -1,5 +1,6 @@
 """End-to-end builds on a tiny store (in process, no Ray; the Ray and object-store paths: test_object_store.py
 and the stage test)."""
+
 import hashlib
 import json
 import os
@@ -30,13 +31,23 @@ QUIET = dict(log=lambda m: None)
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     root = tmp_path_factory.mktemp("mix") / "root"
-    ids = make_store(root, [Ds("demo_rlds", [30] * 8 + [5]), Ds("demo_ego", [40] * 5, proprio=False),
-                            Ds("fractal20220817_data", [12] * 6, state_dim=4, action_dim=3),
-                            Ds("bridge", [20] * 2)], units_per_dataset=2)
+    ids = make_store(
+        root,
+        [
+            Ds("demo_rlds", [30] * 8 + [5]),
+            Ds("demo_ego", [40] * 5, proprio=False),
+            Ds("fractal20220817_data", [12] * 6, state_dim=4, action_dim=3),
+            Ds("bridge", [20] * 2),
+        ],
+        units_per_dataset=2,
+    )
     r = ids["demo_rlds"]
     # demo_rlds: two episodes split in two kept segments, one trimmed; the 5-step one is shorter than a clip
-    write_segments(root, "demo_rlds", [(r[0], 0, 0, 12), (r[0], 1, 16, 30), (r[1], 0, 2, 30)]
-                   + [(e, 0, 0, 30) for e in r[2:8]] + [(r[8], 0, 0, 5)])
+    write_segments(
+        root,
+        "demo_rlds",
+        [(r[0], 0, 0, 12), (r[0], 1, 16, 30), (r[1], 0, 2, 30)] + [(e, 0, 0, 30) for e in r[2:8]] + [(r[8], 0, 0, 5)],
+    )
     whole_segments(root, "demo_ego")
     whole_segments(root, "fractal20220817_data")
     # bridge: ingested, but no quality output; something_something_v2: not ingested
@@ -44,9 +55,15 @@ def store(tmp_path_factory):
 
 
 def spec_file(tmp_path, name="m", **top):
-    ds = top.pop("datasets", [dict(dataset_id="demo_rlds", weight=50),
-                              dict(dataset_id="fractal20220817_data", weight=20),
-                              dict(dataset_id="bridge", weight=5), dict(dataset_id="something_something_v2", weight=5)])
+    ds = top.pop(
+        "datasets",
+        [
+            dict(dataset_id="demo_rlds", weight=50),
+            dict(dataset_id="fractal20220817_data", weight=20),
+            dict(dataset_id="bridge", weight=5),
+            dict(dataset_id="something_something_v2", weight=5),
+        ],
+    )
     top.setdefault("split", dict(train=0.75, val=0.25))
     return write_spec(tmp_path / f"{name}.yaml", name, ds, seed=5, shard_samples=10, **top)
 
@@ -144,17 +161,27 @@ def test_incremental_rebuild_determinism_and_bad_input(store, tmp_path):
     open(sp, "w").write(text)
     r7 = build_mixture(load_spec(sp, REG), REG, str(root), **QUIET)
     assert tars(out) == ["train-000000.tar", "val-000000.tar"]
-    assert sorted(os.listdir(MixtureLayout(out).shards_dir)) == ["train-000000.index.json", "train-000000.tar",
-                                                               "val-000000.index.json", "val-000000.tar"]
+    assert sorted(os.listdir(MixtureLayout(out).shards_dir)) == [
+        "train-000000.index.json",
+        "train-000000.tar",
+        "val-000000.index.json",
+        "val-000000.tar",
+    ]
     assert "shards/train-000002.tar" in r7.details["shards"]["deleted"]
     assert r7.details["clip_index"]["built"] == []
 
 
 def test_shard_round_trip_with_webdataset_and_dataloader(store, tmp_path):
     root, ids = store
-    sp = spec_file(tmp_path, "rt", datasets=[dict(dataset_id="demo_rlds", weight=2),
-                                             dict(dataset_id="demo_ego", weight=1),
-                                             dict(dataset_id="fractal20220817_data", weight=1)])
+    sp = spec_file(
+        tmp_path,
+        "rt",
+        datasets=[
+            dict(dataset_id="demo_rlds", weight=2),
+            dict(dataset_id="demo_ego", weight=1),
+            dict(dataset_id="fractal20220817_data", weight=1),
+        ],
+    )
     rep = build_mixture(load_spec(sp, REG), REG, str(root), **QUIET)
     out = rep.details["out"]
     m = rep.manifest
@@ -182,19 +209,21 @@ def test_shard_round_trip_with_webdataset_and_dataloader(store, tmp_path):
                     continue
                 if (ds, eid) not in steps:
                     t = st.episode_steps(ds, eid)
-                    steps[(ds, eid)] = (np.array(t["state"].to_pylist(), np.float32),
-                                        np.array(t["action"].to_pylist(), np.float32))
+                    steps[(ds, eid)] = (
+                        np.array(t["state"].to_pylist(), np.float32),
+                        np.array(t["action"].to_pylist(), np.float32),
+                    )
                 S, A = steps[(ds, eid)]
                 dsd, dad = S.shape[1], A.shape[1]
                 assert int(b["state_dim"][i]) == dsd and int(b["action_dim"][i]) == dad
                 states, actions = b["states"][i].numpy(), b["actions"][i].numpy()
                 span = 3 * K + 1
-                np.testing.assert_array_equal(states[:span, :dsd], S[t0:t0 + span])      # native-rate states
-                np.testing.assert_array_equal(actions[:span - 1, :dad], A[t0:t0 + span - 1])
-                assert not states[span:].any() and not states[:, dsd:].any()             # zero padding
+                np.testing.assert_array_equal(states[:span, :dsd], S[t0 : t0 + span])  # native-rate states
+                np.testing.assert_array_equal(actions[: span - 1, :dad], A[t0 : t0 + span - 1])
+                assert not states[span:].any() and not states[:, dsd:].any()  # zero padding
                 fs, fa = b["future_states"][i].numpy(), b["future_actions"][i].numpy()
                 mask = b["future_mask"][i].numpy()
-                for j in range(3):                    # transition j: q_{t+1..t+K}, a_{t..t+K-1}, t = t0 + jK
+                for j in range(3):  # transition j: q_{t+1..t+K}, a_{t..t+K-1}, t = t0 + jK
                     t = t0 + j * K
                     np.testing.assert_array_equal(b["frame_states"][i][j, :dsd].numpy(), S[t])
                     for k in range(3):
@@ -205,7 +234,7 @@ def test_shard_round_trip_with_webdataset_and_dataloader(store, tmp_path):
                         else:
                             assert not fs[j, k].any() and not fa[j, k].any()
     stats = json.load(open(MixtureLayout(out).stats))["datasets"]
-    for smp in mixture_dataset(out, "train", normalise=True):             # per-dataset normalisation
+    for smp in mixture_dataset(out, "train", normalise=True):  # per-dataset normalisation
         if smp["dataset_id"] == "demo_ego":
             continue
         raw = next(b for b in mixture_dataset(out, "train") if b["key"] == smp["key"])
@@ -213,11 +242,11 @@ def test_shard_round_trip_with_webdataset_and_dataloader(store, tmp_path):
         dsd = int(smp["state_dim"])
         span = 3 * int(smp["stride"]) + 1
         want = (raw["states"][:span, :dsd].numpy() - np.array(s["mean"])) / np.maximum(s["std"], 1e-6)
-        np.testing.assert_allclose(smp["states"][:len(want), :dsd].numpy(), want, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(smp["states"][: len(want), :dsd].numpy(), want, rtol=1e-5, atol=1e-5)
         break
-    assert len(seen) == sum(s["num_samples"] for s in m["shards"])        # every sample exactly once
+    assert len(seen) == sum(s["num_samples"] for s in m["shards"])  # every sample exactly once
     assert len(set(seen)) == len(seen)
-    assert {k.split("_")[0] for k in seen} == {"0000", "0900", "0901"}    # shuffled across datasets
+    assert {k.split("_")[0] for k in seen} == {"0000", "0900", "0901"}  # shuffled across datasets
     first = json_of_shards(out, "train")[:10]
     assert len({r["dataset_id"] for r in first}) > 1
 
@@ -247,7 +276,7 @@ def test_stats_match_numpy_over_the_same_steps(store, tmp_path):
         np.testing.assert_array_equal(s["max"], x.max(0))
         width = (x.max(0) - x.min(0)) / BINS
         for q, name in ((0.01, "q01"), (0.99, "q99")):
-            lo = np.quantile(x, q, axis=0, method="lower")          # x_(floor(q(n-1)))
+            lo = np.quantile(x, q, axis=0, method="lower")  # x_(floor(q(n-1)))
             assert (np.abs(np.asarray(s[name]) - lo) <= width + 1e-9).all(), (key, name, s[name], lo, width)
 
 
@@ -262,7 +291,7 @@ def test_compute_stats_streaming_against_numpy():
     for q, name in ((0.01, "q01"), (0.99, "q99")):
         lo, hi = np.quantile(x, q, axis=0, method="lower"), np.quantile(x, q, axis=0, method="higher")
         est = np.asarray(st["state"][name])
-        assert (np.abs(est - lo) <= width + 1e-12).all()                    # the documented bound
+        assert (np.abs(est - lo) <= width + 1e-12).all()  # the documented bound
         assert (np.abs(est - np.quantile(x, q, axis=0)) <= width + (hi - lo) + 1e-12).all()
     assert st["action"] is None
 
@@ -286,7 +315,7 @@ def test_a_mixture_without_any_clips_fails_before_writing_shards(store, tmp_path
     sp = spec_file(tmp_path, "empty", datasets=[dict(dataset_id="bridge", weight=1), dict(dataset_id="kuka", weight=1)])
     with pytest.raises(ConfigError, match="no train samples to draw: bridge: no kept segments"):
         build_mixture(load_spec(sp, REG), REG, str(root), **QUIET)
-    out = MixtureLayout(StoreLayout(str(root)).mixture_dir("empty"))   # only preparation markers: no shard, no manifest
+    out = MixtureLayout(StoreLayout(str(root)).mixture_dir("empty"))  # only preparation markers: no shard, no manifest
     assert not any(os.path.exists(p) for p in (out.manifest, out.shards_dir, out.units))
 
 
@@ -295,7 +324,7 @@ def test_an_unreadable_video_drops_its_samples_with_a_note_not_the_build(tmp_pat
     ids = make_store(root, [Ds("demo_rlds", [20, 20, 20])])
     whole_segments(root, "demo_rlds")
     bad = EpisodeStore(str(root)).episode_row("demo_rlds", ids["demo_rlds"][1])["videos"][0]["uri"]
-    open(bad, "wb").write(open(bad, "rb").read()[:200])            # truncated MP4
+    open(bad, "wb").write(open(bad, "rb").read()[:200])  # truncated MP4
     sp = spec_file(tmp_path, "bad", datasets=[dict(dataset_id="demo_rlds", weight=1)], split=dict(train=1.0, val=0.0))
     rep = build_mixture(load_spec(sp, REG), REG, str(root), **QUIET)
     assert rep.details["sample_errors"] == 3 and rep.details["samples"]["train"] == 6

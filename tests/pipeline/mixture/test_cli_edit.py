@@ -39,18 +39,24 @@ def test_set_weight_keeps_comments_and_refuses_a_broken_sum(tmp_path):
     p = _write(tmp_path)
     r = _run("set-weight", p, "kuka", 30)
     assert r.exit_code == 1 and "weights sum to 90, declared 100" in r.output
-    assert p.read_text() == SPEC                          # nothing written
+    assert p.read_text() == SPEC  # nothing written
     r = _run("set-weight", p, "kuka", 30, "--renormalize")
     assert r.exit_code == 0, r.output
     new = p.read_text()
-    for line in ("# my mixture: comments must survive edits", "weights_sum: 100   # percent", "  # robots",
-                 "  - {dataset_id: kuka, weight: 30}   # QT-Opt", "    fraction: 0.5   # half of it", "  # humans",
-                 "image: {size: [64, 64], encoding: png}"):
+    for line in (
+        "# my mixture: comments must survive edits",
+        "weights_sum: 100   # percent",
+        "  # robots",
+        "  - {dataset_id: kuka, weight: 30}   # QT-Opt",
+        "    fraction: 0.5   # half of it",
+        "  # humans",
+        "image: {size: [64, 64], encoding: png}",
+    ):
         assert line in new.splitlines(), line
     s = load_spec(p, REG)
     w = {e.dataset_id: e.weight for e in s.datasets}
     assert w["kuka"] == 30 and abs(sum(w.values()) - 100) < 1e-4
-    assert abs(w["bridge"] / w["ego4d"] - 35 / 25) < 1e-5     # others scaled together
+    assert abs(w["bridge"] / w["ego4d"] - 35 / 25) < 1e-5  # others scaled together
     assert len(new.splitlines()) == len(SPEC.splitlines())
 
 
@@ -89,10 +95,11 @@ def test_validate_show_diff(tmp_path):
     r = _run("show", "builtin:villax_pretrain")
     assert r.exit_code == 0
     row = next(line for line in r.output.splitlines() if line.startswith("ego4d "))
-    assert "21.46" in row and "30" in row and " 10 " in row        # weight, Hz, K
+    assert "21.46" in row and "30" in row and " 10 " in row  # weight, Hz, K
     q = tmp_path / "other.yaml"
-    q.write_text(SPEC.replace("weight: 40", "weight: 30").replace("weight: 25", "weight: 35")
-                 .replace("seed: 3", "seed: 4"))
+    q.write_text(
+        SPEC.replace("weight: 40", "weight: 30").replace("weight: 25", "weight: 35").replace("seed: 3", "seed: 4")
+    )
     r = _run("diff", p, q)
     assert r.exit_code == 0
     assert "~ seed: 3 -> 4" in r.output and "~ kuka: weight 40.0 -> 30.0, share 40.00% -> 30.00%" in r.output

@@ -1,6 +1,7 @@
 """Mixtures with the store on an object store (a real S3 server on loopback): the same shard bytes as a
 local build, readers that go through pipeline.storage, an outage that fails loudly and resumes, and
 requests per shard that do not grow with its samples."""
+
 import hashlib
 import json
 import threading
@@ -30,9 +31,14 @@ DATASETS = [Ds("demo_rlds", [60, 60, 42]), Ds("demo_ego", [60, 48], proprio=Fals
 
 def quickstart_like(path, name: str, shard_samples: int = 6) -> str:
     """The quickstart mixture's shape (robot + human, 70/30, 4-frame clips, val split), on the tiny store."""
-    return write_spec(path / f"{name}.yaml", name, [dict(dataset_id="demo_rlds", weight=70),
-                                                     dict(dataset_id="demo_ego", weight=30)],
-                      seed=0, shard_samples=shard_samples, split=dict(train=0.8, val=0.2))
+    return write_spec(
+        path / f"{name}.yaml",
+        name,
+        [dict(dataset_id="demo_rlds", weight=70), dict(dataset_id="demo_ego", weight=30)],
+        seed=0,
+        shard_samples=shard_samples,
+        split=dict(train=0.8, val=0.2),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +66,7 @@ def test_a_build_on_s3_on_ray_equals_the_local_build_and_reads_back(stores, ray_
     layout = MixtureLayout(mdir)
     m = read_manifest(mdir)
     assert shard_facts(m) == shard_facts(ref) and len(m["shards"]) >= 4
-    for s in m["shards"]:                                   # the bytes on the store are what the manifest says
+    for s in m["shards"]:  # the bytes on the store are what the manifest says
         assert hashlib.sha256(storage.read_bytes(layout.resolve(s["path"]))).hexdigest() == s["sha256"]
 
     # what LAM training reads: the train shards checked against the manifest, and the statistics
@@ -96,8 +102,12 @@ def test_a_build_on_s3_on_ray_equals_the_local_build_and_reads_back(stores, ray_
 def _marker_done(method: str, path: str, status: int, path_part: str) -> bool:
     """A request that completed a marker's upload under ``path_part`` (a single PUT or a multipart's last POST)."""
     key, _, query = path.partition("?")
-    return path_part in key and key.endswith(".json") and status == 200 and \
-        (method == "PUT" and "partNumber" not in query or method == "POST" and "uploadId" in query)
+    return (
+        path_part in key
+        and key.endswith(".json")
+        and status == 200
+        and (method == "PUT" and "partNumber" not in query or method == "POST" and "uploadId" in query)
+    )
 
 
 def _pause_after(s3_server, n0: int, path_part: str, done: threading.Event, paused: threading.Event) -> None:
@@ -118,8 +128,9 @@ def test_an_outage_fails_the_build_loudly_and_a_rerun_resumes_it(stores, s3_serv
     layout = MixtureLayout(out)
     marker_path = layout.units.split("://", 1)[1] + "/"
     done, paused = threading.Event(), threading.Event()
-    watcher = threading.Thread(target=_pause_after, args=(s3_server, len(s3_server.requests()), marker_path, done,
-                                                          paused), daemon=True)
+    watcher = threading.Thread(
+        target=_pause_after, args=(s3_server, len(s3_server.requests()), marker_path, done, paused), daemon=True
+    )
     watcher.start()
     try:
         with pytest.raises(VillaxError) as failed:
@@ -130,15 +141,15 @@ def test_an_outage_fails_the_build_loudly_and_a_rerun_resumes_it(stores, s3_serv
         s3_server.resume()
     assert paused.is_set()
     assert "mixture objmix: shards: unit" in str(failed.value) and "storage error during" in str(failed.value)
-    assert not storage.exists(layout.manifest)                # no manifest claims the shards
+    assert not storage.exists(layout.manifest)  # no manifest claims the shards
     committed = shard_ledger(layout).markers()
     assert 1 <= len(committed) < len(ref["shards"])
-    for m in committed.values():                             # what a marker lists is there, whole
+    for m in committed.values():  # what a marker lists is there, whole
         assert all(storage.size(layout.resolve(f["path"])) == f["size"] for fs in m["files"].values() for f in fs)
 
     rep = build_mixture(load_spec(spec, REG), REG, remote, out, **QUIET)
     assert shard_facts(rep.manifest) == shard_facts(ref)
-    assert set(committed) <= set(rep.details["shards"]["reused"])   # resumed shard by shard
+    assert set(committed) <= set(rep.details["shards"]["reused"])  # resumed shard by shard
 
 
 def test_requests_per_shard_do_not_grow_with_its_samples(stores, s3_server, tmp_path):
@@ -146,7 +157,7 @@ def test_requests_per_shard_do_not_grow_with_its_samples(stores, s3_server, tmp_
     shards of ~3 and ~11 samples: the same bound (steps parts, videos, the shard's own files)."""
     _, remote, _, _ = stores
     store = EpisodeStore(remote)
-    for ds in DATASETS:      # videos in this node's cache first, as after any earlier build on this node
+    for ds in DATASETS:  # videos in this node's cache first, as after any earlier build on this node
         for ep in store.episodes(ds.dataset_id).to_pylist():
             with storage.local_copy(ep["videos"][0]["uri"]):
                 pass
@@ -159,12 +170,12 @@ def test_requests_per_shard_do_not_grow_with_its_samples(stores, s3_server, tmp_
         units = MixtureLayout(StoreLayout(remote).mixture_dir(spec.name)).units.split("://", 1)[1] + "/"
         ends = [i for i, r in enumerate(log) if _marker_done(*r, units)]
         assert len(ends) == len(rep.manifest["shards"]) >= 3
-        windows = np.diff(ends)                       # one shard's unit each (the first shard's window also
-        samples = [s["num_samples"] for s in rep.manifest["shards"]][1:]     # holds the preparation: left out)
+        windows = np.diff(ends)  # one shard's unit each (the first shard's window also
+        samples = [s["num_samples"] for s in rep.manifest["shards"]][1:]  # holds the preparation: left out)
         per_shard[n] = (float(windows.mean()), int(windows.max()), float(np.mean(samples)))
     (small, _, s_small), (big, big_max, s_big) = per_shard[4], per_shard[16]
     assert s_big >= 2.5 * s_small, per_shard
-    assert big <= 1.25 * small + 2 and big_max <= 1.5 * small + 4, per_shard   # ~3x the samples, not ~3x the requests
+    assert big <= 1.25 * small + 2 and big_max <= 1.5 * small + 4, per_shard  # ~3x the samples, not ~3x the requests
     print(f"requests per shard (mean, max, samples per shard): {per_shard}")
 
 
@@ -174,7 +185,7 @@ def test_shards_are_exact_when_their_videos_do_not_fit_the_local_cache(stores, t
     local, remote, _, _ = stores
     spec = load_spec(quickstart_like(tmp_path, "tinycache", shard_samples=16), REG)
     want = build_mixture(spec, REG, local, **QUIET)
-    monkeypatch.setenv("VILLAX_CACHE_BYTES", "6000")      # videos here are 3-4 kB: one fits, two do not
+    monkeypatch.setenv("VILLAX_CACHE_BYTES", "6000")  # videos here are 3-4 kB: one fits, two do not
     monkeypatch.setenv("VILLAX_CACHE_DIR", str(tmp_path / "cache"))
     got = build_mixture(spec, REG, remote, **QUIET)
     assert shard_facts(got.manifest) == shard_facts(want.manifest) and got.details["sample_errors"] == 0

@@ -13,6 +13,7 @@ Human dataset ``q_human`` (15 fps, 120x160, clips of source MP4s), 60 frames eac
   dark       a nearly black clip                                                    -> drop: dark
   shaky      a pan with +-16 px random jitter per frame                              -> drop: shake
 """
+
 from __future__ import annotations
 
 import shutil
@@ -56,7 +57,7 @@ def texture(seed: int, h: int, w: int, sigma: float = 1.2, octaves: bool = False
 
 def circle_path(n: int, phase: float = 0.0, radius: float = 14.0, speed: float = 0.25) -> np.ndarray:
     t = np.arange(n) * speed + phase
-    return np.stack([40 + radius * np.cos(t), 32 + radius * np.sin(t) * 0.6], axis=1)   # (x, y) px
+    return np.stack([40 + radius * np.cos(t), 32 + radius * np.sin(t) * 0.6], axis=1)  # (x, y) px
 
 
 def robot_frames(path: np.ndarray, bg: np.ndarray, obj: np.ndarray) -> np.ndarray:
@@ -66,7 +67,7 @@ def robot_frames(path: np.ndarray, bg: np.ndarray, obj: np.ndarray) -> np.ndarra
         f = bg.copy()
         x0 = min(max(int(round(x - ow / 2)), 0), bg.shape[1] - ow)
         y0 = min(max(int(round(y - oh / 2)), 0), bg.shape[0] - oh)
-        f[y0:y0 + oh, x0:x0 + ow] = obj
+        f[y0 : y0 + oh, x0 : x0 + ow] = obj
         out[i] = f
     return out
 
@@ -81,14 +82,15 @@ def robot_lowdim(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return states, actions
 
 
-def human_pan(tex: np.ndarray, n: int, h: int = 120, w: int = 160, speed: float = 2.0, jitter: float = 0.0,
-              seed: int = 0) -> np.ndarray:
+def human_pan(
+    tex: np.ndarray, n: int, h: int = 120, w: int = 160, speed: float = 2.0, jitter: float = 0.0, seed: int = 0
+) -> np.ndarray:
     rng = np.random.default_rng(seed)
     out = np.empty((n, h, w, 3), np.uint8)
     for i in range(n):
         x = int(round(20 + speed * i + (rng.uniform(-jitter, jitter) if jitter else 0)))
         y = int(round(20 + (rng.uniform(-jitter, jitter) if jitter else 0)))
-        out[i] = tex[y:y + h, x:x + w]
+        out[i] = tex[y : y + h, x : x + w]
     return out
 
 
@@ -110,28 +112,73 @@ def build_store(tmp: Path, root: str | None = None) -> dict:
     clean_path = circle_path(N_ROBOT)
     clean = robot_frames(clean_path, bg, obj)
     st, ac = robot_lowdim(clean_path)
-    w.add(RawEpisode("q_robot", "clean", "mem://clean", language="stack the block", states=st, actions=ac,
-                     frames={"image": clean}))
+    w.add(
+        RawEpisode(
+            "q_robot",
+            "clean",
+            "mem://clean",
+            language="stack the block",
+            states=st,
+            actions=ac,
+            frames={"image": clean},
+        )
+    )
     s, e = STATIC
     p = circle_path(N_ROBOT, phase=1.0)
-    sp = np.concatenate([p[:s], np.repeat(p[s:s + 1], e - s, axis=0), p[s + 1:s + 1 + N_ROBOT - e]])
+    sp = np.concatenate([p[:s], np.repeat(p[s : s + 1], e - s, axis=0), p[s + 1 : s + 1 + N_ROBOT - e]])
     st2, ac2 = robot_lowdim(sp)
     ac2[s:e, :6] = 0.0
-    w.add(RawEpisode("q_robot", "static", "mem://static", language="stack the block", states=st2, actions=ac2,
-                     frames={"image": robot_frames(sp, bg, obj)}))
+    w.add(
+        RawEpisode(
+            "q_robot",
+            "static",
+            "mem://static",
+            language="stack the block",
+            states=st2,
+            actions=ac2,
+            frames={"image": robot_frames(sp, bg, obj)},
+        )
+    )
     blurred = np.stack([cv2.GaussianBlur(f, (0, 0), 2.5) for f in clean])
-    w.add(RawEpisode("q_robot", "blurred", "mem://blurred", language="stack the block", states=st, actions=ac,
-                     frames={"image": blurred}))
+    w.add(
+        RawEpisode(
+            "q_robot",
+            "blurred",
+            "mem://blurred",
+            language="stack the block",
+            states=st,
+            actions=ac,
+            frames={"image": blurred},
+        )
+    )
     st3, ac3 = robot_lowdim(circle_path(N_ROBOT, 3.0))
-    w.add(RawEpisode("q_robot", "no_lang", "mem://no_lang", language="", states=st3, actions=ac3,
-                     frames={"image": robot_frames(circle_path(N_ROBOT, 3.0), bg, obj)}))
+    w.add(
+        RawEpisode(
+            "q_robot",
+            "no_lang",
+            "mem://no_lang",
+            language="",
+            states=st3,
+            actions=ac3,
+            frames={"image": robot_frames(circle_path(N_ROBOT, 3.0), bg, obj)},
+        )
+    )
     store.commit_unit("q_robot", "robot-unit-0", w.episodes, w.steps, [], {"test": True})
     # NaN states cannot pass ingest's check: write that episode's steps by hand (a second unit)
     w2 = EpisodeWriter(store, spec, "robot-unit-1")
     pn = circle_path(N_ROBOT, 2.0)
     stn, acn = robot_lowdim(pn)
-    eid_nan = w2.add(RawEpisode("q_robot", "nan_state", "mem://nan", language="stack the block", states=stn,
-                                actions=acn, frames={"image": robot_frames(pn, bg, obj)}))
+    eid_nan = w2.add(
+        RawEpisode(
+            "q_robot",
+            "nan_state",
+            "mem://nan",
+            language="stack the block",
+            states=stn,
+            actions=acn,
+            frames={"image": robot_frames(pn, bg, obj)},
+        )
+    )
     for row in w2.steps:
         if row["episode_id"] == eid_nan and row["step_index"] == 9:
             row["state"] = [float("nan")] + row["state"][1:]
@@ -144,8 +191,12 @@ def build_store(tmp: Path, root: str | None = None) -> dict:
     fps = 15.0
     clips = {
         "pan": human_pan(texture(10, 160, 320, octaves=True), N_HUMAN),
-        "cut": np.concatenate([human_pan(texture(11, 160, 320, octaves=True), CUT),
-                               human_pan(texture(12, 160, 320, octaves=True), N_HUMAN - CUT)]),
+        "cut": np.concatenate(
+            [
+                human_pan(texture(11, 160, 320, octaves=True), CUT),
+                human_pan(texture(12, 160, 320, octaves=True), N_HUMAN - CUT),
+            ]
+        ),
         "orig": human_pan(texture(13, 160, 320, octaves=True), N_HUMAN, speed=1.0),
         "dark": (human_pan(texture(14, 160, 320, octaves=True), N_HUMAN).astype(np.float32) * 0.06).astype(np.uint8),
         "shaky": human_pan(texture(15, 160, 320, octaves=True), N_HUMAN, jitter=16.0, seed=3),
@@ -157,11 +208,20 @@ def build_store(tmp: Path, root: str | None = None) -> dict:
     video.encode_mp4(decoded, str(src / "reenc.mp4"), fps=fps, crf=38)
     hw = EpisodeWriter(store, hspec, "human-unit-0")
     for name in ("pan", "cut", "orig", "exact", "reenc", "dark", "shaky"):
-        hw.add(RawEpisode("q_human", f"{name}.mp4#0", str(src / f"{name}.mp4"), language="",
-                          timestamps=np.arange(N_HUMAN) / fps, fps=fps,
-                          videos={"ego": VideoRef(str(src / f"{name}.mp4"), 0.0, None)}))
+        hw.add(
+            RawEpisode(
+                "q_human",
+                f"{name}.mp4#0",
+                str(src / f"{name}.mp4"),
+                language="",
+                timestamps=np.arange(N_HUMAN) / fps,
+                fps=fps,
+                videos={"ego": VideoRef(str(src / f"{name}.mp4"), 0.0, None)},
+            )
+        )
     store.commit_unit("q_human", "human-unit-0", hw.episodes, hw.steps, [], {"test": True})
     ids = {k: episode_id_for("q_robot", k) for k in ("clean", "static", "blurred", "nan_state", "no_lang")}
-    ids.update({k: episode_id_for("q_human", f"{k}.mp4#0")
-                for k in ("pan", "cut", "orig", "exact", "reenc", "dark", "shaky")})
+    ids.update(
+        {k: episode_id_for("q_human", f"{k}.mp4#0") for k in ("pan", "cut", "orig", "exact", "reenc", "dark", "shaky")}
+    )
     return dict(root=root, registry=str(reg_file), ids=ids)

@@ -1,4 +1,5 @@
 """Quality YAML: defaults per kind, overrides per dataset, errors that name the file and the field."""
+
 from __future__ import annotations
 
 import pytest
@@ -23,11 +24,14 @@ def test_packaged_defaults_differ_per_kind():
 
 
 def test_user_file_wins_and_dataset_beats_kind(tmp_path):
-    p = _write(tmp_path, """
+    p = _write(
+        tmp_path,
+        """
 defaults: {thresholds: {blur_min: 40}}
 kinds: {human: {thresholds: {shake_max: 9}}}
 datasets: {ego4d: {thresholds: {blur_min: 3}, analysis: {short_side: 96}}}
-""")
+""",
+    )
     c = load_config(p)
     assert c.resolve("bridge", "robot").thresholds.blur_min == 40
     e = c.resolve("ego4d", "human")
@@ -37,16 +41,19 @@ datasets: {ego4d: {thresholds: {blur_min: 3}, analysis: {short_side: 96}}}
     assert c.resolve("a", "human").analysis_fingerprint() == load_config().resolve("a", "human").analysis_fingerprint()
 
 
-@pytest.mark.parametrize("text, field", [
-    ("datasets: {bridge: {thresholds: {blur_mn: 3}}}", "datasets.bridge.thresholds.blur_mn"),
-    ("kinds: {human: {thresholds: {shake_max: -1}}}", "kinds.human.thresholds.shake_max"),
-    ("defaults: {analysis: {cut_detector: magic}}", "defaults.analysis.cut_detector"),
-    ("kinds: {alien: {}}", "kinds.alien"),
-    ("defaults: {thresholds: {}, colour: red}", "defaults.colour"),
-    ("version: 2", "version"),
-    ("datasets: [a, b]", "datasets"),
-    ("defaults: {thresholds: {blur_min: [1,", "<yaml>"),
-])
+@pytest.mark.parametrize(
+    "text, field",
+    [
+        ("datasets: {bridge: {thresholds: {blur_mn: 3}}}", "datasets.bridge.thresholds.blur_mn"),
+        ("kinds: {human: {thresholds: {shake_max: -1}}}", "kinds.human.thresholds.shake_max"),
+        ("defaults: {analysis: {cut_detector: magic}}", "defaults.analysis.cut_detector"),
+        ("kinds: {alien: {}}", "kinds.alien"),
+        ("defaults: {thresholds: {}, colour: red}", "defaults.colour"),
+        ("version: 2", "version"),
+        ("datasets: [a, b]", "datasets"),
+        ("defaults: {thresholds: {blur_min: [1,", "<yaml>"),
+    ],
+)
 def test_errors_name_file_and_field(tmp_path, text, field):
     p = _write(tmp_path, text)
     with pytest.raises(ConfigError) as ei:

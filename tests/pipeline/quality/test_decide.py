@@ -1,4 +1,5 @@
 """Decision rules on constructed measurements (no video): the right decision is known for each."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -15,18 +16,42 @@ from pipeline.quality.rules import DROP_RULES
 
 
 def _ep(kind="robot", n=40, language="pick up", hz=10.0):
-    return dict(dataset_id="d", episode_id="e1", kind=kind, num_steps=n, control_hz=hz, fps=hz, language=language,
-                has_state=kind == "robot", has_action=kind == "robot")
+    return dict(
+        dataset_id="d",
+        episode_id="e1",
+        kind=kind,
+        num_steps=n,
+        control_hz=hz,
+        fps=hz,
+        language=language,
+        has_state=kind == "robot",
+        has_action=kind == "robot",
+    )
 
 
 def _scan(n=40, w=80, h=64, **over):
-    frames = dict(blur=np.full(n, 300.0), luma_mean=np.full(n, 120.0), luma_std=np.full(n, 30.0),
-                  dark_px=np.zeros(n), bright_px=np.zeros(n), diff=np.r_[np.nan, np.full(n - 1, 6.0)],
-                  changed_px=np.r_[np.nan, np.full(n - 1, 0.2)],
-                  shift_x=np.r_[np.nan, np.full(n - 1, 0.5)], shift_y=np.r_[np.nan, np.zeros(n - 1)])
+    frames = dict(
+        blur=np.full(n, 300.0),
+        luma_mean=np.full(n, 120.0),
+        luma_std=np.full(n, 30.0),
+        dark_px=np.zeros(n),
+        bright_px=np.zeros(n),
+        diff=np.r_[np.nan, np.full(n - 1, 6.0)],
+        changed_px=np.r_[np.nan, np.full(n - 1, 0.2)],
+        shift_x=np.r_[np.nan, np.full(n - 1, 0.5)],
+        shift_y=np.r_[np.nan, np.zeros(n - 1)],
+    )
     frames.update(over.pop("frames", {}))
-    return dict(num_frames=n, width=w, height=h, error=None, cuts=over.pop("cuts", None), nonfinite_count=0,
-                frames=frames, **over)
+    return dict(
+        num_frames=n,
+        width=w,
+        height=h,
+        error=None,
+        cuts=over.pop("cuts", None),
+        nonfinite_count=0,
+        frames=frames,
+        **over,
+    )
 
 
 def _th(kind="robot", **over):
@@ -37,14 +62,19 @@ def _th(kind="robot", **over):
 def _ctx(kind="robot", **over):
     acts = np.random.default_rng(0).normal(0, 0.05, (500, 7))
     acts[:, 6] = 1.0
-    return DatasetContext(kind=kind, requires_language=over.pop("requires_language", kind == "robot"),
-                          blur_median=300.0,
-                          num_episodes=10, action_stats=M.robust_stats(acts), **over)
+    return DatasetContext(
+        kind=kind,
+        requires_language=over.pop("requires_language", kind == "robot"),
+        blur_median=300.0,
+        num_episodes=10,
+        action_stats=M.robust_stats(acts),
+        **over,
+    )
 
 
 def _actions(n=40):
     a = np.zeros((n, 7))
-    a[:, 0] = 0.04 + 0.02 * np.sin(np.arange(n))      # moving, never constant
+    a[:, 0] = 0.04 + 0.02 * np.sin(np.arange(n))  # moving, never constant
     a[:, 1] = 0.03 * np.cos(np.arange(n))
     a[:, 6] = 1.0
     return a
@@ -58,7 +88,7 @@ def test_clean_episode_is_kept_whole():
 
 def test_static_run_with_zero_action_is_trimmed_exactly():
     scan = _scan()
-    scan["frames"]["diff"][16:27] = 0.0        # frames 15..26 identical
+    scan["frames"]["diff"][16:27] = 0.0  # frames 15..26 identical
     scan["frames"]["changed_px"][16:27] = 0.0
     a = _actions()
     a[15:27, :6] = 0.0
@@ -82,7 +112,7 @@ def test_frozen_frames_with_moving_actions_are_not_static_for_robots():
 
 def test_short_static_run_is_kept():
     scan = _scan()
-    scan["frames"]["diff"][16:19] = 0.0        # 4 frames = 0.4 s < static_min_s 0.5
+    scan["frames"]["diff"][16:19] = 0.0  # 4 frames = 0.4 s < static_min_s 0.5
     scan["frames"]["changed_px"][16:19] = 0.0
     a = _actions()
     a[15:19, :6] = 0.0
@@ -94,7 +124,7 @@ def test_cut_splits_human_clip_and_short_pieces_are_dropped():
     d = decide_episode(ep, _scan(60, 160, 120, cuts=[30]), _ctx("human"), _th("human"))
     assert d.row["decision"] == "split" and d.row["reason"] == "scene_cut" and d.row["num_cuts"] == 1
     assert [(s["start_step"], s["end_step"], s["reason"]) for s in d.segments] == [(0, 30, "split"), (30, 60, "split")]
-    d = decide_episode(ep, _scan(60, 160, 120, cuts=[55]), _ctx("human"), _th("human"))   # 5 frames < 1 s
+    d = decide_episode(ep, _scan(60, 160, 120, cuts=[55]), _ctx("human"), _th("human"))  # 5 frames < 1 s
     assert d.row["decision"] == "split" and d.row["reason"] == "scene_cut,short_piece"
     assert [(s["start_step"], s["end_step"]) for s in d.segments] == [(0, 55)]
 
@@ -123,7 +153,7 @@ def test_blur_absolute_and_relative():
     scan = _scan()
     scan["frames"]["blur"][:] = 10.0
     assert decide_episode(_ep(), scan, _ctx(), _th(), _actions()).row["reason"] == "blur"
-    scan["frames"]["blur"][:] = 50.0          # above blur_min 15 but < 0.25 x dataset median 300
+    scan["frames"]["blur"][:] = 50.0  # above blur_min 15 but < 0.25 x dataset median 300
     assert decide_episode(_ep(), scan, _ctx(), _th(), _actions()).row["reason"] == "blur"
     assert decide_episode(_ep(), scan, _ctx(), _th(blur_rel_min=None), _actions()).row["decision"] == "keep"
 
@@ -143,7 +173,7 @@ def test_resolution_aspect_duration_shake_duplicate_undecodable():
     assert "bad_aspect" in decide_episode(_ep(), _scan(w=400, h=64), _ctx(), _th(), _actions()).row["reason"]
     assert decide_episode(_ep(n=4), _scan(n=4), _ctx(), _th(), _actions(4)).row["reason"] == "too_short"
     scan = _scan()
-    scan["frames"]["shift_x"][1:] = np.where(np.arange(39) % 2, 20.0, -20.0)   # robot shake_max is 12
+    scan["frames"]["shift_x"][1:] = np.where(np.arange(39) % 2, 20.0, -20.0)  # robot shake_max is 12
     assert decide_episode(_ep(), scan, _ctx(), _th(), _actions()).row["reason"] == "shake"
     d = decide_episode(_ep(), _scan(), _ctx(duplicates={"e1": ("e0", 1.5)}), _th(), _actions())
     assert d.row["reason"] == "duplicate" and d.row["duplicate_of"] == "e0"
@@ -156,8 +186,8 @@ def test_resolution_aspect_duration_shake_duplicate_undecodable():
 def test_small_motion_in_a_still_scene_is_not_static():
     ep = _ep("human", n=60, language="", hz=15.0)
     scan = _scan(60, 160, 120)
-    scan["frames"]["diff"][1:] = 0.4            # tiny mean change ...
-    scan["frames"]["changed_px"][1:] = 0.02     # ... but 2% of the pixels (a hand) change a lot
+    scan["frames"]["diff"][1:] = 0.4  # tiny mean change ...
+    scan["frames"]["changed_px"][1:] = 0.02  # ... but 2% of the pixels (a hand) change a lot
     assert decide_episode(ep, scan, _ctx("human"), _th("human")).row["decision"] == "keep"
     scan["frames"]["changed_px"][1:] = 0.0
     d = decide_episode(ep, scan, _ctx("human"), _th("human"))
@@ -165,7 +195,7 @@ def test_small_motion_in_a_still_scene_is_not_static():
 
 
 def test_missing_frames_are_trimmed():
-    d = decide_episode(_ep(), _scan(n=30), _ctx(), _th(), _actions())   # video holds 30 of 40 steps
+    d = decide_episode(_ep(), _scan(n=30), _ctx(), _th(), _actions())  # video holds 30 of 40 steps
     assert d.row["decision"] == "trim" and d.row["reason"] == "missing_frames"
     assert [(s["start_step"], s["end_step"]) for s in d.segments] == [(0, 30)]
 
@@ -174,11 +204,29 @@ def test_rules_name_a_metric_a_threshold_and_a_reason():
     fields = {f.name for f in dataclasses.fields(EpisodeFacts)}
     for rule in DROP_RULES:
         assert rule.metric in fields and all(t in Thresholds.model_fields for t in rule.thresholds), rule
-    assert list(DROP_ORDER) == [r.reason for r in DROP_RULES] == [     # the documented order of the reason column
-        "undecodable", "nonfinite_lowdim", "out_of_range_lowdim", "missing_language", "too_short", "too_long",
-        "low_resolution", "bad_aspect", "duplicate", "dark", "overexposed", "blur", "low_contrast", "shake", "static"]
+    assert (
+        list(DROP_ORDER)
+        == [r.reason for r in DROP_RULES]
+        == [  # the documented order of the reason column
+            "undecodable",
+            "nonfinite_lowdim",
+            "out_of_range_lowdim",
+            "missing_language",
+            "too_short",
+            "too_long",
+            "low_resolution",
+            "bad_aspect",
+            "duplicate",
+            "dark",
+            "overexposed",
+            "blur",
+            "low_contrast",
+            "shake",
+            "static",
+        ]
+    )
     # every threshold of a rule disabled (None where allowed): that rule never drops
-    scan = _scan(w=48, h=32)                                             # low resolution
+    scan = _scan(w=48, h=32)  # low resolution
     assert decide_episode(_ep(), scan, _ctx(), _th(), _actions()).row["reason"] == "low_resolution"
     d = decide_episode(_ep(), scan, _ctx(), _th(min_width=None, min_height=None), _actions())
     assert d.row["decision"] == "keep"

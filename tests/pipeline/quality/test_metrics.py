@@ -1,4 +1,5 @@
 """Metric functions on constructed frames and arrays where the right answer is known."""
+
 from __future__ import annotations
 
 import cv2
@@ -26,8 +27,8 @@ def test_laplacian_variance_drops_when_blurred():
 
 def test_luma_stats_dark_and_bright_fractions():
     g = np.full((10, 10), 128, np.uint8)
-    g[:3] = 5          # 30% dark
-    g[-2:] = 250       # 20% blown out
+    g[:3] = 5  # 30% dark
+    g[-2:] = 250  # 20% blown out
     mean, std, dark, bright = M.luma_stats(g, 20, 245)
     assert dark == pytest.approx(0.3) and bright == pytest.approx(0.2)
     assert 0 < std and mean == pytest.approx(g.mean())
@@ -36,23 +37,23 @@ def test_luma_stats_dark_and_bright_fractions():
 def test_frozen_frames_marks_exactly_the_identical_block():
     diff = np.full(20, 5.0)
     diff[0] = np.nan
-    diff[8:12] = 0.0   # frames 7..11 identical (diff[t] = change from t-1 to t)
+    diff[8:12] = 0.0  # frames 7..11 identical (diff[t] = change from t-1 to t)
     frozen = M.frozen_frames(diff, 1.0)
     assert np.flatnonzero(frozen).tolist() == [7, 8, 9, 10, 11]
     assert M.runs(frozen) == [(7, 12)]
     changed = np.zeros(20)
-    changed[8:10] = 0.05                        # frames 7 -> 8 -> 9: a few pixels changed a lot
+    changed[8:10] = 0.05  # frames 7 -> 8 -> 9: a few pixels changed a lot
     assert M.runs(M.frozen_frames(diff, 1.0, changed, 0.01)) == [(9, 12)]
     assert not M.long_runs(frozen, 6).any() and M.long_runs(frozen, 5).sum() == 5
 
 
 def test_near_zero_actions_modes_and_gripper():
     a = np.zeros((6, 4))
-    a[:, 0] = [0.5, 0.5, 0.0, 0.0, 0.4, 0.4]       # delta x
-    a[:, 3] = [1, 1, 1, 0, 0, 0]                   # gripper closes at step 3
+    a[:, 0] = [0.5, 0.5, 0.0, 0.0, 0.4, 0.4]  # delta x
+    a[:, 3] = [1, 1, 1, 0, 0, 0]  # gripper closes at step 3
     q90 = np.array([0.5, 0.1, 0.1, 1.0])
     zero = M.near_zero_actions(a, q90, 0.05, "zero", -1)
-    assert zero.tolist() == [False, False, True, False, False, False]   # step 3: gripper moved
+    assert zero.tolist() == [False, False, True, False, False, False]  # step 3: gripper moved
     unchanged = M.near_zero_actions(a, q90, 0.05, "unchanged", -1)
     assert unchanged.tolist() == [True, True, False, False, False, True]
     # no gripper dimension: step 2 is not ~0 (dim 3 = 1), step 3 is
@@ -62,7 +63,7 @@ def test_near_zero_actions_modes_and_gripper():
 def test_phase_correlation_measures_global_shift():
     tex = M.to_luma(texture(3, 160, 220, octaves=True))
     est = M.MotionEstimator(64)
-    a, b = est.prepare(tex[:, 0:200]), est.prepare(tex[:, 10:210])   # content moves 10 px left
+    a, b = est.prepare(tex[:, 0:200]), est.prepare(tex[:, 10:210])  # content moves 10 px left
     dx, dy = est.shift(a, b)
     assert dx == pytest.approx(-10 * 100 / 160, abs=1.0) and abs(dy) < 1.0
 
@@ -79,8 +80,9 @@ def test_shake_separates_jitter_from_smooth_pan():
 
 
 def test_scene_cut_detected_at_the_cut_frame():
-    frames = np.concatenate([human_pan(texture(5, 160, 320, octaves=True), 20),
-                             human_pan(texture(6, 160, 320, octaves=True), 25)])
+    frames = np.concatenate(
+        [human_pan(texture(5, 160, 320, octaves=True), 20), human_pan(texture(6, 160, 320, octaves=True), 25)]
+    )
     assert M.detect_cuts(frames, 15.0) == [20]
     assert M.detect_cuts(frames, 15.0, kind="content") == [20]
     assert M.detect_cuts(frames[:20], 15.0) == []
@@ -100,7 +102,7 @@ def test_robust_stats_out_of_range_spares_binary_dims():
     rng = np.random.default_rng(0)
     x = np.stack([rng.normal(0, 1, 2000), (rng.uniform(size=2000) < 0.1).astype(float)], axis=1)
     st = M.robust_stats(x)
-    assert st["scale"][1] > 0.1                    # binary gripper: spread from its range, not MAD = 0
+    assert st["scale"][1] > 0.1  # binary gripper: spread from its range, not MAD = 0
     test = np.array([[0.5, 1.0], [0.0, 0.0], [80.0, 1.0]])
     bad = M.out_of_range(test, st, 10.0)
     assert bad.tolist() == [[False, False], [False, False], [True, False]]
@@ -113,13 +115,17 @@ def test_scorer_streams_and_reports_native_size():
     assert s.analysis_hw == (128, 171)
     assert len(s.hashes) == 4 and s.hash_positions == [0, 4, 7, 11]
     assert np.isnan(s.frames["diff"][0]) and (s.frames["diff"][1:] > 1).all()
-    assert (s.frames["changed_px"][1:] > 0.005).all()      # a slow pan is not frozen
+    assert (s.frames["changed_px"][1:] > 0.005).all()  # a slow pan is not frozen
     assert s.cuts == []
 
 
 @pytest.mark.parametrize("every", [2, 3])
 def test_subsampled_cut_detection_places_the_cut_exactly(every):
     for cut in (20, 21, 22):
-        frames = np.concatenate([human_pan(texture(5, 160, 320, octaves=True), cut),
-                                 human_pan(texture(6, 160, 320, octaves=True), 45 - cut)])
+        frames = np.concatenate(
+            [
+                human_pan(texture(5, 160, 320, octaves=True), cut),
+                human_pan(texture(6, 160, 320, octaves=True), 45 - cut),
+            ]
+        )
         assert M.detect_cuts(frames, 15.0, every=every, kind="content") == [cut]

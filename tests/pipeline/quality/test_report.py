@@ -1,4 +1,5 @@
 """The HTML report renders, self-contained, with its plots (run without Ray: local executor)."""
+
 from __future__ import annotations
 
 import base64
@@ -23,7 +24,7 @@ def test_report_renders_with_plots(tmp_path):
     page = out.read_text()
     assert summary["datasets"] == ["q_human", "q_robot"]
     imgs = re.findall(r"src=['\"]data:image/png;base64,([A-Za-z0-9+/=]+)['\"]", page)
-    assert len(imgs) == summary["images"] >= 2 * 2 + 8      # per dataset: reasons + histograms, + examples
+    assert len(imgs) == summary["images"] >= 2 * 2 + 8  # per dataset: reasons + histograms, + examples
     for b in imgs:
         im = Image.open(io.BytesIO(base64.b64decode(b)))
         assert im.format == "PNG" and im.size[0] > 200 and im.size[1] > 100
@@ -31,5 +32,5 @@ def test_report_renders_with_plots(tmp_path):
     assert hist.size[0] > 1000 and hist.size[1] > 800
     for reason in ("blur", "static", "nonfinite_lowdim", "missing_language", "scene_cut", "duplicate", "dark", "shake"):
         assert f"<h4>{reason} " in page
-    assert "http://" not in page and "https://" not in page and "<script" not in page   # self-contained
+    assert "http://" not in page and "https://" not in page and "<script" not in page  # self-contained
     assert "blur_min" in page and "thresholds in force" in page

@@ -1,4 +1,5 @@
 """The readers of the quality stage's outputs see committed units of a completed run, nothing else."""
+
 from __future__ import annotations
 
 import json
@@ -12,8 +13,14 @@ from pipeline.quality import datasets, done_record, kept_segments, quality_table
 
 
 def _score(eid: str, decision: str = "keep") -> dict:
-    return dict(dataset_id="d", episode_id=eid, num_steps=10, decision=decision, reason="" if decision == "keep"
-                else "blur", has_language=True)
+    return dict(
+        dataset_id="d",
+        episode_id=eid,
+        num_steps=10,
+        decision=decision,
+        reason="" if decision == "keep" else "blur",
+        has_language=True,
+    )
 
 
 def _seg(eid: str, i: int, a: int, b: int) -> dict:
@@ -32,7 +39,10 @@ def test_readers_take_committed_units_of_a_completed_run(tmp_path):
     assert datasets(root) == ["d"] and done_record(root, "d")["fingerprint"] == "f"
     assert [r["episode_id"] for r in quality_table(root, "d").to_pylist()] == ["e1", "e2", "e3"]
     assert [(s["episode_id"], s["segment_index"]) for s in kept_segments(root, "d").to_pylist()] == [
-        ("e1", 0), ("e1", 1), ("e2", 0)]
+        ("e1", 0),
+        ("e1", 1),
+        ("e2", 0),
+    ]
 
     # a part without a marker (a unit being written, or left by a killed run) is invisible
     stray = layout.quality_part("segments", "d", "0123456789abcdef")

@@ -27,7 +27,21 @@ TINY = {
 def write_tiny(w: F.World) -> None:
     for ds, items in TINY.items():
         K = w.strides[ds]
-        rows = [dict(label_set="tiny", dataset_id=ds, episode_id=w.ids[ds][ep], segment_index=seg, t=t, t_next=t + K,
-                     stride=K, phase=0, codes=codes, checkpoint_hash="h", unit="u") for ep, seg, t, codes in items]
+        rows = [
+            dict(
+                label_set="tiny",
+                dataset_id=ds,
+                episode_id=w.ids[ds][ep],
+                segment_index=seg,
+                t=t,
+                t_next=t + K,
+                stride=K,
+                phase=0,
+                codes=codes,
+                checkpoint_hash="h",
+                unit="u",
+            )
+            for ep, seg, t, codes in items
+        ]
         F.write_labels(w.root, "tiny", ds, rows)
     F.write_label_manifest(w.root, "tiny", F.make_codebook(k=5), {d: len(v) for d, v in TINY.items()})

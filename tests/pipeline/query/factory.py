@@ -13,6 +13,7 @@ Every table is committed as the stages commit it: parts first, then the unit's m
 EpisodeStore, quality through pipeline.quality.results, labels through a label-set ledger), at paths
 from pipeline.layout, so ``root`` may be a local folder or a URI (``s3://...``).
 """
+
 from __future__ import annotations
 
 import json
@@ -37,7 +38,7 @@ from pipeline.registry import load_registry
 from pipeline.store import EpisodeStore, unit_id_for
 from villax_models.lam import LamConfig, LatentActionModel
 
-SIZE = (32, 64)   # width a multiple of 32: decord serves random access (it fails on 48-wide frames)
+SIZE = (32, 64)  # width a multiple of 32: decord serves random access (it fails on 48-wide frames)
 GREEN = {"bridge": 60, "jaco_play": 90, "demo_ego": 120}
 N_CODES, CODE_DIM, N_TOK = 16, 4, 2
 
@@ -72,7 +73,7 @@ class DsSpec:
     cameras: tuple[str, ...] = ()
     # per episode: list of (start, end) kept segments; None = dropped
     segments: list[list[tuple[int, int]] | None] = field(default_factory=list)
-    action_fn: Callable | None = None          # (ep, n, dim) -> float32 [n, dim]; default action_for
+    action_fn: Callable | None = None  # (ep, n, dim) -> float32 [n, dim]; default action_for
 
 
 WORLD = [
@@ -85,7 +86,7 @@ WORLD = [
 @dataclass
 class World:
     root: str
-    ids: dict[str, list[str]]                  # dataset -> episode ids in episode-number order
+    ids: dict[str, list[str]]  # dataset -> episode ids in episode-number order
     specs: dict[str, DsSpec]
     strides: dict[str, int]
 
@@ -107,12 +108,18 @@ def make_world(root: str, datasets: list[DsSpec] | None = None, with_frames: boo
             if with_frames:
                 for ci, cam in enumerate(ds.cameras):
                     frames[cam] = frames_for(ds.dataset_id, k, n, wrist=ci > 0)
-            w.add(RawEpisode(dataset_id=ds.dataset_id, source_key=f"ep{k}", source_uri=f"mem://{ds.dataset_id}#{k}",
-                             language=f"task {k} of {ds.dataset_id}",
-                             timestamps=np.arange(n) / spec.control_hz if not frames else None,
-                             states=state_for(k, n, ds.state_dim) if ds.state_dim else None,
-                             actions=(ds.action_fn or action_for)(k, n, ds.action_dim) if ds.action_dim else None,
-                             frames=frames))
+            w.add(
+                RawEpisode(
+                    dataset_id=ds.dataset_id,
+                    source_key=f"ep{k}",
+                    source_uri=f"mem://{ds.dataset_id}#{k}",
+                    language=f"task {k} of {ds.dataset_id}",
+                    timestamps=np.arange(n) / spec.control_hz if not frames else None,
+                    states=state_for(k, n, ds.state_dim) if ds.state_dim else None,
+                    actions=(ds.action_fn or action_for)(k, n, ds.action_dim) if ds.action_dim else None,
+                    frames=frames,
+                )
+            )
         store.commit_unit(ds.dataset_id, unit, w.episodes, w.steps, [], dict(written=len(w.episodes)))
         ids[ds.dataset_id] = [e["episode_id"] for e in w.episodes]
         write_quality(str(root), ds.dataset_id, ids[ds.dataset_id], ds)
@@ -124,12 +131,29 @@ def write_quality(root: str, dataset_id: str, eids: list[str], ds: DsSpec) -> No
     for k, (eid, n) in enumerate(zip(eids, ds.lengths)):
         kept = ds.segments[k] if k < len(ds.segments) else [(0, n)]
         decision = "drop" if kept is None else ("keep" if kept == [(0, n)] else ("split" if len(kept) > 1 else "trim"))
-        scores.append(dict(dataset_id=dataset_id, episode_id=eid, num_steps=n, decision=decision,
-                           reason="" if decision == "keep" else f"test_{decision}", blur=100.0 + k,
-                           brightness=120.0, has_language=True))
+        scores.append(
+            dict(
+                dataset_id=dataset_id,
+                episode_id=eid,
+                num_steps=n,
+                decision=decision,
+                reason="" if decision == "keep" else f"test_{decision}",
+                blur=100.0 + k,
+                brightness=120.0,
+                has_language=True,
+            )
+        )
         for i, (a, b) in enumerate(kept or []):
-            segs.append(dict(dataset_id=dataset_id, episode_id=eid, segment_index=i, start_step=a, end_step=b,
-                             reason="whole" if decision == "keep" else ("split" if decision == "split" else "trimmed")))
+            segs.append(
+                dict(
+                    dataset_id=dataset_id,
+                    episode_id=eid,
+                    segment_index=i,
+                    start_step=a,
+                    end_step=b,
+                    reason="whole" if decision == "keep" else ("split" if decision == "split" else "trimmed"),
+                )
+            )
     quality_results.commit_result(root, dataset_id, dataset_id, scores, segs, fingerprint="test")
     quality_results.write_done(root, dataset_id, dict(fingerprint="test", episodes=len(eids)))
 
@@ -138,8 +162,14 @@ def default_code_fn(dataset_index: int, ep: int, t: int) -> list[int]:
     return [(t + 3 * ep) % N_CODES, (dataset_index + t // 2) % N_CODES]
 
 
-def world_labels(world: World, label_set: str, code_fn: Callable = default_code_fn, datasets: list[str] | None = None,
-                 codebook: np.ndarray | None = None, tokens_fn: Callable | None = None) -> dict[str, list[dict]]:
+def world_labels(
+    world: World,
+    label_set: str,
+    code_fn: Callable = default_code_fn,
+    datasets: list[str] | None = None,
+    codebook: np.ndarray | None = None,
+    tokens_fn: Callable | None = None,
+) -> dict[str, list[dict]]:
     """Label rows (schema latent_label) for every kept t of the world with t + K inside its segment."""
     reg = load_registry()
     out: dict[str, list[dict]] = {}
@@ -151,9 +181,19 @@ def world_labels(world: World, label_set: str, code_fn: Callable = default_code_
                 a, b = seg
                 for t in range(a, b - K):
                     codes = list(code_fn(idx, k, t))
-                    row = dict(label_set=label_set, dataset_id=ds_id, episode_id=eid, segment_index=si, t=t,
-                               t_next=t + K, stride=K, phase=(t - a) % K, codes=codes,
-                               checkpoint_hash="ckpt-" + label_set, unit=f"{ds_id}/unit-0")
+                    row = dict(
+                        label_set=label_set,
+                        dataset_id=ds_id,
+                        episode_id=eid,
+                        segment_index=si,
+                        t=t,
+                        t_next=t + K,
+                        stride=K,
+                        phase=(t - a) % K,
+                        codes=codes,
+                        checkpoint_hash="ckpt-" + label_set,
+                        unit=f"{ds_id}/unit-0",
+                    )
                     if codebook is not None:
                         row["code_vectors"] = np.concatenate([codebook[c] for c in codes]).astype(np.float32).tolist()
                     if tokens_fn is not None:
@@ -163,8 +203,9 @@ def world_labels(world: World, label_set: str, code_fn: Callable = default_code_
     return out
 
 
-def write_labels(root: str, label_set: str, dataset_id: str, rows: list[dict], parts: int = 1,
-                 commit: bool = True) -> list[str]:
+def write_labels(
+    root: str, label_set: str, dataset_id: str, rows: list[dict], parts: int = 1, commit: bool = True
+) -> list[str]:
     """Rows into ``<root>/labels/<set>/dataset_id=<id>/part-<unit>.parquet`` (split into ``parts`` units),
     each part then its unit's marker; ``commit=False`` writes the parts only (a unit killed before its marker)."""
     layout, uris = StoreLayout(root), []
@@ -175,8 +216,12 @@ def write_labels(root: str, label_set: str, dataset_id: str, rows: list[dict], p
 
         def work(_: WorkUnit, chunk=chunk, uri=uri) -> UnitOutcome:
             schema.write(schema.table_from_rows(chunk, "latent_label", uri), uri, "latent_label")
-            return UnitOutcome(files={labelset.LABELS: [uri]}, counts=Counts(read=len(chunk), written=len(chunk)),
-                               details=dict(dataset_id=dataset_id))
+            return UnitOutcome(
+                files={labelset.LABELS: [uri]},
+                counts=Counts(read=len(chunk), written=len(chunk)),
+                details=dict(dataset_id=dataset_id),
+            )
+
         if commit:
             commit_unit(labelset.ledger(root, label_set), work, unit)
         else:
@@ -185,23 +230,47 @@ def write_labels(root: str, label_set: str, dataset_id: str, rows: list[dict], p
     return uris
 
 
-def write_label_manifest(root: str, label_set: str, codebook: np.ndarray, counts: dict[str, int],
-                         checkpoint: str | None = None, n_tokens: int = N_TOK,
-                         strides: dict[str, int] | None = None) -> str:
+def write_label_manifest(
+    root: str,
+    label_set: str,
+    codebook: np.ndarray,
+    counts: dict[str, int],
+    checkpoint: str | None = None,
+    n_tokens: int = N_TOK,
+    strides: dict[str, int] | None = None,
+) -> str:
     """The manifest in pipeline.labeling.manifest's layout (identity + per-dataset counts)."""
     cb = np.asarray(codebook, np.float32)
-    doc = dict(manifest_version=1, label_set=label_set, mode="exact",
-               checkpoint=dict(path=checkpoint or "", hash="ckpt-" + label_set, architecture="IgorModel", version=0,
-                               description="test"),
-               lam_config=dict(num_learned_tokens=n_tokens, n_codes=int(cb.shape[0]),
-                               action_latent_dim=int(cb.shape[1])),
-               n_tokens=n_tokens, code_dim=int(cb.shape[1]), d_t=4,
-               codebook=dict(n_codes=int(cb.shape[0]), dim=int(cb.shape[1]), vectors=cb.tolist()),
-               schema=dict(id="latent_label", version="1.0"), columns=dict(code_vectors=True, tokens=False),
-               code_version=dict(villax_pipeline="test", label_format=1), created_at="2026-01-01T00:00:00+00:00",
-               datasets={d: dict(stride=(strides or {}).get(d, 1), eligible=n, labeled=n, quarantined=0, units=1,
-                                 phases={}, not_eligible={}) for d, n in counts.items()},
-               agreement=None)
+    doc = dict(
+        manifest_version=1,
+        label_set=label_set,
+        mode="exact",
+        checkpoint=dict(
+            path=checkpoint or "", hash="ckpt-" + label_set, architecture="IgorModel", version=0, description="test"
+        ),
+        lam_config=dict(num_learned_tokens=n_tokens, n_codes=int(cb.shape[0]), action_latent_dim=int(cb.shape[1])),
+        n_tokens=n_tokens,
+        code_dim=int(cb.shape[1]),
+        d_t=4,
+        codebook=dict(n_codes=int(cb.shape[0]), dim=int(cb.shape[1]), vectors=cb.tolist()),
+        schema=dict(id="latent_label", version="1.0"),
+        columns=dict(code_vectors=True, tokens=False),
+        code_version=dict(villax_pipeline="test", label_format=1),
+        created_at="2026-01-01T00:00:00+00:00",
+        datasets={
+            d: dict(
+                stride=(strides or {}).get(d, 1),
+                eligible=n,
+                labeled=n,
+                quarantined=0,
+                units=1,
+                phases={},
+                not_eligible={},
+            )
+            for d, n in counts.items()
+        },
+        agreement=None,
+    )
     uri = StoreLayout(root).label_manifest(label_set)
     storage.write_text(uri, json.dumps(doc, indent=1, sort_keys=True))
     return uri
@@ -211,31 +280,55 @@ def make_codebook(seed: int = 0, k: int = N_CODES, d: int = CODE_DIM) -> np.ndar
     return np.random.default_rng(seed).normal(size=(k, d)).astype(np.float32)
 
 
-def label_world(world: World, label_set: str = "v1", code_fn: Callable = default_code_fn,
-                codebook: np.ndarray | None = None, checkpoint: str | None = None, with_vectors: bool = True,
-                tokens_fn: Callable | None = None, parts: int = 1) -> dict[str, list[dict]]:
+def label_world(
+    world: World,
+    label_set: str = "v1",
+    code_fn: Callable = default_code_fn,
+    codebook: np.ndarray | None = None,
+    checkpoint: str | None = None,
+    with_vectors: bool = True,
+    tokens_fn: Callable | None = None,
+    parts: int = 1,
+) -> dict[str, list[dict]]:
     cb = make_codebook() if codebook is None else codebook
     rows = world_labels(world, label_set, code_fn, codebook=cb if with_vectors else None, tokens_fn=tokens_fn)
     for ds, r in rows.items():
         write_labels(world.root, label_set, ds, r, parts=parts)
-    write_label_manifest(world.root, label_set, cb, {d: len(r) for d, r in rows.items()}, checkpoint,
-                         n_tokens=len(code_fn(0, 0, 0)), strides=world.strides)
+    write_label_manifest(
+        world.root,
+        label_set,
+        cb,
+        {d: len(r) for d, r in rows.items()},
+        checkpoint,
+        n_tokens=len(code_fn(0, 0, 0)),
+        strides=world.strides,
+    )
     return rows
 
 
-def build_mixture(root: str, name: str, entries: list[dict], *, val: float = 0.0, seed: int = 0,
-                  clip_frames: int = 3) -> str:
+def build_mixture(
+    root: str, name: str, entries: list[dict], *, val: float = 0.0, seed: int = 0, clip_frames: int = 3
+) -> str:
     """A real mixture build (no Ray) over the world: manifest.json, stats.json and shards."""
-    doc = dict(name=name, seed=seed, clip_frames=clip_frames, image=dict(size=[16, 16], encoding="jpeg", quality=90),
-               split=dict(train=1.0 - val, val=val), datasets=entries)
+    doc = dict(
+        name=name,
+        seed=seed,
+        clip_frames=clip_frames,
+        image=dict(size=[16, 16], encoding="jpeg", quality=90),
+        split=dict(train=1.0 - val, val=val),
+        datasets=entries,
+    )
     reg = load_registry()
     spec = parse_spec(yaml.safe_dump(doc), f"{name}.yaml", reg)
     _build(spec, reg, str(root), quiet=True, log=lambda m: None)
     return StoreLayout(str(root)).mixture_dir(name)
 
 
-DOC_MIXTURE = [dict(dataset_id="bridge", weight=2), dict(dataset_id="jaco_play", weight=1),
-               dict(dataset_id="demo_ego", weight=1)]
+DOC_MIXTURE = [
+    dict(dataset_id="bridge", weight=2),
+    dict(dataset_id="jaco_play", weight=1),
+    dict(dataset_id="demo_ego", weight=1),
+]
 
 
 def make_doc_world(root: str) -> World:

@@ -1,6 +1,7 @@
 """Every SQL, Python and shell example of docs/query.md runs as written against a generated root
 (``/data/store`` replaced by it); every SQL example returns rows, and the same rows with the root on the
 loopback S3 server, where a query downloads nothing (no DuckDB extension) and sees only committed units."""
+
 from __future__ import annotations
 
 import json
@@ -55,8 +56,11 @@ def doc_root_s3(s3_server):
 def test_doc_has_the_worked_examples():
     assert len(blocks("sql")) >= 8 and len(blocks("python")) >= 7 and len(blocks("bash")) >= 3
     text = DOC.read_text()
-    for title in ("Code histogram per dataset and token position", "Coverage: frames labeled vs kept",
-                  "Clips whose code sequence matches a pattern"):
+    for title in (
+        "Code histogram per dataset and token position",
+        "Coverage: frames labeled vs kept",
+        "Clips whose code sequence matches a pattern",
+    ):
         assert title in text
 
 
@@ -73,18 +77,34 @@ def test_s3_query_downloads_nothing(doc_root, doc_root_s3, tmp_path):
     route to the internet (every proxy variable points at a closed port): the answer, nothing loaded."""
     sql = "SELECT dataset_id, count(*) AS n FROM label_codes WHERE label_set = 'lam-v3' GROUP BY ALL ORDER BY 1"
     dead = "http://127.0.0.1:9"
-    env = {**os.environ, "HOME": str(tmp_path), "NO_PROXY": "127.0.0.1,localhost", "no_proxy": "127.0.0.1,localhost",
-           **{k: dead for k in ("HTTP_PROXY", "HTTPS_PROXY", "ALL_PROXY", "http_proxy", "https_proxy", "all_proxy")}}
-    res = subprocess.run([sys.executable, "-m", "pipeline.cli", "query", "--root", doc_root_s3, "--format", "json",
-                          sql], env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
+    env = {
+        **os.environ,
+        "HOME": str(tmp_path),
+        "NO_PROXY": "127.0.0.1,localhost",
+        "no_proxy": "127.0.0.1,localhost",
+        **{k: dead for k in ("HTTP_PROXY", "HTTPS_PROXY", "ALL_PROXY", "http_proxy", "https_proxy", "all_proxy")},
+    }
+    res = subprocess.run(
+        [sys.executable, "-m", "pipeline.cli", "query", "--root", doc_root_s3, "--format", "json", sql],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout) == run_query(doc_root, sql).to_pylist()
     con = connect(doc_root_s3)
     con.sql(sql).fetchall()
-    assert con.sql("SELECT extension_name FROM duckdb_extensions() WHERE loaded AND extension_name LIKE '%http%'"
-                   ).fetchall() == []
-    assert con.sql("SELECT current_setting('autoinstall_known_extensions'), "
-                   "current_setting('autoload_known_extensions')").fetchall() == [(False, False)]
+    assert (
+        con.sql(
+            "SELECT extension_name FROM duckdb_extensions() WHERE loaded AND extension_name LIKE '%http%'"
+        ).fetchall()
+        == []
+    )
+    assert con.sql(
+        "SELECT current_setting('autoinstall_known_extensions'), current_setting('autoload_known_extensions')"
+    ).fetchall() == [(False, False)]
     assert not (tmp_path / ".duckdb").exists()
 
 
@@ -92,11 +112,22 @@ def test_s3_outage_during_a_query_is_a_storage_error(s3_server, monkeypatch):
     """The server stops answering after the views were made: the query raises StorageError (after the
     storage retries), not a query error and not a short answer."""
     root = f"s3://villax-test/{uuid.uuid4().hex[:12]}"
-    row = dict(label_set="s", dataset_id="bridge", episode_id="e", segment_index=0, t=0, t_next=2, stride=2, phase=0,
-               codes=[1, 2], checkpoint_hash="h", unit="u")
+    row = dict(
+        label_set="s",
+        dataset_id="bridge",
+        episode_id="e",
+        segment_index=0,
+        t=0,
+        t_next=2,
+        stride=2,
+        phase=0,
+        codes=[1, 2],
+        checkpoint_hash="h",
+        unit="u",
+    )
     F.write_labels(root, "s", "bridge", [row])
     for k in ("VILLAX_S3_CONNECT_TIMEOUT_S", "VILLAX_S3_REQUEST_TIMEOUT_S", "VILLAX_STORAGE_RETRIES"):
-        monkeypatch.setenv(k, "1")                   # a new S3 client with 1 s timeouts; one attempt
+        monkeypatch.setenv(k, "1")  # a new S3 client with 1 s timeouts; one attempt
     con = connect(root)
     s3_server.pause()
     try:
@@ -115,8 +146,23 @@ def test_uncommitted_units_are_not_seen(where, tmp_path, request):
         request.getfixturevalue("s3_server")
 
     def rows(ds, n):
-        return [dict(label_set="s", dataset_id=ds, episode_id=f"e{i}", segment_index=0, t=i, t_next=i + 2, stride=2,
-                     phase=0, codes=[1, i % 3], checkpoint_hash="h", unit="u") for i in range(n)]
+        return [
+            dict(
+                label_set="s",
+                dataset_id=ds,
+                episode_id=f"e{i}",
+                segment_index=0,
+                t=i,
+                t_next=i + 2,
+                stride=2,
+                phase=0,
+                codes=[1, i % 3],
+                checkpoint_hash="h",
+                unit="u",
+            )
+            for i in range(n)
+        ]
+
     F.write_labels(root, "s", "bridge", rows("bridge", 3))
     F.write_labels(root, "s", "jaco_play", rows("jaco_play", 4), commit=False)
     F.write_label_manifest(root, "s", F.make_codebook(k=4), {"bridge": 3})
@@ -126,6 +172,7 @@ def test_uncommitted_units_are_not_seen(where, tmp_path, request):
         n_pl = open_labels(root, "s").collect().height
         st = code_stats(root, "s", cache=False)
         return n_sql, n_pl, st.labels
+
     assert seen() == ([("bridge", 3)], 3, {"bridge": 3})
     # a unit being redone: its marker goes first, so its old rows are gone until the new marker is there
     labelset.ledger(root, "s").begin(WorkUnit(unit_id_for("bridge/0"), "bridge/0", ""))
@@ -151,7 +198,7 @@ def test_code_stats_and_its_cache_on_s3(doc_root, doc_root_s3):
     cold = code_stats(doc_root_s3, "lam-v2")
     cache_dir = storage.parent(storage.parent(StoreLayout(doc_root_s3).query_cache("lam-v2", "x", "y")))
     cached = storage.list_files(cache_dir, ".npz", recursive=True)
-    assert len(cached) == 3                                      # one part per dataset
+    assert len(cached) == 3  # one part per dataset
     warm = code_stats(doc_root_s3, "lam-v2")
     for st in (cold, warm):
         assert st.labels == want.labels and st.n_codes == want.n_codes
@@ -184,10 +231,10 @@ def test_shell_examples(where, tmp_path, request):
                     continue
                 res = runner.invoke(villax, argv[1:])
                 assert res.exit_code == 0, f"{line}\n{res.output}\n{res.exception!r}"
-                if argv[1:3] == ["labels", "probe"]:          # the comparison prints side by side
+                if argv[1:3] == ["labels", "probe"]:  # the comparison prints side by side
                     assert "lam-v3 (vectors)" in res.output and "lam-v2 (vectors)" in res.output
                     assert "mean baseline" in res.output and "validation L1 per action dimension" in res.output
-                if argv[1:3] == ["labels", "report"]:         # FDM from the checkpoint the manifest names
+                if argv[1:3] == ["labels", "report"]:  # FDM from the checkpoint the manifest names
                     assert "FDM: ok" in res.output, res.output
     finally:
         os.chdir(cwd)

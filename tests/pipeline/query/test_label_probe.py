@@ -1,5 +1,6 @@
 """The probing protocol on data whose actions are known: latents that encode the action beat the mean
 baseline, latents that do not are no better; targets, split and determinism checked exactly."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -25,7 +26,7 @@ def _actions(ep: int, n: int, dim: int) -> np.ndarray:
 
 
 def _target(ep: int, t: int, K: int) -> np.ndarray:
-    return _actions(ep, EP_LEN, DA)[t:t + K].mean(0)
+    return _actions(ep, EP_LEN, DA)[t : t + K].mean(0)
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +42,7 @@ def probe_root(tmp_path_factory):
     Wm = np.random.default_rng(7).normal(size=(8, DA)).astype(np.float32)
     rng = np.random.default_rng(3)
 
-    def q(v):                                # 16 bins over [-1, 1]
+    def q(v):  # 16 bins over [-1, 1]
         return int(np.clip((v + 1) / 2 * 16, 0, 15))
 
     def good_codes(idx, ep, t):
@@ -54,8 +55,13 @@ def probe_root(tmp_path_factory):
     F.label_world(w, "good", code_fn=good_codes, tokens_fn=good_tokens, with_vectors=False)
     F.label_world(w, "codes", code_fn=good_codes, with_vectors=False)
     noise_rng = np.random.default_rng(5)
-    F.label_world(w, "noise", code_fn=lambda i, e, t: noise_rng.integers(0, 16, 2).tolist(),
-                  tokens_fn=lambda i, e, t: noise_rng.normal(size=8), with_vectors=False)
+    F.label_world(
+        w,
+        "noise",
+        code_fn=lambda i, e, t: noise_rng.integers(0, 16, 2).tolist(),
+        tokens_fn=lambda i, e, t: noise_rng.normal(size=8),
+        with_vectors=False,
+    )
     return dict(root=root, world=w, K=K)
 
 
@@ -85,7 +91,7 @@ def test_load_probe_data_joins_the_right_actions(probe_root):
     rows = np.flatnonzero(d.episode_id == eid)
     np.testing.assert_allclose(d.y[rows[5]], _target(order[3][0], 5, K), rtol=1e-6)
     c = load_probe_data(probe_root["root"], "codes", "bridge")
-    assert c.feature_kind == "vectors" and c.x.shape[1] == 2 * F.CODE_DIM       # codebook of the manifest
+    assert c.feature_kind == "vectors" and c.x.shape[1] == 2 * F.CODE_DIM  # codebook of the manifest
     o = load_probe_data(probe_root["root"], "codes", "bridge", features="onehot")
     assert o.x.shape[1] == 2 * 16 and (o.x.sum(1) == 2).all()
 
@@ -94,7 +100,7 @@ def test_split_is_by_episode_and_stable():
     eps = np.array([f"e{i // 5}" for i in range(50)], dtype=object)
     val = split_by_episode(eps, 0.3, seed=0)
     assert 0 < val.sum() < 50
-    for e in set(eps.tolist()):                     # whole episodes on one side
+    for e in set(eps.tolist()):  # whole episodes on one side
         assert len(set(val[eps == e].tolist())) == 1
     assert (split_by_episode(eps, 0.3, seed=0) == val).all()
     with pytest.raises(ValueError, match="at least 2 episodes"):

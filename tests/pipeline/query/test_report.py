@@ -1,4 +1,5 @@
 """The label QA report renders, and its numbers are the ones computed by hand from the written rows."""
+
 from __future__ import annotations
 
 import base64
@@ -34,14 +35,20 @@ def test_report_renders_self_contained(report):
     res, out = report
     html = open(out, encoding="utf-8").read()
     assert html == res.html and html.startswith("<!doctype html>") and html.rstrip().endswith("</html>")
-    for h in ("1. Label set", "2. Coverage and code usage", "3. Code histograms and dead codes",
-              "4. Code co-occurrence", "5. Frame pairs sharing a latent action", "6. FDM reconstructions"):
+    for h in (
+        "1. Label set",
+        "2. Coverage and code usage",
+        "3. Code histograms and dead codes",
+        "4. Code co-occurrence",
+        "5. Frame pairs sharing a latent action",
+        "6. FDM reconstructions",
+    ):
         assert h in html
     imgs = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', html)
     assert len(imgs) == 6
-    for b in imgs:                                     # every image is a real PNG
+    for b in imgs:  # every image is a real PNG
         assert base64.b64decode(b)[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "http://" not in html and "https://" not in html and "<script" not in html     # nothing external
+    assert "http://" not in html and "https://" not in html and "<script" not in html  # nothing external
 
 
 def test_report_numbers_match_the_rows(world, report):

@@ -1,4 +1,5 @@
 """Views and the polars API against hand-computed answers; the `villax query` command."""
+
 from __future__ import annotations
 
 import csv
@@ -34,15 +35,27 @@ from pipeline.query.stats import code_stats, perplexity, usage
 from tests.pipeline.query import factory as F
 
 # The tiny set by hand: bridge pos0 {1: 2, 4: 1}, pos1 {2: 2, 3: 1}; demo_ego pos0 {1: 1, 0: 1}, pos1 {2: 1, 0: 1}
-TINY_HIST = {("bridge", 0, 1): 2, ("bridge", 0, 4): 1, ("bridge", 1, 2): 2, ("bridge", 1, 3): 1,
-             ("demo_ego", 0, 1): 1, ("demo_ego", 0, 0): 1, ("demo_ego", 1, 2): 1, ("demo_ego", 1, 0): 1}
+TINY_HIST = {
+    ("bridge", 0, 1): 2,
+    ("bridge", 0, 4): 1,
+    ("bridge", 1, 2): 2,
+    ("bridge", 1, 3): 1,
+    ("demo_ego", 0, 1): 1,
+    ("demo_ego", 0, 0): 1,
+    ("demo_ego", 1, 2): 1,
+    ("demo_ego", 1, 0): 1,
+}
 
 
 def test_histogram_sql_polars_and_stats_match_hand_counts(world):
     root = world["root"]
     con = connect(root)
-    got = {(d, p, c): n for d, p, c, n in con.sql(
-        "SELECT dataset_id, pos, code, count(*) FROM label_codes WHERE label_set = 'tiny' GROUP BY ALL").fetchall()}
+    got = {
+        (d, p, c): n
+        for d, p, c, n in con.sql(
+            "SELECT dataset_id, pos, code, count(*) FROM label_codes WHERE label_set = 'tiny' GROUP BY ALL"
+        ).fetchall()
+    }
     assert got == TINY_HIST
     lf = open_label_codes(root, "tiny").group_by("dataset_id", "pos", "code").len()
     assert {(d, p, c): n for d, p, c, n in lf.collect().iter_rows()} == TINY_HIST
@@ -64,12 +77,17 @@ def test_code_stats_equal_sql_on_generated_set(world):
     root = world["root"]
     st = code_stats(root, "v1")
     want: dict = {}
-    for ds, rows in world["rows"].items():                       # from the Python rows that were written
+    for ds, rows in world["rows"].items():  # from the Python rows that were written
         for r in rows:
             for p, c in enumerate(r["codes"]):
                 want[(ds, p, c)] = want.get((ds, p, c), 0) + 1
-    got = {(d, p, c): int(st.counts[d][p, c]) for d in st.counts for p in range(st.n_tok)
-           for c in range(st.n_codes) if st.counts[d][p, c]}
+    got = {
+        (d, p, c): int(st.counts[d][p, c])
+        for d in st.counts
+        for p in range(st.n_tok)
+        for c in range(st.n_codes)
+        if st.counts[d][p, c]
+    }
     assert got == want
     q = sql(root, "SELECT dataset_id, pos, code, count(*) n FROM label_codes WHERE label_set = 'v1' GROUP BY ALL")
     assert {(r["dataset_id"], r["pos"], r["code"]): r["n"] for r in q.to_pylist()} == want
@@ -96,13 +114,23 @@ def test_coverage_labeled_vs_kept(world):
 def test_pattern_join_language(world):
     """Clips whose code sequence starts with code 1, with their instruction (tiny: bridge ep0 t=0,1; demo ep0 t=0)."""
     w = world["world"]
-    rows = connect(world["root"]).sql("""
+    rows = (
+        connect(world["root"])
+        .sql("""
         SELECT l.dataset_id, l.t, e.language FROM labels l JOIN episodes e USING (dataset_id, episode_id)
-        WHERE l.label_set = 'tiny' AND l.codes[1] = 1 ORDER BY l.dataset_id, l.t""").fetchall()
-    assert rows == [("bridge", 0, "task 0 of bridge"), ("bridge", 1, "task 0 of bridge"),
-                    ("demo_ego", 0, "task 0 of demo_ego")]
-    exact = connect(world["root"]).sql(
-        "SELECT episode_id, t FROM labels WHERE label_set = 'tiny' AND codes = [4, 2]").fetchall()
+        WHERE l.label_set = 'tiny' AND l.codes[1] = 1 ORDER BY l.dataset_id, l.t""")
+        .fetchall()
+    )
+    assert rows == [
+        ("bridge", 0, "task 0 of bridge"),
+        ("bridge", 1, "task 0 of bridge"),
+        ("demo_ego", 0, "task 0 of demo_ego"),
+    ]
+    exact = (
+        connect(world["root"])
+        .sql("SELECT episode_id, t FROM labels WHERE label_set = 'tiny' AND codes = [4, 2]")
+        .fetchall()
+    )
     assert exact == [(w.ids["bridge"][1], 5)]
 
 
@@ -110,13 +138,13 @@ def test_other_views(world):
     root = world["root"]
     con = connect(root)
     assert con.sql("SELECT count(*) FROM episodes").fetchall() == [(8,)]
-    assert con.sql("SELECT count(*) FROM steps").fetchall() == [(12 + 10 + 9 + 8 + 14 + 11,)]     # robot only
-    assert con.sql("SELECT decision, count(*) FROM quality WHERE dataset_id = 'bridge' GROUP BY ALL ORDER BY 1"
-                   ).fetchall() \
-        == [("drop", 1), ("keep", 1), ("split", 1), ("trim", 1)]
+    assert con.sql("SELECT count(*) FROM steps").fetchall() == [(12 + 10 + 9 + 8 + 14 + 11,)]  # robot only
+    assert con.sql(
+        "SELECT decision, count(*) FROM quality WHERE dataset_id = 'bridge' GROUP BY ALL ORDER BY 1"
+    ).fetchall() == [("drop", 1), ("keep", 1), ("split", 1), ("trim", 1)]
     assert sorted(r[0] for r in con.sql("SELECT label_set FROM label_sets").fetchall()) == ["tiny", "v1"]
     assert con.sql("SELECT count(*), max(len(vector)) FROM codebook WHERE label_set = 'v1'").fetchall() == [(16, 16)]
-    assert con.sql("SELECT count(*) FROM mixtures").fetchall() == [(0,)]          # no mixture built here
+    assert con.sql("SELECT count(*) FROM mixtures").fetchall() == [(0,)]  # no mixture built here
     assert list_label_sets(root) == ["tiny", "v1"]
     assert open_episodes(root, "jaco_play").select(pl.len()).collect().item() == 2
     assert open_steps(root, "demo_ego").collect().height == 0
@@ -128,8 +156,11 @@ def test_empty_root_has_typed_empty_views(tmp_path):
     con = connect(str(tmp_path))
     for view in ("labels", "label_codes", "episodes", "steps", "quality", "segments", "mixtures", "label_sets"):
         assert con.sql(f"SELECT count(*) FROM {view}").fetchall() == [(0,)]
-    assert dict(con.sql("DESCRIBE labels").fetchall()[i][:2] for i in range(3)) == \
-        {"label_set": "VARCHAR", "dataset_id": "VARCHAR", "episode_id": "VARCHAR"}
+    assert dict(con.sql("DESCRIBE labels").fetchall()[i][:2] for i in range(3)) == {
+        "label_set": "VARCHAR",
+        "dataset_id": "VARCHAR",
+        "episode_id": "VARCHAR",
+    }
     assert open_labels(str(tmp_path), "nope").collect().height == 0
 
 
@@ -148,15 +179,22 @@ def test_mixture_views(world, tmp_path):
 
 def test_query_cli_formats(world):
     runner = CliRunner()
-    q = ("SELECT dataset_id, count(*) AS n, list(t ORDER BY t) AS ts FROM labels WHERE label_set = 'tiny' "
-         "GROUP BY ALL ORDER BY 1")
+    q = (
+        "SELECT dataset_id, count(*) AS n, list(t ORDER BY t) AS ts FROM labels WHERE label_set = 'tiny' "
+        "GROUP BY ALL ORDER BY 1"
+    )
     res = runner.invoke(villax, ["query", "--root", world["root"], "--format", "json", q])
     assert res.exit_code == 0, res.output
-    assert json.loads(res.output) == [{"dataset_id": "bridge", "n": 3, "ts": [0, 1, 5]},
-                                      {"dataset_id": "demo_ego", "n": 2, "ts": [0, 4]}]
+    assert json.loads(res.output) == [
+        {"dataset_id": "bridge", "n": 3, "ts": [0, 1, 5]},
+        {"dataset_id": "demo_ego", "n": 2, "ts": [0, 4]},
+    ]
     res = runner.invoke(villax, ["query", "--root", world["root"], "--format", "csv", q])
-    assert list(csv.reader(io.StringIO(res.output))) == [["dataset_id", "n", "ts"], ["bridge", "3", "[0, 1, 5]"],
-                                                        ["demo_ego", "2", "[0, 4]"]]
+    assert list(csv.reader(io.StringIO(res.output))) == [
+        ["dataset_id", "n", "ts"],
+        ["bridge", "3", "[0, 1, 5]"],
+        ["demo_ego", "2", "[0, 4]"],
+    ]
     res = runner.invoke(villax, ["query", "--root", world["root"], q])
     assert res.exit_code == 0 and "bridge" in res.output and "2 row(s)" in res.output
     with pytest.raises(VillaxError, match="query failed.*views over"):
@@ -168,10 +206,21 @@ def test_query_cli_formats(world):
 def test_older_minor_schema_files_read_with_nulls(world, tmp_path):
     """A part written without the optional columns still reads (code_vectors/tokens NULL)."""
     root = str(tmp_path)
-    t = pa.table({"label_set": ["s"], "dataset_id": ["bridge"], "episode_id": ["e"],
-                  "segment_index": pa.array([0], pa.int32()),
-                  "t": [3], "t_next": [5], "stride": pa.array([2], pa.int32()), "phase": pa.array([1], pa.int32()),
-                  "codes": pa.array([[1, 2]], pa.list_(pa.int16())), "checkpoint_hash": ["h"], "unit": ["u"]})
+    t = pa.table(
+        {
+            "label_set": ["s"],
+            "dataset_id": ["bridge"],
+            "episode_id": ["e"],
+            "segment_index": pa.array([0], pa.int32()),
+            "t": [3],
+            "t_next": [5],
+            "stride": pa.array([2], pa.int32()),
+            "phase": pa.array([1], pa.int32()),
+            "codes": pa.array([[1, 2]], pa.list_(pa.int16())),
+            "checkpoint_hash": ["h"],
+            "unit": ["u"],
+        }
+    )
     t = t.replace_schema_metadata({b"villax.schema": b"latent_label", b"villax.schema_version": b"1.0"})
     path = tmp_path / "labels" / "s" / "dataset_id=bridge"
     path.mkdir(parents=True)
@@ -179,6 +228,7 @@ def test_older_minor_schema_files_read_with_nulls(world, tmp_path):
     def work(_):
         pq.write_table(t, path / "part-x.parquet")
         return UnitOutcome(files={labelset.LABELS: [str(path / "part-x.parquet")]}, counts=Counts(1, 1))
+
     commit_unit(labelset.ledger(root, "s"), work, WorkUnit("x", "x", "old"))
     assert connect(root).sql("SELECT t, code_vectors IS NULL FROM labels").fetchall() == [(3, True)]
     df = open_labels(root, "s").collect()
@@ -191,14 +241,31 @@ def test_code_counts_cache_and_view(world, tmp_path):
     root = str(tmp_path / "r")
     shutil.copytree(world["root"], root, ignore=shutil.ignore_patterns("_cache", "videos"))
     con = connect(root, code_counts=True)
-    got = {(d, p, c): n for d, p, c, n in con.sql(
-        "SELECT dataset_id, pos, code, n FROM code_counts WHERE label_set = 'tiny'").fetchall()}
+    got = {
+        (d, p, c): n
+        for d, p, c, n in con.sql(
+            "SELECT dataset_id, pos, code, n FROM code_counts WHERE label_set = 'tiny'"
+        ).fetchall()
+    }
     assert got == TINY_HIST
     assert (tmp_path / "r" / "_cache" / "query" / "tiny" / "bridge").is_dir()
     # relabel bridge's tiny unit with one label less: the cache notices (the unit's new marker) and recounts
     w = world["world"]
-    rows = [dict(label_set="tiny", dataset_id="bridge", episode_id=w.ids["bridge"][0], segment_index=0, t=0, t_next=2,
-                 stride=2, phase=0, codes=[1, 2], checkpoint_hash="h", unit="u")]
+    rows = [
+        dict(
+            label_set="tiny",
+            dataset_id="bridge",
+            episode_id=w.ids["bridge"][0],
+            segment_index=0,
+            t=0,
+            t_next=2,
+            stride=2,
+            phase=0,
+            codes=[1, 2],
+            checkpoint_hash="h",
+            unit="u",
+        )
+    ]
     F.write_labels(root, "tiny", "bridge", rows)
     st = code_stats(root, "tiny")
     assert st.labels["bridge"] == 1 and st.counts["bridge"].tolist() == [[0, 1, 0, 0, 0], [0, 0, 1, 0, 0]]

@@ -1,4 +1,5 @@
 """The ingest stage end to end on Ray: real TFRecords through tfds, real MP4 encoding, the store."""
+
 import json
 from pathlib import Path
 
@@ -28,8 +29,9 @@ def demo_source(tmp_path_factory):
 
 
 def _ingest(source, root, dataset="demo_rlds"):
-    return IngestStage().run(IngestConfig(dataset=dataset, source=str(source), root=str(root)),
-                             RunContext(workdir=str(root), quiet=True))
+    return IngestStage().run(
+        IngestConfig(dataset=dataset, source=str(source), root=str(root)), RunContext(workdir=str(root), quiet=True)
+    )
 
 
 def test_ingest_writes_store_and_rerun_is_idempotent(ray_cluster, demo_source, tmp_path):
@@ -91,19 +93,22 @@ def test_an_outage_fails_the_unit_loudly_and_a_rerun_completes(demo_source, s3_s
     ref, root = f"{s3_root}/ref", f"{s3_root}/store"
 
     def run(r):
-        return IngestStage().run(IngestConfig(dataset="demo_rlds", source=src, root=r),
-                                 _InProcess(workdir=str(r), quiet=True))
-    run(ref)                                                    # the uninterrupted run, for comparison
+        return IngestStage().run(
+            IngestConfig(dataset="demo_rlds", source=src, root=r), _InProcess(workdir=str(r), quiet=True)
+        )
+
+    run(ref)  # the uninterrupted run, for comparison
     monkeypatch.setenv("VILLAX_STORAGE_RETRIES", "2")
     monkeypatch.setenv("VILLAX_STORAGE_BACKOFF_S", "0.05")
-    monkeypatch.setenv("VILLAX_S3_REQUEST_TIMEOUT_S", "1")    # curl's low-speed limit is 1 s: no gain below
-    monkeypatch.setenv("VILLAX_S3_CONNECT_TIMEOUT_S", "1")    # (also a new S3 client: timeouts are per client)
+    monkeypatch.setenv("VILLAX_S3_REQUEST_TIMEOUT_S", "1")  # curl's low-speed limit is 1 s: no gain below
+    monkeypatch.setenv("VILLAX_S3_CONNECT_TIMEOUT_S", "1")  # (also a new S3 client: timeouts are per client)
     paused = []
 
-    def outage_after_first_unit(unit, marker):                  # the engine's on_commit hook, in the driver
+    def outage_after_first_unit(unit, marker):  # the engine's on_commit hook, in the driver
         if not paused:
             paused.append(unit.key)
             s3_server.pause()
+
     monkeypatch.setattr(ingest_job, "warn_unexpected", outage_after_first_unit)
     try:
         with pytest.raises(UnitFailed) as ei:
@@ -112,12 +117,12 @@ def test_an_outage_fails_the_unit_loudly_and_a_rerun_completes(demo_source, s3_s
         s3_server.resume()
     err = str(ei.value)
     assert paused and ei.value.unit_key != paused[0] and ei.value.unit_key in err
-    assert "storage error" in err and (f"{root}/" in err or f"{src}/" in err), err   # names the unreachable object
+    assert "storage error" in err and (f"{root}/" in err or f"{src}/" in err), err  # names the unreachable object
     store = EpisodeStore(root)
-    assert len(store.quarantine("demo_rlds")) == 0              # an outage is not bad data
+    assert len(store.quarantine("demo_rlds")) == 0  # an outage is not bad data
     qdir = storage.join(store.dataset_dir("demo_rlds"), "quarantine")
-    assert storage.list_files(qdir, ".parquet") == store.files("demo_rlds", "quarantine")   # none from the failed unit
-    again = run(root)                                           # after the outage: only the failed unit is redone
+    assert storage.list_files(qdir, ".parquet") == store.files("demo_rlds", "quarantine")  # none from the failed unit
+    again = run(root)  # after the outage: only the failed unit is redone
     assert again.details["units_run"] == 1 and again.count_quarantined == 0 and again.count_out == 4
     prefixes = {ref: "<ROOT>", root: "<ROOT>"}
     assert episode_rows(root, "demo_rlds", prefixes) == episode_rows(ref, "demo_rlds", prefixes)
@@ -129,7 +134,7 @@ def test_sample_is_local_and_idempotent(tmp_path, s3_root):
         SampleStage().run(SampleConfig(out=f"{s3_root}/sample"), RunContext(workdir=str(tmp_path), quiet=True))
     cfg = SampleConfig(out=str(tmp_path / "sample"), rlds_episodes=1, rlds_steps=2, ego_videos=1, ego_clips_per_video=1)
     (tmp_path / "sample" / "ego").mkdir(parents=True)
-    (tmp_path / "sample" / "ego" / "half-written.mp4").write_bytes(b"x")   # a killed attempt, no marker
+    (tmp_path / "sample" / "ego" / "half-written.mp4").write_bytes(b"x")  # a killed attempt, no marker
     r = SampleStage().run(cfg, RunContext(workdir=str(tmp_path), quiet=True))
     assert not (tmp_path / "sample" / "ego" / "half-written.mp4").exists()
     files = {p: p.stat().st_mtime_ns for p in (tmp_path / "sample").rglob("*") if p.is_file()}

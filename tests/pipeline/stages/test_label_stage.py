@@ -1,4 +1,5 @@
 """The ``label`` stage end to end on a tiny store (Ray Data, the session Ray)."""
+
 from __future__ import annotations
 
 import json
@@ -33,8 +34,17 @@ def world(tmp_path_factory, ray_cluster):
     info = build_store(tmp)
     info["ckpt"] = tiny_checkpoint(tmp / "ckpt", seed=1)
     info["ctx"] = RunContext(workdir=str(tmp), registry_files=(info["registry"],), quiet=True)
-    info["exact"] = LabelStage().run(LabelConfig(root=info["root"], checkpoint=info["ckpt"], label_set="exact",
-                                                 store_vectors=True, store_tokens=True, window_batch=7), info["ctx"])
+    info["exact"] = LabelStage().run(
+        LabelConfig(
+            root=info["root"],
+            checkpoint=info["ckpt"],
+            label_set="exact",
+            store_vectors=True,
+            store_tokens=True,
+            window_batch=7,
+        ),
+        info["ctx"],
+    )
     yield info
     torch.set_num_threads(threads)
 
@@ -67,16 +77,19 @@ def test_exact_mode_equals_idm_on_the_decoded_segment(world):
                 assert got == []
                 continue
             ref = video_ref(eps[s["episode_id"]])
-            frames = video.read_frames(ref["uri"], idx, start_s=ref["start_s"], end_s=ref["end_s"],
-                                       decoder="pyav").frames
+            frames = video.read_frames(
+                ref["uri"], idx, start_s=ref["start_s"], end_s=ref["end_s"], decoder="pyav"
+            ).frames
             out = model.idm(torch.from_numpy(frames), return_dict=True)
             assert [r["t"] for r in got] == idx[:-1] and [r["t_next"] for r in got] == idx[1:]
             assert all(r["stride"] == k and r["phase"] == 0 for r in got)
             assert np.array_equal(np.array([r["codes"] for r in got]), out["indices"][0].numpy())
-            np.testing.assert_allclose(np.array([r["tokens"] for r in got]), out["tokens"][0][:, 0].numpy(),
-                                       atol=TOL, rtol=0)
-            np.testing.assert_allclose(np.array([r["code_vectors"] for r in got]), out["vq_tokens"][0, :, 0].numpy(),
-                                       atol=TOL, rtol=0)
+            np.testing.assert_allclose(
+                np.array([r["tokens"] for r in got]), out["tokens"][0][:, 0].numpy(), atol=TOL, rtol=0
+            )
+            np.testing.assert_allclose(
+                np.array([r["code_vectors"] for r in got]), out["vq_tokens"][0, :, 0].numpy(), atol=TOL, rtol=0
+            )
             checked += len(got)
     assert checked == world["exact"].count_out > 50
     assert len(set(keys(t))) == len(t)
@@ -87,12 +100,13 @@ def test_counts_quarantine_and_not_eligible(world):
     d = res.details
     assert res.count_in == res.count_out + res.count_quarantined and d["reconciles"]
     robot = d["datasets"]["lab_robot"]
-    assert robot["quarantined"] == 9 and robot["quarantined_episodes"] == 1       # 'broken': 30 steps, K=3
+    assert robot["quarantined"] == 9 and robot["quarantined_episodes"] == 1  # 'broken': 30 steps, K=3
     assert robot["quarantine_reasons"] == {"undecodable_video": 1}
-    assert robot["not_eligible"] == {"shorter_than_one_transition": 1}            # 'short': [0, 3) at K=3
+    assert robot["not_eligible"] == {"shorter_than_one_transition": 1}  # 'short': [0, 3) at K=3
     q = pa.concat_tables([schema.read(f, "quarantine") for f in quarantine_files(world["root"], "exact")]).to_pylist()
-    assert [(r["stage"], r["episode"], r["reason"]) for r in q] == \
-        [("label", world["ids"]["broken"], "undecodable_video")]
+    assert [(r["stage"], r["episode"], r["reason"]) for r in q] == [
+        ("label", world["ids"]["broken"], "undecodable_video")
+    ]
     assert world["ids"]["broken"] in q[0]["message"] or ".mp4" in q[0]["message"]
     assert res.throughput and res.throughput_unit == "frames/s" and d["rows_per_s"] > 0
     man = manifest.read(world["root"], "exact")
@@ -103,8 +117,12 @@ def test_counts_quarantine_and_not_eligible(world):
 def test_rerun_skips_complete_units(world):
     parts = label_files(world["root"], "exact", ["lab_robot"])
     before = {p: Path(p).stat().st_mtime_ns for p in parts}
-    res = LabelStage().run(LabelConfig(root=world["root"], checkpoint=world["ckpt"], label_set="exact",
-                                       store_vectors=True, store_tokens=True), world["ctx"])
+    res = LabelStage().run(
+        LabelConfig(
+            root=world["root"], checkpoint=world["ckpt"], label_set="exact", store_vectors=True, store_tokens=True
+        ),
+        world["ctx"],
+    )
     assert res.details["units_run"] == 0 and res.count_out == world["exact"].count_out
     assert {p: Path(p).stat().st_mtime_ns for p in parts} == before
 
@@ -120,8 +138,18 @@ def test_manifest_codebook_and_hash(world):
 
 
 def test_all_phases_fast_mode_and_agreement(world):
-    res = LabelStage().run(LabelConfig(root=world["root"], checkpoint=world["ckpt"], label_set="fast", mode="fast",
-                                       phases="all", agreement_fraction=1.0, datasets=["lab_robot"]), world["ctx"])
+    res = LabelStage().run(
+        LabelConfig(
+            root=world["root"],
+            checkpoint=world["ckpt"],
+            label_set="fast",
+            mode="fast",
+            phases="all",
+            agreement_fraction=1.0,
+            datasets=["lab_robot"],
+        ),
+        world["ctx"],
+    )
     t = read_set(world["root"], "fast", ["lab_robot"])
     ks = keys(t)
     assert len(set(ks)) == len(ks) == res.count_out
@@ -147,16 +175,18 @@ def test_all_phases_fast_mode_and_agreement(world):
 def test_official_layout_checkpoint_and_refusals(world, tmp_path):
     ck = tiny_checkpoint(tmp_path / "official", seed=2, official=True)
     assert sorted(p.name for p in Path(ck).iterdir()) == ["model.safetensors", "model_config.json"]
-    res = LabelStage().run(LabelConfig(root=world["root"], checkpoint=ck, label_set="official",
-                                       datasets=["lab_human"]), world["ctx"])
+    res = LabelStage().run(
+        LabelConfig(root=world["root"], checkpoint=ck, label_set="official", datasets=["lab_human"]), world["ctx"]
+    )
     assert res.count_out == 20 and res.count_quarantined == 0
     for f in label_files(world["root"], "official", ["lab_human"]):
         schema.read(f, "latent_label")
     with pytest.raises(LabelSetMismatch, match="was made by checkpoint"):
         LabelStage().run(LabelConfig(root=world["root"], checkpoint=ck, label_set="exact"), world["ctx"])
     with pytest.raises(LabelSetMismatch, match="mode 'exact'"):
-        LabelStage().run(LabelConfig(root=world["root"], checkpoint=ck, label_set="official", mode="fast"),
-                         world["ctx"])
+        LabelStage().run(
+            LabelConfig(root=world["root"], checkpoint=ck, label_set="official", mode="fast"), world["ctx"]
+        )
 
 
 def test_bad_checkpoint_is_one_clear_error(world, tmp_path):

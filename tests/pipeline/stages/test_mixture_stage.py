@@ -1,4 +1,5 @@
 """The mixture stage on Ray, run through the DAG runner: run record, reuse across an edit."""
+
 import json
 from pathlib import Path
 
@@ -18,18 +19,26 @@ def test_mixture_stage_on_ray_records_notes_and_reuses_clip_work(ray_cluster, tm
     make_store(root, [Ds("demo_rlds", [24] * 6 + [4]), Ds("demo_ego", [30] * 3, proprio=False)])
     whole_segments(root, "demo_rlds")
     whole_segments(root, "demo_ego")
-    spec = write_spec(tmp_path / "mix.yaml", "stage_mix", [dict(dataset_id="demo_rlds", weight=60),
-                                                          dict(dataset_id="demo_ego", weight=30),
-                                                          dict(dataset_id="kuka", weight=10)],
-                      shard_samples=8, split=dict(train=0.7, val=0.3))
+    spec = write_spec(
+        tmp_path / "mix.yaml",
+        "stage_mix",
+        [
+            dict(dataset_id="demo_rlds", weight=60),
+            dict(dataset_id="demo_ego", weight=30),
+            dict(dataset_id="kuka", weight=10),
+        ],
+        shard_samples=8,
+        split=dict(train=0.7, val=0.3),
+    )
     dag = tmp_path / "dag.yaml"
-    dag.write_text(f"name: mixdag\nnodes:\n  mixture:\n    stage: mixture\n"
-                   f"    params: {{spec: '{spec}', root: '{root}'}}\n")
+    dag.write_text(
+        f"name: mixdag\nnodes:\n  mixture:\n    stage: mixture\n    params: {{spec: '{spec}', root: '{root}'}}\n"
+    )
     ctx = RunContext(workdir=str(tmp_path / "w"), quiet=True)
 
     rows = run_dag(load_dag(str(dag), ctx.workdir), ctx, log=lambda m: None)
     assert rows[0]["status"] == "completed", rows[0]["error"]
-    details = json.loads(last_run(ctx.workdir)[0]["details_json"])      # the run record carries the notes
+    details = json.loads(last_run(ctx.workdir)[0]["details_json"])  # the run record carries the notes
     assert any("kuka: not ingested" in n for n in details["notes"])
     assert any("demo_rlds: 1 episode(s) shorter than one clip" in n for n in details["notes"])
     assert details["clip_index"] == {"reused": [], "built": ["demo_ego", "demo_rlds"]}

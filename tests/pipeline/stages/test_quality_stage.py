@@ -1,6 +1,7 @@
 """The quality stage end to end on a tiny store with known answers (tests/pipeline/quality/helpers.py), under Ray;
 the same store with its root on an object store (the loopback S3 server): the same scores and segments; an
 outage fails the stage loudly instead of dropping episodes, and a rerun after it equals an uninterrupted run."""
+
 from __future__ import annotations
 
 import json
@@ -66,7 +67,7 @@ def test_decisions_reasons_and_segments(ray_cluster, store):
     robot, rseg = _rows(store, "q_robot"), _segs(store, "q_robot")
     assert robot["clean"]["decision"] == "keep" and robot["clean"]["reason"] == ""
     assert rseg["clean"] == [(0, N_ROBOT, "whole")]
-    s, e = STATIC                                                      # frozen + zero action exactly there
+    s, e = STATIC  # frozen + zero action exactly there
     assert robot["static"]["decision"] == "trim" and robot["static"]["reason"] == "static"
     assert rseg["static"] == [(0, s, "trimmed"), (e, N_ROBOT, "trimmed")]
     assert robot["blurred"]["decision"] == "drop" and "blur" in robot["blurred"]["reason"].split(",")
@@ -81,7 +82,7 @@ def test_decisions_reasons_and_segments(ray_cluster, store):
     assert hseg["cut"] == [(0, CUT, "split"), (CUT, N_HUMAN, "split")]
     trio = {k: human[k] for k in ("orig", "exact", "reenc")}
     kept = [k for k, r in trio.items() if r["decision"] != "drop"]
-    assert len(kept) == 1 and kept[0] in ("orig", "exact")            # the sharp copy survives
+    assert len(kept) == 1 and kept[0] in ("orig", "exact")  # the sharp copy survives
     for k, r in trio.items():
         if k != kept[0]:
             assert r["duplicate_of"] == store["ids"][kept[0]] and "duplicate" in r["reason"]
@@ -113,9 +114,9 @@ def test_rerun_skips_and_threshold_change_redecides_without_decoding(ray_cluster
     res = _run(store, config=str(cfg))
     d = res.details["datasets"]["q_robot"]
     assert d["skipped"] is False and d["units_measured"] == 0 and d["units_decided"] == 2
-    assert res.details["datasets"]["q_human"]["skipped"] is True       # its settings did not change
+    assert res.details["datasets"]["q_human"]["skipped"] is True  # its settings did not change
     assert _rows(store, "q_robot")["static"]["decision"] == "keep"
-    _run(store)                                                         # back to the defaults
+    _run(store)  # back to the defaults
     assert _rows(store, "q_robot")["static"]["decision"] == "trim"
 
 
@@ -162,10 +163,11 @@ def test_config_errors(ray_cluster, store, tmp_path):
 
 
 def test_cli_run(ray_cluster, store):
-    r = CliRunner().invoke(quality_app, ["--root", store["root"], "--registry", store["registry"],
-                                         "--datasets", "q_robot", "--quiet"])
+    r = CliRunner().invoke(
+        quality_app, ["--root", store["root"], "--registry", store["registry"], "--datasets", "q_robot", "--quiet"]
+    )
     assert r.exit_code == 0, r.output
-    out = json.loads(r.output[r.output.index("{"):])
+    out = json.loads(r.output[r.output.index("{") :])
     assert out["count_in"] == 5 and out["details"]["datasets"]["q_robot"]["skipped"] is True
 
 
@@ -184,7 +186,7 @@ def test_s3_root_under_ray_equals_local_root(ray_cluster, s3_server, s3_store, s
     assert res.details["reasons"].get("undecodable") is None
     assert _outputs(root) == local
     units = sum(d["units"] for d in res.details["datasets"].values())
-    assert units == 7                                    # 7 human clips by 2; robot ingest units of 4 and 1 by 2
+    assert units == 7  # 7 human clips by 2; robot ingest units of 4 and 1 by 2
     # requests per unit are bounded by a constant (both passes, plan and record): none per frame or step
     assert len(requests) <= 50 * units, len(requests)
     assert all(status < 500 for _, _, status in requests)
@@ -192,7 +194,7 @@ def test_s3_root_under_ray_equals_local_root(ray_cluster, s3_server, s3_store, s
     # the HTML report reads the same root: example frames decoded from the object store (one dataset:
     # the full report is tests/pipeline/quality/test_report.py)
     summary = render_report(root, str(tmp_path / "report.html"), datasets=["q_human"], examples=1)
-    assert summary["images"] >= 2 + 4                  # reasons, histograms; scene_cut, duplicate, dark, shake, ...
+    assert summary["images"] >= 2 + 4  # reasons, histograms; scene_cut, duplicate, dark, shake, ...
     page = (tmp_path / "report.html").read_text()
     assert "cannot decode" not in page and "<h4>duplicate " in page
 
@@ -210,19 +212,21 @@ def _timeouts(monkeypatch, retries: str, timeout_s: str) -> None:
     monkeypatch.setenv("VILLAX_STORAGE_RETRIES", retries)
     monkeypatch.setenv("VILLAX_STORAGE_BACKOFF_S", "0.05")
     monkeypatch.setenv("VILLAX_S3_REQUEST_TIMEOUT_S", timeout_s)
-    monkeypatch.setenv("VILLAX_S3_CONNECT_TIMEOUT_S", timeout_s)   # part of the S3 client's cache key: a fresh client
+    monkeypatch.setenv("VILLAX_S3_CONNECT_TIMEOUT_S", timeout_s)  # part of the S3 client's cache key: a fresh client
 
 
-def test_outage_fails_the_stage_loudly_and_a_rerun_equals_an_uninterrupted_run(ray_cluster, s3_server, s3_store,
-                                                                            store, tmp_path, monkeypatch):
+def test_outage_fails_the_stage_loudly_and_a_rerun_equals_an_uninterrupted_run(
+    ray_cluster, s3_server, s3_store, store, tmp_path, monkeypatch
+):
     _run(store)
     local = _outputs(store["root"])
     root = s3_store["root"]
     _timeouts(monkeypatch, "2", "0.5")
-    monkeypatch.setenv("VILLAX_CACHE_DIR", str(tmp_path / "cache"))   # the videos are fetched again
+    monkeypatch.setenv("VILLAX_CACHE_DIR", str(tmp_path / "cache"))  # the videos are fetched again
     paused, stop = threading.Event(), threading.Event()
-    watcher = threading.Thread(target=_pause_at_first_video_get, args=(s3_server, len(s3_server.requests()), paused,
-                                                                        stop), daemon=True)
+    watcher = threading.Thread(
+        target=_pause_at_first_video_get, args=(s3_server, len(s3_server.requests()), paused, stop), daemon=True
+    )
     watcher.start()
     try:
         with pytest.raises(UnitFailed) as ei:
@@ -233,10 +237,10 @@ def test_outage_fails_the_stage_loudly_and_a_rerun_equals_an_uninterrupted_run(r
         s3_server.resume()
     assert paused.is_set()
     msg = str(ei.value)
-    assert "storage error" in msg and "after 2 attempts" in msg, msg           # retried, then failed loudly ...
-    assert root in msg, msg                                                   # ... naming the object
-    assert results.done_record(root, "q_human") is None                       # no result claims to be complete
-    for ds in DATASETS:                          # no measurement that was committed records a failure
+    assert "storage error" in msg and "after 2 attempts" in msg, msg  # retried, then failed loudly ...
+    assert root in msg, msg  # ... naming the object
+    assert results.done_record(root, "q_human") is None  # no result claims to be complete
+    for ds in DATASETS:  # no measurement that was committed records a failure
         for uri in results.measure_ledger(root, ds).files("measure"):
             errors = read_measure(uri, ["error"])["error"]
             assert errors.null_count == len(errors)

@@ -1,4 +1,5 @@
 """The storage layer against a local folder and a real S3 server on loopback."""
+
 from __future__ import annotations
 
 import errno
@@ -24,15 +25,17 @@ def test_write_read_list_delete(root):
     storage.write_bytes(storage.join(root, "a", "sub", "z.bin"), b"zz")
     assert storage.read_text(storage.join(root, "a", "x.json")) == '{"k": 1}'
     assert storage.read_range(storage.join(root, "a", "y.bin"), 1, 2) == b"\x01\x02"
-    assert storage.list_files(storage.join(root, "a")) == [storage.join(root, "a", "x.json"),
-                                                          storage.join(root, "a", "y.bin")]
+    assert storage.list_files(storage.join(root, "a")) == [
+        storage.join(root, "a", "x.json"),
+        storage.join(root, "a", "y.bin"),
+    ]
     assert storage.list_files(storage.join(root, "a"), recursive=True)[0].endswith("sub/z.bin")
     assert storage.list_dirs(storage.join(root, "a")) == ["sub"]
     assert storage.size(storage.join(root, "a", "y.bin")) == 4
     assert storage.size(storage.join(root, "a", "nope")) is None
     assert storage.list_files(storage.join(root, "absent")) == []
     storage.delete(storage.join(root, "a", "x.json"))
-    storage.delete(storage.join(root, "a", "x.json"))          # absent: no error
+    storage.delete(storage.join(root, "a", "x.json"))  # absent: no error
     assert not storage.exists(storage.join(root, "a", "x.json"))
     storage.delete_tree(storage.join(root, "a"))
     assert storage.list_files(storage.join(root, "a"), recursive=True) == []
@@ -75,9 +78,9 @@ def test_local_copy_of_remote_file_is_cached_and_bounded(s3_root, tmp_path, monk
             assert open(path, "rb").read() == bytes([i]) * 1000
             cached = [f for f in os.listdir(tmp_path / "cache") if not f.endswith(".lock")]
             assert sum(os.path.getsize(tmp_path / "cache" / f) for f in cached) <= 2500
-    with storage.local_copy(uris[3]) as path:    # still cached: the same file
+    with storage.local_copy(uris[3]) as path:  # still cached: the same file
         assert os.path.dirname(path) == str(tmp_path / "cache")
-    monkeypatch.setenv("VILLAX_CACHE_BYTES", "10")   # larger than the budget: private copy, deleted after
+    monkeypatch.setenv("VILLAX_CACHE_BYTES", "10")  # larger than the budget: private copy, deleted after
     with storage.local_copy(uris[0]) as path:
         assert open(path, "rb").read() == bytes([0]) * 1000
     assert not os.path.exists(path)
@@ -97,7 +100,7 @@ def test_missing_key_is_an_answer_missing_bucket_is_a_storage_error(s3_server):
 def test_outage_is_retried_then_fails_loudly(s3_root, monkeypatch):
     monkeypatch.setenv("VILLAX_STORAGE_RETRIES", "3")
     monkeypatch.setenv("VILLAX_STORAGE_BACKOFF_S", "0.05")
-    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")     # nothing listens there
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")  # nothing listens there
     with pytest.raises(storage.StorageError, match=r"after 3 attempts.*(NETWORK_CONNECTION|connect)"):
         storage.read_text(storage.join(s3_root, "x.json"))
 
@@ -114,17 +117,20 @@ def test_a_short_outage_is_ridden_out(s3_server, s3_root, monkeypatch):
     assert storage.read_text(uri) == "ok"
 
 
-@pytest.mark.parametrize("exc,infra", [
-    (OSError(errno.ENOSPC, "No space left on device"), True),
-    (OSError(errno.EROFS, "Read-only file system"), True),
-    (PermissionError(errno.EACCES, "Permission denied"), True),
-    (OSError("AWS Error ACCESS_DENIED during GetObject operation"), True),
-    (OSError("When reading ...: AWS Error NETWORK_CONNECTION during HeadObject"), True),
-    (TimeoutError("timed out"), True),
-    (FileNotFoundError(errno.ENOENT, "No such file"), False),
-    (OSError("Invalid: Parquet magic bytes not found in footer"), False),
-    (ValueError("bad frame"), False),
-])
+@pytest.mark.parametrize(
+    "exc,infra",
+    [
+        (OSError(errno.ENOSPC, "No space left on device"), True),
+        (OSError(errno.EROFS, "Read-only file system"), True),
+        (PermissionError(errno.EACCES, "Permission denied"), True),
+        (OSError("AWS Error ACCESS_DENIED during GetObject operation"), True),
+        (OSError("When reading ...: AWS Error NETWORK_CONNECTION during HeadObject"), True),
+        (TimeoutError("timed out"), True),
+        (FileNotFoundError(errno.ENOENT, "No such file"), False),
+        (OSError("Invalid: Parquet magic bytes not found in footer"), False),
+        (ValueError("bad frame"), False),
+    ],
+)
 def test_infrastructure_classification(exc, infra):
     assert storage.is_infrastructure(exc) is infra
 

@@ -1,4 +1,5 @@
 """Fixtures for the LAM tests (factories live in factories.py)."""
+
 from __future__ import annotations
 
 import pytest

@@ -1,4 +1,5 @@
 """Factories for the LAM tests: a tiny model, synthetic uint8 videos and training batches."""
+
 from __future__ import annotations
 
 import torch

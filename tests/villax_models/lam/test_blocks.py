@@ -4,6 +4,7 @@ The references below use explicit softmax attention and loops, written from the 
 they check the *order of operations* (gate reuse, no norm before temporal attention, PE only on the
 temporal attention input of layer 0, post-norm MAP with pre-projected keys, pre-norm decoder).
 """
+
 from __future__ import annotations
 
 import math
@@ -23,7 +24,7 @@ def _heads_attn(q, k, v, n_heads, q_norm=None, k_norm=None, causal=False):
     h = d // n_heads
     outs = []
     for i in range(n_heads):
-        qi, ki, vi = q[:, i * h:(i + 1) * h], k[:, i * h:(i + 1) * h], v[:, i * h:(i + 1) * h]
+        qi, ki, vi = q[:, i * h : (i + 1) * h], k[:, i * h : (i + 1) * h], v[:, i * h : (i + 1) * h]
         if q_norm is not None:
             qi, ki = q_norm(qi), k_norm(ki)
         scores = qi @ ki.T / math.sqrt(h)

@@ -1,4 +1,5 @@
 """Checkpoint layout, official key names, round trips and every kind of bad checkpoint (spec 3-4)."""
+
 from __future__ import annotations
 
 import json
@@ -44,8 +45,11 @@ def _save(tmp_path: Path, **overrides) -> tuple[LatentActionModel, Path]:
 
 def test_layout_and_round_trip(tmp_path):
     model, path = _save(tmp_path)
-    assert sorted(p.name for p in path.iterdir()) == ["extensions.safetensors", "model.safetensors",
-                                                      "model_config.json"]
+    assert sorted(p.name for p in path.iterdir()) == [
+        "extensions.safetensors",
+        "model.safetensors",
+        "model_config.json",
+    ]
     meta = json.loads((path / "model_config.json").read_text())
     assert (meta["architecture"], meta["version"], meta["description"]) == ("IgorModel", 3, "test")
     assert meta["config"]["grid_size"] == 4 and meta["config"]["embed_tokens"] == 16
@@ -73,8 +77,11 @@ def test_layout_and_round_trip(tmp_path):
 def test_stays_loadable_without_extensions_like_the_official_loader(tmp_path):
     model, path = _save(tmp_path)
     # What the official loader does: build from config, then safetensors.load_model(strict=True).
-    official = LatentActionModel(LamConfig.model_validate({**json.loads((path / "model_config.json").read_text())
-                                                           ["config"], "use_proprio_fdm": False}))
+    official = LatentActionModel(
+        LamConfig.model_validate(
+            {**json.loads((path / "model_config.json").read_text())["config"], "use_proprio_fdm": False}
+        )
+    )
     load_model(official, str(path / "model.safetensors"), strict=True)
     (path / "extensions.safetensors").unlink()
     loaded = LatentActionModel.from_pretrained(path)
@@ -120,10 +127,12 @@ def test_in_channels_changes_only_the_pred_head_as_released():
     assert shapes["decoder.pred_head.weight"][0] == 8 * 8 * 1
 
 
-OFFICIAL_FIELDS = ("resolution patch_size in_channels d_t augment_type augment_level random_crop_scale "
-                   "random_crop_ratio mlp_ratio use_xformers encoder_depth encoder_embed_dim encoder_n_heads "
-                   "action_latent_dim st_use_qk_norm num_learned_tokens map_heads decoder_depth "
-                   "decoder_embed_dim decoder_n_heads use_qk_norm n_codes grid_size embed_tokens").split()
+OFFICIAL_FIELDS = (
+    "resolution patch_size in_channels d_t augment_type augment_level random_crop_scale "
+    "random_crop_ratio mlp_ratio use_xformers encoder_depth encoder_embed_dim encoder_n_heads "
+    "action_latent_dim st_use_qk_norm num_learned_tokens map_heads decoder_depth "
+    "decoder_embed_dim decoder_n_heads use_qk_norm n_codes grid_size embed_tokens"
+).split()
 
 
 def test_checkpoint_as_the_release_writes_it(tmp_path):

@@ -3,6 +3,7 @@
 The clips come from memory here (``factories.ClipList``); the pipeline's shard reader feeding the same
 functions is tested against the mixture writer in tests/pipeline/lam/test_training_data.py.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -42,9 +43,9 @@ def test_longer_clips_are_windowed_and_proprio_follows_the_window():
     got = ClipList([s]).read(0)
     K, o = 4, 2
     batch = collate([got], 4, 4, 3, 3, Normaliser(None), [o])
-    assert torch.equal(batch["video"][0], torch.from_numpy(s["frames"][o:o + 4]))
-    assert torch.equal(batch["states"][0, :3 * K + 1], torch.from_numpy(s["state"][o * K:(o + 3) * K + 1]))
-    assert torch.equal(batch["actions"][0, :3 * K], torch.from_numpy(s["action"][o * K:(o + 3) * K]))
+    assert torch.equal(batch["video"][0], torch.from_numpy(s["frames"][o : o + 4]))
+    assert torch.equal(batch["states"][0, : 3 * K + 1], torch.from_numpy(s["state"][o * K : (o + 3) * K + 1]))
+    assert torch.equal(batch["actions"][0, : 3 * K], torch.from_numpy(s["action"][o * K : (o + 3) * K]))
     assert int(batch["stride"][0]) == K and bool(batch["has_proprio"][0])
     no_ctx = collate([got], 4, 4, 3, 3, Normaliser(None), [o], context=False)
     assert int(no_ctx["dataset_index"][0]) == 0 and float(no_ctx["control_hz"][0]) == 0.0
@@ -67,8 +68,18 @@ def test_normaliser_matches_the_mixture_reader_formula():
 def test_prefetching_loader_returns_exactly_the_direct_batches():
     samples = sum((make_samples(EMBODIMENTS[d], 2, 4, 2, seed=1) for d in ("synth_arm_a", "synth_human")), [])
     index = ClipList(samples)
-    kw = dict(batch_size=3, seed=5, rank=0, world=1, d_t=3, max_stride=4, state_dim=3, action_dim=3,
-              norm=Normaliser(dataset_stats(samples)), num_datasets=8)
+    kw = dict(
+        batch_size=3,
+        seed=5,
+        rank=0,
+        world=1,
+        d_t=3,
+        max_stride=4,
+        state_dim=3,
+        action_dim=3,
+        norm=Normaliser(dataset_stats(samples)),
+        num_datasets=8,
+    )
     direct = BatchLoader(index, prefetch=False, **kw)
     pre = BatchLoader(index, prefetch=True, **kw)
     try:
@@ -95,5 +106,15 @@ def test_clips_that_do_not_fit_the_model_name_the_clip():
     with pytest.raises(ClipDataError, match="sample .*synth_arm_a.*: state/action dims"):
         collate([good], 4, 4, 2, 3, norm, [0])
     with pytest.raises(ClipDataError, match="no training clips"):
-        BatchLoader(ClipList([]), batch_size=1, seed=0, rank=0, world=1, d_t=4, max_stride=4, state_dim=3,
-                    action_dim=3, norm=norm)
+        BatchLoader(
+            ClipList([]),
+            batch_size=1,
+            seed=0,
+            rank=0,
+            world=1,
+            d_t=4,
+            max_stride=4,
+            state_dim=3,
+            action_dim=3,
+            norm=norm,
+        )

@@ -1,4 +1,5 @@
 """Visual FDM inference as released: patch2image order, truncation, shapes."""
+
 from __future__ import annotations
 
 import torch

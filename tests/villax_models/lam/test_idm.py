@@ -1,4 +1,5 @@
 """IDM inference: the release's windowing rule, output forms, batched labelling."""
+
 from __future__ import annotations
 
 import torch
@@ -30,7 +31,7 @@ def test_idm_long_video_equals_per_window_encoder_passes_bit_exactly(tiny):
     clips = preprocess(video, cfg.resolution)
     with torch.no_grad():
         first = tiny.encoder(clips[:, 0:4])  # transitions 0, 1, 2
-        later = [tiny.encoder(clips[:, s:s + 4])[:, -1:] for s in (1, 2, 3)]  # transitions 3, 4, 5
+        later = [tiny.encoder(clips[:, s : s + 4])[:, -1:] for s in (1, 2, 3)]  # transitions 3, 4, 5
     expected = torch.cat([first, *later], dim=1)
     assert torch.equal(torch.stack(out["tokens"]), expected)
     assert out["vq_tokens"].shape == (2, 6, 1, cfg.latent_dim)
@@ -51,8 +52,7 @@ def test_idm_short_video_single_pass(tiny):
     assert torch.allclose(tokens[0], plain[0], atol=1e-5)
     full = make_video(1, cfg.d_t, 32, 32, 3)
     with torch.no_grad():
-        assert torch.equal(tiny.idm(full, return_vq_tokens=False)[0],
-                           tiny.encoder(preprocess(full, cfg.resolution))[0])
+        assert torch.equal(tiny.idm(full, return_vq_tokens=False)[0], tiny.encoder(preprocess(full, cfg.resolution))[0])
 
 
 def test_single_frame_gives_empty_and_dict_form(tiny):
@@ -90,7 +90,7 @@ def test_batched_windows_equal_idm(tiny):
     # A labeler batching windows across two segments of different lengths, then reassembling.
     seg_a, seg_b = video[0], make_video(6, 32, 32, 3, seed=4)
     plans = [idm_window_plan(9, 4), idm_window_plan(6, 4)]
-    windows = [seg[w.start:w.stop] for seg, plan in zip((seg_a, seg_b), plans) for w in plan]
+    windows = [seg[w.start : w.stop] for seg, plan in zip((seg_a, seg_b), plans) for w in plan]
     out = tiny.idm_windows(torch.stack(windows), batch_size=3)
     assert out["tokens"].shape == (len(windows), 3, 1, tiny.config.latent_dim)
     n_a = len(plans[0])

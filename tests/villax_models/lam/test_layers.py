@@ -1,4 +1,5 @@
 """Known-answer tests for the building blocks (PEs, norms, MLPs, patch embedding) against the release's formulas."""
+
 from __future__ import annotations
 
 import math
@@ -21,15 +22,21 @@ def test_temporal_pe_is_float64_sincos_cast_to_float32():
     pe = temporal_pe(dim, length)
     assert pe.shape == (1, length, dim) and pe.dtype == torch.float32
     w = _omega(dim)
-    ref = np.array([[math.sin(p * float(x)) for x in w] + [math.cos(p * float(x)) for x in w]
-                    for p in range(length)]).astype(np.float32)
+    ref = np.array(
+        [[math.sin(p * float(x)) for x in w] + [math.cos(p * float(x)) for x in w] for p in range(length)]
+    ).astype(np.float32)
     assert np.array_equal(pe[0].numpy(), ref)  # bit-exact: float64 evaluation, then cast
     # ...and the test can tell: a float32 evaluation differs in many elements.
-    ref32 = np.concatenate([np.sin(np.arange(length, dtype=np.float32)[:, None] * w),
-                            np.cos(np.arange(length, dtype=np.float32)[:, None] * w)], axis=1)
+    ref32 = np.concatenate(
+        [
+            np.sin(np.arange(length, dtype=np.float32)[:, None] * w),
+            np.cos(np.arange(length, dtype=np.float32)[:, None] * w),
+        ],
+        axis=1,
+    )
     assert (pe[0].numpy() != ref32).sum() > 100
     # Concatenated halves, not interleaved: position 0 is [0...0, 1...1]; pos 1 channel 0 is sin(1).
-    assert torch.all(pe[0, 0, : dim // 2] == 0) and torch.all(pe[0, 0, dim // 2:] == 1)
+    assert torch.all(pe[0, 0, : dim // 2] == 0) and torch.all(pe[0, 0, dim // 2 :] == 1)
     assert pe[0, 1, 0].item() == np.float32(math.sin(1.0))
     assert pe[0, 1, dim // 2].item() == np.float32(math.cos(1.0))
 
@@ -40,16 +47,16 @@ def test_spatial_pe_column_first_half_row_second_half():
     assert pe.shape == (grid * grid, dim)
     q = dim // 4  # each half is a 1-D embedding of dim/2: q sines then q cosines
     tok_r0_c1, tok_r1_c0 = pe[0 * grid + 1], pe[1 * grid + 0]
-    assert torch.all(tok_r0_c1[:q] != 0) and torch.all(tok_r0_c1[2 * q: 3 * q] == 0)
-    assert torch.all(tok_r1_c0[:q] == 0) and torch.all(tok_r1_c0[2 * q: 3 * q] != 0)
+    assert torch.all(tok_r0_c1[:q] != 0) and torch.all(tok_r0_c1[2 * q : 3 * q] == 0)
+    assert torch.all(tok_r1_c0[:q] == 0) and torch.all(tok_r1_c0[2 * q : 3 * q] != 0)
     # Values in float32 throughout (grid coordinates are float32).
     w = _omega(dim // 2)
     r, c = 2, 3
     tok = pe[r * grid + c].numpy()
     assert np.array_equal(tok[:q], np.sin(np.float32(c) * w))
-    assert np.array_equal(tok[q: 2 * q], np.cos(np.float32(c) * w))
-    assert np.array_equal(tok[2 * q: 3 * q], np.sin(np.float32(r) * w))
-    assert np.array_equal(tok[3 * q:], np.cos(np.float32(r) * w))
+    assert np.array_equal(tok[q : 2 * q], np.cos(np.float32(c) * w))
+    assert np.array_equal(tok[2 * q : 3 * q], np.sin(np.float32(r) * w))
+    assert np.array_equal(tok[3 * q :], np.cos(np.float32(r) * w))
 
 
 def test_rmsnorm_clamps_the_rms_instead_of_adding_eps():

@@ -1,4 +1,5 @@
 """Pre/post-processing numerics: torchvision-exact resize, rounding, normalisation, crops (as released)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -57,8 +58,10 @@ def test_uint8_resize_rounds_and_skips_at_resolution():
 def test_normalisation_order_and_channel_layouts():
     px = torch.tensor([[[[128, 0, 255]]]], dtype=torch.uint8)  # [1, 1, 1, 3] channel-last
     out = preprocess(px, 1)  # already at resolution 1x1
-    expected = [(np.float32(v) / np.float32(255) - np.float32(m)) / np.float32(s)
-                for v, m, s in zip((128, 0, 255), IMAGENET_MEAN, IMAGENET_STD)]
+    expected = [
+        (np.float32(v) / np.float32(255) - np.float32(m)) / np.float32(s)
+        for v, m, s in zip((128, 0, 255), IMAGENET_MEAN, IMAGENET_STD)
+    ]
     assert out.shape == (1, 3, 1, 1) and out.dtype == torch.float32
     assert out.flatten().tolist() == [float(e) for e in expected]  # bit-exact float32
     video = torch.randint(0, 256, (2, 3, 20, 24, 3), dtype=torch.uint8)
@@ -122,8 +125,9 @@ def test_hue_jitter_rotates_colour_and_keeps_luma():
     luma = torch.tensor([0.299, 0.587, 0.114]).view(1, 1, 3, 1, 1)
     keep = (out > 0.5) & (out < 254.5)  # where no channel was clamped luma is exact
     keep = keep.all(2, keepdim=True)
-    assert torch.allclose(((out * luma).sum(2, keepdim=True))[keep], ((clip.float() * luma).sum(2, keepdim=True))[keep],
-                          atol=1e-3)
+    assert torch.allclose(
+        ((out * luma).sum(2, keepdim=True))[keep], ((clip.float() * luma).sum(2, keepdim=True))[keep], atol=1e-3
+    )
     assert torch.equal(out[:, 0], out[:, 2])  # one draw per clip
     assert (out - clip.float()).abs().mean() > 5  # the colours did move
     same = color_jitter(clip, 0.0, torch.Generator().manual_seed(0), hue=0.0)

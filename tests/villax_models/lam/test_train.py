@@ -3,6 +3,7 @@
 The same loop on shards and run folders on an object store, on a multi-node cluster, and behind the
 DAG stage and the CLI: tests/pipeline/lam/.
 """
+
 from __future__ import annotations
 
 import json
@@ -38,14 +39,24 @@ OVERRIDES = {"num_datasets": 8, "proprio_state_dim": 3, "proprio_action_dim": 3}
 @pytest.fixture(scope="module")
 def world():
     """A small synthetic world: two robot embodiments (K = 2, 4) and proprio-free human clips."""
-    samples = sum((make_samples(EMBODIMENTS[d], 4, 4, 3, seed=0) for d in ("synth_arm_a", "synth_arm_b",
-                                                                            "synth_human")), [])
+    samples = sum(
+        (make_samples(EMBODIMENTS[d], 4, 4, 3, seed=0) for d in ("synth_arm_a", "synth_arm_b", "synth_human")), []
+    )
     return TrainData(ClipList(samples), dataset_stats(samples), ("world",))
 
 
 def config(**kw) -> TrainConfig:
-    base = dict(overrides=OVERRIDES, steps=8, batch_size=3, lr=1e-3, warmup_steps=2, schedule="cosine",
-                checkpoint_every=3, dead_code_every=2, threads=1)
+    base = dict(
+        overrides=OVERRIDES,
+        steps=8,
+        batch_size=3,
+        lr=1e-3,
+        warmup_steps=2,
+        schedule="cosine",
+        checkpoint_every=3,
+        dead_code_every=2,
+        threads=1,
+    )
     return TrainConfig(**{**base, **kw})
 
 
@@ -56,8 +67,13 @@ def test_lr_schedule_and_settings_are_validated():
     assert lr_at(13, cfg) == pytest.approx(0.0245, abs=1e-3)
     const = TrainConfig(lr=1.0, warmup_steps=4, steps=14)
     assert lr_at(13, const) == 1.0  # the paper: warmup, then constant
-    for bad, where in (({"preset": "huge"}, "preset"), ({"overrides": {"d_tt": 4}}, "d_tt"), ({"steps": 0}, "steps"),
-                       ({"schedule": "linear"}, "schedule"), ({"stpes": 3}, "stpes")):
+    for bad, where in (
+        ({"preset": "huge"}, "preset"),
+        ({"overrides": {"d_tt": 4}}, "d_tt"),
+        ({"steps": 0}, "steps"),
+        ({"schedule": "linear"}, "schedule"),
+        ({"stpes": 3}, "stpes"),
+    ):
         with pytest.raises(ValidationError, match=where):
             TrainConfig(**bad)
     assert all(f.description for f in TrainConfig.model_fields.values())  # the CLI's help comes from them
@@ -82,8 +98,7 @@ def test_interrupted_runs_resume_to_exactly_the_uninterrupted_result(world, tmp_
         assert strip_timing(read_metrics(str(out))) == strip_timing(rows)
         a = torch.load(tmp_path / "ref" / "step-000008" / STATE_FILE, weights_only=True)
         b = torch.load(out / "step-000008" / STATE_FILE, weights_only=True)
-        for (ka, va), (kb, vb) in zip(a["optimizer"]["state"].items(), b["optimizer"]["state"].items(),
-                                          strict=True):
+        for (ka, va), (kb, vb) in zip(a["optimizer"]["state"].items(), b["optimizer"]["state"].items(), strict=True):
             assert ka == kb and all(torch.equal(va[k], vb[k]) for k in va)
         # the weights at the crash step, computed uninterrupted and after the resume, are identical
         before = load_file(out / "_fault" / f"step-{crash}-from-0-rank-0.safetensors")
@@ -97,8 +112,15 @@ def test_checkpoint_layout_logs_and_resume_guards(world, tmp_path):
     final = train_local(config(**short), world, str(out))
     assert sorted(p for p in os.listdir(out) if p.startswith("step-")) == ["step-000002", "step-000004"]
     step = out / "step-000004"
-    assert {"model_config.json", "model.safetensors", "extensions.safetensors", STATE_FILE, "train_config.json",
-            "normalisation.json", "checkpoint.json"} == set(os.listdir(step))
+    assert {
+        "model_config.json",
+        "model.safetensors",
+        "extensions.safetensors",
+        STATE_FILE,
+        "train_config.json",
+        "normalisation.json",
+        "checkpoint.json",
+    } == set(os.listdir(step))
     assert STATE_FILE not in os.listdir(final)  # final/ is the model only
     meta = json.load(open(step / "model_config.json"))
     assert meta["architecture"] == "IgorModel" and meta["config"]["num_datasets"] == 8
@@ -110,8 +132,22 @@ def test_checkpoint_layout_logs_and_resume_guards(world, tmp_path):
     record = json.load(open(step / "train_config.json"))
     assert record["shards"] == ["world"] and record["out"] == str(out) and record["steps"] == 4
     rows = read_metrics(str(out))
-    keys = {"step", "lr", "grad_norm", "loss", "image_loss", "proprio_loss", "proprio_state_loss",
-            "proprio_action_loss", "vq_loss", "perplexity", "codes_used", "codes_restarted", "samples", "wall_s"}
+    keys = {
+        "step",
+        "lr",
+        "grad_norm",
+        "loss",
+        "image_loss",
+        "proprio_loss",
+        "proprio_state_loss",
+        "proprio_action_loss",
+        "vq_loss",
+        "perplexity",
+        "codes_used",
+        "codes_restarted",
+        "samples",
+        "wall_s",
+    }
     assert all(set(r) == keys for r in rows)
     tb = tb_scalars(str(out / "tb"))
     assert [s for s, _ in tb["train/loss"]] == [1, 2, 3, 4]

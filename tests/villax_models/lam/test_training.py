@@ -1,4 +1,5 @@
 """Training losses: learning on a fixed batch, proprio target slicing and masking, presets, init."""
+
 from __future__ import annotations
 
 import time
@@ -12,8 +13,16 @@ from villax_models.lam.proprio import proprio_targets
 
 from .factories import make_batch, make_model
 
-SCALARS = ("loss", "image_loss", "proprio_loss", "proprio_state_loss", "proprio_action_loss", "vq_loss",
-           "perplexity", "codes_used")
+SCALARS = (
+    "loss",
+    "image_loss",
+    "proprio_loss",
+    "proprio_state_loss",
+    "proprio_action_loss",
+    "vq_loss",
+    "perplexity",
+    "codes_used",
+)
 
 
 def test_tiny_training_reduces_loss_on_a_fixed_batch():
@@ -35,8 +44,11 @@ def test_tiny_training_reduces_loss_on_a_fixed_batch():
     assert last["image_loss"] < first["image_loss"] and last["proprio_loss"] < first["proprio_loss"]
     cfg = model.config
     out = model.training_losses(batch)
-    total = cfg.loss_weight_image * out["image_loss"] + cfg.loss_weight_proprio * out["proprio_loss"] \
+    total = (
+        cfg.loss_weight_image * out["image_loss"]
+        + cfg.loss_weight_proprio * out["proprio_loss"]
         + cfg.loss_weight_vq * out["vq_loss"]
+    )
     assert torch.allclose(out["loss"], total)
     assert out["code_counts"].shape == (cfg.n_codes,) and out["code_counts"].sum() == 3 * 3 * 2
     assert out["latents"].shape == (3 * 3 * 2, cfg.action_latent_dim) and not out["latents"].requires_grad
@@ -76,7 +88,7 @@ def test_padding_beyond_stride_and_no_proprio_samples_do_not_matter():
     junk = {k: v.clone() for k, v in batch.items()}
     junk["states"][0, :, 3:] = float("nan")  # padded state dims of sample 0 (state_dim 3)
     junk["actions"][0, :, 2:] = 1e6  # padded action dims
-    junk["states"][0, (model.config.d_t - 1) * 1 + 1:] = float("nan")  # beyond K=1 coverage
+    junk["states"][0, (model.config.d_t - 1) * 1 + 1 :] = float("nan")  # beyond K=1 coverage
     junk["states"][2] = float("nan")  # sample without proprio
     junk["actions"][2] = float("nan")
     junk["stride"][2] = 0
@@ -105,12 +117,14 @@ def test_batch_contract_errors_name_the_key():
     model = make_model()
     cfg = model.config
     short = {"states": torch.zeros(3, 5, cfg.proprio_state_dim), "actions": torch.zeros(3, 4, cfg.proprio_action_dim)}
-    for change, fragment in (({"stride": torch.tensor([1, cfg.max_stride + 1, 2])}, "'stride'"),
-                             (short, "'states' has S=5"),
-                             ({"actions": torch.zeros(3, 2, cfg.proprio_action_dim)}, "'actions'"),
-                             ({"dataset_index": torch.tensor([0, cfg.num_datasets, 1])}, "dataset_index"),
-                             ({"control_hz": torch.zeros(2)}, "'control_hz'"),
-                             ({"video": torch.zeros(3, cfg.d_t + 1, 8, 8, 3, dtype=torch.uint8)}, "'video'")):
+    for change, fragment in (
+        ({"stride": torch.tensor([1, cfg.max_stride + 1, 2])}, "'stride'"),
+        (short, "'states' has S=5"),
+        ({"actions": torch.zeros(3, 2, cfg.proprio_action_dim)}, "'actions'"),
+        ({"dataset_index": torch.tensor([0, cfg.num_datasets, 1])}, "dataset_index"),
+        ({"control_hz": torch.zeros(2)}, "'control_hz'"),
+        ({"video": torch.zeros(3, cfg.d_t + 1, 8, 8, 3, dtype=torch.uint8)}, "'video'"),
+    ):
         batch = {**make_batch(cfg), **change}
         with pytest.raises(ValueError, match=fragment):
             model.training_losses(batch)

@@ -1,4 +1,5 @@
 """VQ semantics as released (nearest code, straight-through, beta 0.25), usage statistics, dead-code restarts."""
+
 from __future__ import annotations
 
 import torch

@@ -1,4 +1,5 @@
 """Comparisons the training tests share (here and in tests/pipeline/lam): weights, metrics rows, TensorBoard."""
+
 from __future__ import annotations
 
 import os
@@ -30,8 +31,8 @@ def tb_scalars(folder: str) -> dict[str, list[tuple[int, float]]]:
         data = open(os.path.join(folder, name), "rb").read()
         i = 0
         while i < len(data):
-            (n,) = struct.unpack("<Q", data[i:i + 8])
-            ev = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
+            (n,) = struct.unpack("<Q", data[i : i + 8])
+            ev = event_pb2.Event.FromString(data[i + 12 : i + 12 + n])
             i += 12 + n + 4
             for v in ev.summary.value:
                 out.setdefault(v.tag, []).append((ev.step, v.simple_value))
