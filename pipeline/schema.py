@@ -169,32 +169,38 @@ def write(table: pa.Table, uri: str, schema_id: str, **parquet_kwargs: Any) -> N
     storage.write_with(uri, lambda fs, path: pq.write_table(table, path, filesystem=fs, **parquet_kwargs))
 
 
-def open_parquet(uri: str, schema_id: str) -> pq.ParquetFile:
-    """A Parquet file checked to hold ``schema_id``. Storage failures raise StorageError (after retries),
-    a missing file FileNotFoundError, unreadable content SchemaError naming the file."""
+def _open(uri: str, schema_id: str) -> tuple[pa.NativeFile, pq.ParquetFile]:
     fs, path = storage.filesystem(uri)
     try:
-        pf = storage.call("read", uri, lambda: pq.ParquetFile(path, filesystem=fs))
+        f = storage.call("open", uri, lambda: fs.open_input_file(path))
+        pf = storage.call("read", uri, lambda: pq.ParquetFile(f))
     except (storage.StorageError, FileNotFoundError):
         raise
     except (OSError, pa.ArrowInvalid) as exc:
         raise SchemaError(uri, None, f"cannot read Parquet: {exc}") from None
     check_metadata(pf.schema_arrow.metadata or {}, schema_id, uri)
-    return pf
+    return f, pf
+
+
+def open_parquet(uri: str, schema_id: str) -> pq.ParquetFile:
+    """A Parquet file checked to hold ``schema_id``. Storage failures raise StorageError (after retries),
+    a missing file FileNotFoundError, unreadable content SchemaError naming the file.
+
+    The file is opened once (one HEAD on an object store); later reads of it are ranged GETs."""
+    return _open(uri, schema_id)[1]
 
 
 def read(uri: str, schema_id: str, columns: Iterable[str] | None = None, filters: Any = None) -> pa.Table:
     """Read one Parquet file written under ``schema_id``, upgrading older minor versions.
 
     ``columns`` selects (and validates) only those columns; ``filters`` (a pyarrow compute expression)
-    is pushed into the scan, so row groups that cannot match are not read."""
-    pf = open_parquet(uri, schema_id)
+    is pushed into the scan, so row groups that cannot match are not read. One open of the file."""
+    f, pf = _open(uri, schema_id)
     if columns is None and filters is None:
         return validate(storage.call("read", uri, pf.read), schema_id, uri)
     names = list(columns) if columns is not None else load(schema_id).arrow.names
     present = [c for c in names if c in pf.schema_arrow.names]
-    fs, path = storage.filesystem(uri)
-    table = storage.call("read", uri, lambda: pq.read_table(path, filesystem=fs, columns=present, filters=filters))
+    table = storage.call("read", uri, lambda: pq.read_table(f, columns=present, filters=filters))
     return validate(table, schema_id, uri, columns=names)
 
 

@@ -60,12 +60,12 @@ class UnitLedger:
         return doc if doc.get("marker_version") == MARKER_VERSION else None
 
     def markers(self, unit_ids: Iterable[str] | None = None) -> dict[str, dict[str, Any]]:
-        """Markers by unit id: of ``unit_ids`` (absent ones left out), or of every unit in the scope."""
-        ids = (
-            sorted(unit_ids)
-            if unit_ids is not None
-            else [unit_id_of(u) for u in storage.list_files(self.units_dir, ".json")]
-        )
+        """Markers by unit id: of ``unit_ids`` (absent ones left out), or of every unit in the scope.
+
+        One listing of the folder first (a LIST per 1000 markers on an object store), then one read per
+        marker that exists: asking for a unit that never ran costs nothing."""
+        present = {unit_id_of(u) for u in storage.list_files(self.units_dir, ".json")}
+        ids = sorted(present if unit_ids is None else present.intersection(unit_ids))
         if not ids:
             return {}
         with ThreadPoolExecutor(min(_READ_THREADS, len(ids))) as pool:
@@ -92,8 +92,12 @@ class UnitLedger:
 
     def publish(self, unit: WorkUnit, outcome: UnitOutcome, sizes: bool = True) -> dict[str, Any]:
         """Write the unit's marker (last): its files with their sizes, counts and details."""
+
+        def size_of(uri: str) -> int | None:
+            return outcome.sizes[uri] if uri in outcome.sizes else (storage.size(uri) if sizes else None)
+
         files = {
-            table: [dict(path=self._rel(u), size=storage.size(u) if sizes else None) for u in uris]
+            table: [dict(path=self._rel(u), size=size_of(u)) for u in uris]
             for table, uris in sorted(outcome.files.items())
         }
         missing = [f["path"] for fs in files.values() for f in fs if sizes and f["size"] is None]

@@ -75,3 +75,4 @@ class UnitOutcome:
     counts: Counts = field(default_factory=Counts)
     details: dict[str, Any] = field(default_factory=dict)
     items: int = 0
+    sizes: dict[str, int] = field(default_factory=dict)  # sizes the unit knows (saves a HEAD per file)

@@ -73,7 +73,31 @@ class IngestWork:
     def __call__(self, unit: WorkUnit) -> UnitOutcome:
         spec = DatasetSpec.model_validate_json(self.spec_json)
         store = EpisodeStore(self.root)
-        writer = EpisodeWriter(store, spec, unit.key, crf=self.crf, preset=self.preset)
+        writer = EpisodeWriter(store, spec, unit.key, crf=self.crf, preset=self.preset, background_uploads=True)
+        try:
+            read, quarantine = self._read(spec, unit, writer)
+            writer.finish()  # every MP4 and media copy uploaded before the parts and the marker
+        finally:
+            writer.close()
+        files = store.write_parts(spec.dataset_id, unit.key, writer.episodes, writer.steps, quarantine)
+        files["videos"] = sorted(writer.videos)
+        if writer.media:
+            files["media"] = sorted(writer.media)
+        details = dict(
+            steps=len(writer.steps),
+            frames=writer.frames_written,
+            reasons=dict(Counter(q["reason"] for q in quarantine)),
+        )
+        return UnitOutcome(
+            files=files,
+            counts=Counts(read=read, written=len(writer.episodes), quarantined=len(quarantine)),
+            details=details,
+            items=writer.frames_written,
+            sizes=writer.uploaded,
+        )
+
+    def _read(self, spec: DatasetSpec, unit: WorkUnit, writer: EpisodeWriter) -> tuple[int, list[dict[str, Any]]]:
+        """Every episode of the unit into ``writer``; returns (episodes read, quarantine rows)."""
         quarantine: list[dict[str, Any]] = []
         read = 0
         try:
@@ -96,21 +120,7 @@ class IngestWork:
             # a reader bug must not stop a multi-day run, but it must be visible
             read += 1
             quarantine.append(_unexpected_row(spec.dataset_id, unit.key, exc))
-        files = store.write_parts(spec.dataset_id, unit.key, writer.episodes, writer.steps, quarantine)
-        files["videos"] = sorted(writer.videos)
-        if writer.media:
-            files["media"] = sorted(writer.media)
-        details = dict(
-            steps=len(writer.steps),
-            frames=writer.frames_written,
-            reasons=dict(Counter(q["reason"] for q in quarantine)),
-        )
-        return UnitOutcome(
-            files=files,
-            counts=Counts(read=read, written=len(writer.episodes), quarantined=len(quarantine)),
-            details=details,
-            items=writer.frames_written,
-        )
+        return read, quarantine
 
 
 def run_ingest(

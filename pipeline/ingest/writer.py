@@ -65,14 +65,44 @@ def check_episode(ep: RawEpisode) -> None:
 class EpisodeWriter:
     """Turns one unit's RawEpisodes into rows (and MP4s) for :meth:`EpisodeStore.write_parts`."""
 
-    def __init__(self, store: EpisodeStore, spec: DatasetSpec, unit: str, *, crf: int = 18, preset: str = "veryfast"):
+    def __init__(
+        self,
+        store: EpisodeStore,
+        spec: DatasetSpec,
+        unit: str,
+        *,
+        crf: int = 18,
+        preset: str = "veryfast",
+        background_uploads: bool = False,
+    ):
         self.store, self.spec, self.unit, self.crf, self.preset = store, spec, unit, crf, preset
         self.episodes: list[dict[str, Any]] = []
         self.steps: list[dict[str, Any]] = []
         self.frames_written = 0
         self.videos: list[str] = []  # the MP4s this unit encoded (listed in its marker)
         self.media: list[str] = []  # byte copies of local source videos under a remote root (ditto)
+        self.uploaded: dict[str, int] = {}  # URI -> bytes of the background uploads, once finish() returned
         self._copy_media = storage.is_remote(store.root)
+        # background_uploads: on an object store, MP4 and media uploads overlap with reading and encoding
+        # the next episode; finish() waits for them, before the unit's parts and marker are written.
+        # Off, every add() returns with its files in place (what callers that never call finish() need).
+        self._uploads = storage.Uploads() if background_uploads and storage.is_remote(store.root) else None
+
+    def finish(self) -> None:
+        """Wait for the unit's uploads (raises the first StorageError); call before writing the parts."""
+        if self._uploads is not None:
+            try:
+                self._uploads.wait()
+                self.uploaded = dict(self._uploads.sizes)
+            finally:
+                self.close()
+
+    def close(self) -> None:
+        """Release the upload threads and their temporary files (after finish(), or when the unit failed:
+        objects uploaded by then are named by no marker, so no reader sees them)."""
+        if self._uploads is not None:
+            self._uploads.close()
+            self._uploads = None
 
     def add(self, ep: RawEpisode) -> str:
         check_episode(ep)
@@ -87,7 +117,7 @@ class EpisodeWriter:
         refs = []
         for cam, frames in ep.frames.items():
             uri = self.store.video_uri(self.spec.dataset_id, cam, eid)
-            video.encode_mp4(frames, uri, fps=hz, crf=self.crf, preset=self.preset)
+            video.encode_mp4(frames, uri, fps=hz, crf=self.crf, preset=self.preset, uploads=self._uploads)
             self.videos.append(uri)
             refs.append(dict(camera=cam, uri=uri, start_s=0.0, end_s=n / hz, num_frames=n, encoded=True))
             self.frames_written += n
@@ -158,7 +188,10 @@ class EpisodeWriter:
         dst = self.store.layout.media(self.spec.dataset_id, rel)
         if dst not in self.media:
             if not _current_copy(ref.uri, dst):
-                storage.upload(ref.uri, dst)
+                if self._uploads is not None:
+                    self._uploads.copy(ref.uri, dst)
+                else:
+                    storage.upload(ref.uri, dst)
             self.media.append(dst)
         return dst
 

@@ -40,6 +40,7 @@ from pipeline.storage.fs import (
     write_text,
     write_with,
 )
+from pipeline.storage.uploads import Uploads
 
 __all__ = [
     "StorageError",
@@ -74,4 +75,5 @@ __all__ = [
     "local_copy",
     "local_tree",
     "is_temporary",
+    "Uploads",
 ]

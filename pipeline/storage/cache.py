@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import os
 import tempfile
 from collections.abc import Iterator
 
 import pyarrow.fs as pafs
 
+from pipeline.fingerprint import stable_id
 from pipeline.storage import fs as _fs
 
 
@@ -77,28 +77,33 @@ def _evict(directory: str, budget: int, keep: str) -> None:
 
 
 @contextlib.contextmanager
-def local_copy(uri: str) -> Iterator[str]:
-    """A local path holding ``uri``'s bytes for the duration of the block (see the module docstring)."""
+def local_copy(uri: str, known: tuple[int, int] | None = None) -> Iterator[str]:
+    """A local path holding ``uri``'s bytes for the duration of the block (see the module docstring).
+
+    ``known``: the file's (size, mtime_ns) when the caller has just stat'ed it, which saves the HEAD."""
     if not _fs.is_remote(uri):
         yield _fs.filesystem(uri)[1]
         return
-    info = _fs.info(uri)
-    if info.type != pafs.FileType.File:
-        raise FileNotFoundError(f"{uri}: no such file")
+    if known is None:
+        info = _fs.info(uri)
+        if info.type != pafs.FileType.File:
+            raise FileNotFoundError(f"{uri}: no such file")
+        known = (int(info.size), int(info.mtime_ns or 0))
+    size, mtime_ns = known
     budget = cache_budget()
-    if info.size > budget:
+    if size > budget:
         with tempfile.TemporaryDirectory(prefix="villax-get-") as d:
             target = os.path.join(d, _fs.basename(uri))
             _download(uri, target)
             yield target
         return
-    key = hashlib.sha1(f"{uri}|{info.size}|{info.mtime_ns}".encode()).hexdigest()[:24]
+    key = stable_id(f"{uri}|{size}|{mtime_ns}", length=24)
     directory = cache_dir()
     ext = os.path.splitext(_fs.basename(uri))[1]
     target = os.path.join(directory, key + ext)
     with open(os.path.join(directory, key + ".lock"), "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # one download per entry, whichever process asks first
-        if not os.path.exists(target) or os.path.getsize(target) != info.size:
+        if not os.path.exists(target) or os.path.getsize(target) != size:
             _download(uri, target)
         held = open(target, "rb")
         fcntl.flock(held, fcntl.LOCK_SH)

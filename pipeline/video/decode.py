@@ -99,7 +99,7 @@ def read_frames(
     if decoder not in ("auto", "decord", "pyav"):
         raise ValueError(f"decoder must be 'auto', 'decord' or 'pyav', not {decoder!r}")
     order = (["pyav", "decord"] if want is None else ["decord", "pyav"]) if decoder == "auto" else [decoder]
-    with local_path(uri) as path:
+    with local_path(uri, v) as path:
         return _read_with(order, _Src(uri, path, v), want, start_s, end_s, size)
 
 
@@ -309,7 +309,7 @@ class FrameStream:
 
     def _run(self, start_s, end_s, size, every):
         n = 0
-        with local_path(self.uri) as path:  # a remote file stays in the cache while the stream is open
+        with local_path(self.uri, self._v) as path:  # a remote file stays in the cache while the stream is open
             for i, _, frame, _ in _decode_clip(_Src(self.uri, path, self._v), start_s, end_s):
                 n = i + 1
                 if i % every == 0:

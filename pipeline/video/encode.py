@@ -64,12 +64,15 @@ def encode_mp4(
     preset: str = "veryfast",
     codec: str = "libx264",
     gop: int | None = None,
+    uploads: storage.Uploads | None = None,
 ) -> EncodeInfo:
     """Encode RGB frames to ``path`` (H.264 MP4); the file appears under its name only when complete.
 
     ``frames``: uint8 [T, H, W, 3] or an iterable of [H, W, 3] (streamed: one frame in memory at a time).
     ``gop``: keyframe interval (default :func:`default_gop`). Raises ValueError for empty or malformed
-    input; on any error no file is left at ``path`` and the temporary file is removed.
+    input; on any error no file is left at ``path`` and the temporary file is removed. ``uploads``: for
+    an object-store ``path``, upload in the background (the caller waits on it before relying on the
+    file); without it the upload finishes before this returns.
     """
     if fps <= 0:
         raise ValueError(f"fps must be > 0, got {fps}")
@@ -78,6 +81,16 @@ def encode_mp4(
         first = _check(next(it), None, 0)
     except StopIteration:
         raise ValueError(f"{path}: no frames to encode") from None
+    if storage.is_remote(path) and uploads is not None:  # encode locally; the upload overlaps what follows
+        local = uploads.local_file(path)
+        try:
+            info = _encode(first, it, local, fps, crf, preset, codec, gop)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(local)
+            raise
+        uploads.upload(local, path)
+        return EncodeInfo(**{**info.__dict__, "path": path})
     if storage.is_remote(path):  # object store: encode to a local temporary file, then upload it
         with storage.atomic_local_path(path) as local:
             info = _encode(first, it, local, fps, crf, preset, codec, gop)

@@ -122,7 +122,7 @@ def times_of(v: Version, path: str | None = None) -> np.ndarray:
             _times_cache.move_to_end(v)
             return hit
     if path is None:
-        with local_path(v.uri) as local:
+        with local_path(v.uri, v) as local:
             times = _read_times(local, v.uri)
     else:
         times = _read_times(path, v.uri)
@@ -173,7 +173,7 @@ def probe(uri: str, *, check_tail: bool = True) -> VideoInfo:
     a remote file that cannot be fetched -> StorageError.
     """
     v = version(uri)
-    with local_path(uri) as path:
+    with local_path(uri, v) as path:
         container, stream = open_video(path, uri)
         try:
             return _probe(uri, path, v, container, stream, check_tail)

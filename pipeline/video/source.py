@@ -52,14 +52,17 @@ def version(uri: str) -> Version:
 
 
 @contextlib.contextmanager
-def local_path(uri: str) -> Iterator[str]:
-    """A local file holding ``uri``'s bytes for the duration of the block (local paths as they are)."""
+def local_path(uri: str, v: Version | None = None) -> Iterator[str]:
+    """A local file holding ``uri``'s bytes for the duration of the block (local paths as they are).
+
+    ``v``: the version :func:`version` just returned, so the copy costs no second HEAD."""
     if not storage.is_remote(uri):
         yield uri
         return
     with contextlib.ExitStack() as stack:
         try:
-            path = stack.enter_context(storage.local_copy(uri))
+            known = (v.size, v.mtime_ns) if v is not None else None
+            path = stack.enter_context(storage.local_copy(uri, known))
         except FileNotFoundError:  # deleted between the HEAD and the GET
             raise BadInput("missing_file", f"{uri}: video file not found", uri) from None
         try:

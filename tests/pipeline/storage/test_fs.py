@@ -158,3 +158,39 @@ def test_read_only_root_is_a_storage_error(read_only_dir, monkeypatch):
     with pytest.raises(storage.StorageError, match="(Read-only|Permission denied)"):
         storage.write_text(str(read_only_dir / "x.json"), "{}")
     assert os.listdir(read_only_dir) == []
+
+
+def test_background_uploads_land_before_wait_returns(root, tmp_path):
+    src = tmp_path / "source.bin"
+    src.write_bytes(b"s" * 1000)
+    with storage.Uploads(threads=2) as up:
+        targets = []
+        for i in range(5):
+            local = up.local_file(f"e{i}.mp4")
+            with open(local, "wb") as f:
+                f.write(bytes([i]) * (100 + i))
+            target = storage.join(root, f"videos/e{i}.mp4")
+            up.upload(local, target)
+            targets.append(target)
+        up.copy(str(src), storage.join(root, "media/source.bin"))
+        up.wait()
+        assert [storage.read_bytes(t) for t in targets] == [bytes([i]) * (100 + i) for i in range(5)]
+        assert up.sizes[targets[4]] == 104
+    assert src.exists(), "a copied source stays where it is"
+    assert storage.read_bytes(storage.join(root, "media/source.bin")) == b"s" * 1000
+
+
+def test_background_upload_failure_is_raised_by_wait(s3_root, monkeypatch, tmp_path):
+    monkeypatch.setenv("VILLAX_STORAGE_RETRIES", "2")
+    monkeypatch.setenv("VILLAX_STORAGE_BACKOFF_S", "0.05")
+    up = storage.Uploads()
+    try:
+        local = up.local_file("x.mp4")
+        with open(local, "wb") as f:
+            f.write(b"x")
+        up.upload(local, "s3://no-such-bucket/videos/x.mp4")
+        with pytest.raises(storage.StorageError, match="no-such-bucket"):
+            up.wait()
+    finally:
+        up.close()
+    assert not os.path.exists(local), "temporary files are removed even when the upload failed"
