@@ -10,10 +10,11 @@ training is the paper's own figure (about 4 days on 128 A100s); it is quoted, no
 
 Per-stage rates are items per second per CPU core (ingest: robot frames decoded and re-encoded;
 human clips are probed and referenced, not decoded; quality: frames measured; mixture: shard clips
-written), the defaults being what benchmarks/storage.py measured on this machine's 2-core Xeon with
-the root on loopback S3 (see docs/cluster.md for the run). Labeling is FLOP-bound: FLOPs per IDM
-window from benchmarks/idm.py (paper config), windows = labelled frames (exact mode: one window per
-transition; fast mode: one per d_t - 1), at a GPU utilisation you choose. Object-store requests
+written), the defaults being what ``benchmarks/storage.py --in-process --rates-json F`` measured on
+this machine's 2-core Xeon (one unit at a time in one process: a per-core rate; docs/cluster.md has
+the run). Labeling is FLOP-bound: FLOPs per IDM window from benchmarks/idm.py (paper config),
+windows = labelled frames (exact mode: one window per transition; fast mode: one per d_t - 1), at a
+GPU utilisation you choose. Object-store requests
 come from the requests per unit the storage benchmark counts.
 
 Every number printed is a model: a rate x a size x a price. Where a default is an assumption rather
@@ -90,17 +91,33 @@ def main() -> None:
     ap.add_argument("--d-t", dest="d_t", type=int, default=8, help="frames per LAM clip (paper: 8)")
     ap.add_argument("--mixture-passes", type=float, default=1, help="shard clips per stride-window of data")
     ap.add_argument("--mode", choices=["exact", "fast"], default="exact")
-    ap.add_argument("--ingest-fps", type=float, default=250, help="robot frames/s per core, ingest (measured)")
-    ap.add_argument("--probe-clips-per-s", type=float, default=50, help="human clips/s per core, ingest (measured)")
-    ap.add_argument("--quality-fps", type=float, default=400, help="frames/s per core, quality (measured)")
-    ap.add_argument("--shard-clips-per-s", type=float, default=40, help="clips/s per core, shards (measured)")
+    ap.add_argument(
+        "--ingest-fps",
+        type=float,
+        default=700,
+        help="robot frames/s per core, ingest (storage.py --in-process, 256 px)",
+    )
+    ap.add_argument(
+        "--probe-clips-per-s", type=float, default=50, help="human clips/s per core, ingest (storage.py --in-process)"
+    )
+    ap.add_argument(
+        "--quality-fps", type=float, default=2200, help="frames/s per core, quality (storage.py --in-process)"
+    )
+    ap.add_argument(
+        "--shard-clips-per-s",
+        type=float,
+        default=79,
+        help="clips/s per core, shards (storage.py --in-process, 224 px JPEG)",
+    )
     ap.add_argument("--idm-gflop-per-window", type=float, default=464, help="paper IDM, benchmarks/idm.py")
     ap.add_argument("--gpu-peak-tflops", type=float, default=312, help="A100 bf16 dense peak (datasheet)")
     ap.add_argument("--gpu-utilisation", type=float, default=0.4, help="ASSUMED share of peak the IDM reaches")
     ap.add_argument("--episodes-per-ingest-unit", type=float, default=100, help="ASSUMED: RLDS shards hold ~100")
     ap.add_argument("--clips-per-source-video", type=float, default=10, help="ASSUMED")
     ap.add_argument("--shard-samples", type=float, default=1000, help="samples per shard")
-    ap.add_argument("--requests-per-unit", type=float, default=40, help="benchmarks/storage.py (measured)")
+    ap.add_argument(
+        "--requests-per-unit", type=float, default=56, help="the most of any stage, benchmarks/storage.py (measured)"
+    )
     ap.add_argument("--bytes-per-encoded-frame", type=float, default=12e3, help="ASSUMED: 224px H.264 crf 18")
     ap.add_argument("--cpu-hour", type=float, default=0.04, help="ASSUMED price of a CPU core-hour, USD")
     ap.add_argument("--gpu-hour", type=float, default=2.0, help="ASSUMED price of an A100-hour, USD")

@@ -33,7 +33,9 @@ class BadInput(VillaxError):
 
     ``reason`` is a short machine-readable slug (``missing_file``, ``zero_byte``, ``undecodable_video``,
     ``corrupt_tfrecord``, ``missing_key``, ``non_finite``, ``length_mismatch``, ``non_monotonic_time``,
-    ``bad_encoding``, ``path_escape``, ...). ``message`` is for humans and names the file.
+    ``bad_encoding``, ``path_escape``, and for timelines that cannot be believed ``implausible_rate``,
+    ``rate_mismatch``, ``time_gap``, ``duration_mismatch``, ``frame_count_mismatch``: see
+    :mod:`pipeline.ingest.timing`, ...). ``message`` is for humans and names the file.
     """
 
     def __init__(self, reason: str, message: str, path: str = "", episode: str = ""):
@@ -57,3 +59,27 @@ def config_error(
     return ConfigError(
         source, ".".join(p for p in (prefix, name) if p) or "<root>", err["msg"].removeprefix("Value error, ") + note
     )
+
+
+class LeaseHeld(VillaxError):
+    """Another run holds the lease on an output scope (a root, a workdir, a dataset, a label set, ...): this run is
+    refused before it writes anything. ``holder`` is the holder's record (host, pid, started_at, what, command)."""
+
+    def __init__(self, scope: str, holder: dict | None, message: str):
+        self.scope, self.holder = scope, holder
+        super().__init__(message)
+
+    def __reduce__(self):  # Ray ships exceptions between processes by pickling them
+        return (type(self), (self.scope, self.holder, str(self)))
+
+
+class LeaseLost(VillaxError):
+    """This run's lease on an output scope expired unrenewed or was taken over: the run stops, loudly, rather
+    than write beside the new holder."""
+
+    def __init__(self, scope: str, holder: dict | None, message: str):
+        self.scope, self.holder = scope, holder
+        super().__init__(message)
+
+    def __reduce__(self):
+        return (type(self), (self.scope, self.holder, str(self)))

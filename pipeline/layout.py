@@ -30,6 +30,7 @@ TEMPLATES: dict[str, tuple[str, str]] = {
         "byte copies of local source videos referenced in place, when the root is remote",
     ),
     "episodes.units": ("episodes/<dataset>/_units/<unit>.json", "ingest unit markers: files, counts, reasons"),
+    "episodes.lease": ("episodes/<dataset>/_lease.json", "the lease of the run writing this dataset (one writer)"),
     "quality.table": (
         "quality/<dataset>/<table>/part-<unit>.parquet",
         "tables scores | segments (schemas quality, segment), one part per quality unit",
@@ -38,6 +39,7 @@ TEMPLATES: dict[str, tuple[str, str]] = {
     "quality.measure": ("quality/<dataset>/_work/measure/part-<unit>.parquet", "measure-pass per-frame metrics"),
     "quality.measure_units": ("quality/<dataset>/_work/_units/<unit>.json", "measure-pass unit markers"),
     "quality.done": ("quality/<dataset>/_done.json", "the dataset's quality record, written last"),
+    "quality.lease": ("quality/<dataset>/_lease.json", "the lease of the run scoring this dataset"),
     "mixtures.manifest": ("mixtures/<mixture>/manifest.json", "schema mixture_manifest, written last"),
     "mixtures.stats": ("mixtures/<mixture>/stats.json", "per-dataset normalisation statistics"),
     "mixtures.shard": ("mixtures/<mixture>/shards/<shard>.tar", "WebDataset shards <split>-NNNNNN"),
@@ -54,15 +56,19 @@ TEMPLATES: dict[str, tuple[str, str]] = {
         "mixtures/<mixture>/clip_index/<dataset>-<fingerprint>.parquet",
         "per-dataset clip index (a cache: safe to delete)",
     ),
+    "mixtures.lease": ("mixtures/<mixture>/_lease.json", "the lease of the run building this mixture"),
     "lam.run": ("lam/<run>/", "LAM training runs: step-NNNNNN/ and final/ checkpoints, metrics.jsonl, tb/"),
+    "lam.lease": ("lam/<run>/_lease.json", "the lease of the run training into this folder"),
     "labels.manifest": ("labels/<label_set>/manifest.json", "checkpoint hash, config, codebook, counts"),
     "labels.part": ("labels/<label_set>/dataset_id=<dataset>/part-<unit>.parquet", "schema latent_label"),
     "labels.quarantine": ("labels/<label_set>/_quarantine/part-<unit>.parquet", "schema quarantine (stage label)"),
     "labels.units": ("labels/<label_set>/_units/<unit>.json", "label unit markers"),
+    "labels.lease": ("labels/<label_set>/_lease.json", "the lease of the run writing this label set"),
     "cache.query": (
         "_cache/query/<label_set>/<dataset>/<part>.npz",
         "code counts kept by villax query (safe to delete)",
     ),
+    "root.lease": ("_lease.json", "the lease of the DAG run writing this root: holder host, pid, start, command"),
 }
 
 # Under a workdir (the DAG runner's state, on the driver's disk or a URI).
@@ -70,6 +76,7 @@ RUN_TEMPLATES: dict[str, tuple[str, str]] = {
     "runs.node": (".villax/dags/<dag>/_units/<node>.json", "node markers: fingerprint + stage result"),
     "runs.record": (".villax/runs/<run_id>.parquet", "run records (schema run_record)"),
     "runs.latest": (".villax/runs/LATEST", "the newest run id"),
+    "runs.lease": (".villax/_lease.json", "the lease of the DAG run using this workdir"),
 }
 
 EPISODE_TABLES = ("episodes", "steps", "quarantine")
@@ -103,6 +110,29 @@ def _inside(templates: dict[str, tuple[str, str]], name: str, scope: str, base: 
     depth = len(scope.split("/"))
     assert "/".join(parts[:depth]) == scope, (name, scope)
     return storage.join(base, _fill("/".join(parts[depth:]), values))
+
+
+def _units_pattern(template: str) -> re.Pattern:
+    folder = template.rsplit("/", 1)[0]
+    return re.compile("(?:^|/)" + _FIELD.sub("[^/]+", re.escape(folder).replace(r"\<", "<").replace(r"\>", ">")) + "$")
+
+
+# Marker folders by kind ("episodes", "quality.measure", ...): what a failpoint name and a log line call a scope.
+_UNITS_KINDS = [
+    ("runs" if name == "runs.node" else name.removesuffix("units").rstrip("._"), _units_pattern(t))
+    for name, (t, _) in {**TEMPLATES, **RUN_TEMPLATES}.items()
+    if name.endswith("units") or name == "runs.node"
+]
+
+
+def scope_kind(units_dir: str) -> str:
+    """The kind of marker folder ``units_dir`` is (``episodes``, ``quality.measure``, ``labels``, ``runs`` ...),
+    from the templates; ``units`` for a folder no template names (tests' own scopes)."""
+    path = units_dir.rstrip("/")
+    for kind, pattern in _UNITS_KINDS:
+        if pattern.search(path):
+            return kind
+    return "units"
 
 
 @dataclass(frozen=True)
@@ -141,6 +171,9 @@ class StoreLayout:
     def ingest_units(self, dataset: str) -> str:
         return self.folder("episodes.units", dataset=dataset)
 
+    def dataset_lease(self, dataset: str) -> str:
+        return self.path("episodes.lease", dataset=dataset)
+
     # ---- quality
     def quality_dir(self, dataset: str) -> str:
         return self.folder("quality.done", dataset=dataset)
@@ -166,6 +199,9 @@ class StoreLayout:
 
     def quality_done(self, dataset: str) -> str:
         return self.path("quality.done", dataset=dataset)
+
+    def quality_lease(self, dataset: str) -> str:
+        return self.path("quality.lease", dataset=dataset)
 
     # ---- mixtures
     def mixtures_root(self) -> str:
@@ -199,6 +235,13 @@ class StoreLayout:
 
     def label_units(self, label_set: str) -> str:
         return self.folder("labels.units", label_set=label_set)
+
+    def label_lease(self, label_set: str) -> str:
+        return self.path("labels.lease", label_set=label_set)
+
+    # ---- the DAG run's lease on the whole root
+    def lease(self) -> str:
+        return self.path("root.lease")
 
     # ---- caches
     def query_cache(self, label_set: str, dataset: str, part: str) -> str:
@@ -240,6 +283,10 @@ class MixtureLayout:
     def dataset_units(self) -> str:
         return storage.parent(self._p("mixtures.dataset_units", dataset="x"))
 
+    @property
+    def lease(self) -> str:
+        return self._p("mixtures.lease")
+
     def rel(self, uri: str) -> str:
         """A path inside the mixture folder, relative to it (what the manifest records)."""
         prefix = self.dir.rstrip("/") + "/"
@@ -277,6 +324,23 @@ class RunLayout:
 
     def latest(self) -> str:
         return _inside(RUN_TEMPLATES, "runs.latest", ".villax", storage.join(self.workdir, ".villax"))
+
+    def lease(self) -> str:
+        return _inside(RUN_TEMPLATES, "runs.lease", ".villax", storage.join(self.workdir, ".villax"))
+
+
+# Every lease is this file in the folder it guards (a root, a workdir's .villax, a stage's output folder).
+LEASE_FILE = TEMPLATES["root.lease"][0]
+
+
+def lease_at(folder: str) -> str:
+    """The lease object of ``folder`` (any scope folder, also an ``--out`` folder outside a root)."""
+    return storage.join(folder, LEASE_FILE)
+
+
+def lam_lease(run_dir: str) -> str:
+    """The lease of a LAM run folder (``lam/<run>`` under a root, or any ``--out`` folder)."""
+    return _inside(TEMPLATES, "lam.lease", "lam/<run>", run_dir)
 
 
 def unit_id_of(path: str) -> str:

@@ -7,6 +7,8 @@ import os
 
 import ray
 
+from pipeline import faults
+
 # Storage settings the driver was given travel with the job, so tasks on every node reach the same
 # object store (docs/cluster.md: on a real cluster prefer instance roles to keys in the environment).
 FORWARDED_ENV = (
@@ -24,6 +26,11 @@ FORWARDED_ENV = (
     "VILLAX_S3_CONNECT_TIMEOUT_S",
     "VILLAX_S3_REQUEST_TIMEOUT_S",
     "VILLAX_CACHE_BYTES",
+    # the fault suite's plan (pipeline/faults.py): every worker must count and act on the same one
+    "VILLAX_FAULTS",
+    "VILLAX_FAULT_STATE",
+    "VILLAX_FAULT_PGID",
+    "VILLAX_FAULT_TRACE",
 )
 
 
@@ -43,6 +50,7 @@ def ensure_ray(address: str | None = None) -> None:
     if ray.is_initialized():
         return
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+    faults.adopt_run()
     kwargs = dict(
         include_dashboard=False,
         log_to_driver=False,

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from pipeline.errors import ConfigError, config_error
 
@@ -25,6 +25,31 @@ SourceFormat = Literal["rlds", "agibot", "mcap", "lerobot", "ego4d", "epic_kitch
 # K = max(1, round(hz * LATENT_INTERVAL_S)). 1/3 s makes RT-1 (3 Hz) K=1, Bridge (5 Hz) K=2,
 # 10 Hz K=3, 15 Hz K=5, AgiBot (30 Hz) K=10, so latent actions span comparable motions across robots.
 LATENT_INTERVAL_S = 1.0 / 3.0
+
+
+class TimingLimits(BaseModel):
+    """What ingest believes of a timeline (checks in :mod:`pipeline.ingest.timing`); a registry entry's
+    ``timing:`` block relaxes them for a dataset that really is outside them."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    min_hz: float = Field(1.0, gt=0, description="lowest plausible control or frame rate (Hz)")
+    max_hz: float = Field(240.0, gt=0, description="highest plausible control or frame rate (Hz)")
+    tolerance: float | None = Field(
+        0.05,
+        ge=0,
+        description="largest relative disagreement between two accounts of one rate, duration or frame count "
+        "(a declared rate and the timestamps, a video header and its frames); None: not compared",
+    )
+    max_gap_periods: float | None = Field(
+        5.0, gt=1, description="a timestamp step longer than this many median steps is a jump; None: not checked"
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self) -> TimingLimits:
+        if self.min_hz >= self.max_hz:
+            raise ValueError(f"min_hz ({self.min_hz:g}) must be below max_hz ({self.max_hz:g})")
+        return self
 
 
 class DatasetSpec(BaseModel):
@@ -43,6 +68,7 @@ class DatasetSpec(BaseModel):
     requires_language: bool = False
     description: str = ""
     reader: dict[str, Any] = Field(default_factory=dict, description="format-specific reader options")
+    timing: TimingLimits = Field(default_factory=TimingLimits, description="plausible rates, gaps, tolerance")
 
     @field_validator("cameras")
     @classmethod
@@ -50,6 +76,16 @@ class DatasetSpec(BaseModel):
         if len(set(v)) != len(v):
             raise ValueError(f"duplicate camera names in {v}")
         return v
+
+    @model_validator(mode="after")
+    def _plausible_rate(self) -> DatasetSpec:
+        t = self.timing
+        if not t.min_hz <= self.control_hz <= t.max_hz:
+            raise ValueError(
+                f"control_hz {self.control_hz:g} is outside the plausible {t.min_hz:g}-{t.max_hz:g} Hz "
+                "(timing.min_hz / timing.max_hz widen it)"
+            )
+        return self
 
     @property
     def frame_stride(self) -> int:

@@ -5,6 +5,10 @@ topological order in this process: a node's marker (``<workdir>/.villax/dags/<da
 fingerprint + stage result) is written only after its stage returned, so a run killed anywhere is
 rerun by running the same command again. Each run writes a run record (schema run_record) beside,
 ``runs/LATEST`` naming the newest (paths: :class:`pipeline.layout.RunLayout`).
+
+A run holds leases (:mod:`pipeline.engine.lease`) on the workdir's run state and on every store root its
+nodes write, for its whole length: a second run on the same workdir or root is refused at once
+(LeaseHeld, naming the holder). Each stage takes its own output scope's lease inside, as it does alone.
 """
 
 from __future__ import annotations
@@ -19,9 +23,9 @@ from typing import Any
 
 from pipeline import schema, storage
 from pipeline.dag import Dag, Node, fingerprint
-from pipeline.engine import RunContext, StageResult, UnitLedger, UnitOutcome, WorkUnit, commit_unit
-from pipeline.errors import VillaxError
-from pipeline.layout import RunLayout
+from pipeline.engine import RunContext, StageResult, UnitLedger, UnitOutcome, WorkUnit, commit_unit, lease
+from pipeline.errors import LeaseLost, VillaxError
+from pipeline.layout import RunLayout, StoreLayout
 from pipeline.stages import STAGES
 
 
@@ -61,6 +65,12 @@ def _row(
     )
 
 
+def dag_leases(dag: Dag, workdir: str, selected: set[str]) -> list[str]:
+    """The lease objects a run of ``selected`` holds: the workdir's run state and every root its nodes write."""
+    roots = {getattr(dag.nodes[n].config, "root", None) for n in selected}
+    return [RunLayout(workdir).lease()] + sorted(StoreLayout(r).lease() for r in roots if isinstance(r, str))
+
+
 def run_dag(
     dag: Dag,
     ctx: RunContext,
@@ -69,11 +79,19 @@ def run_dag(
     log=lambda msg: print(msg, file=sys.stderr),
 ) -> list[dict[str, Any]]:
     """Run ``dag``; returns the run-record rows (also written to disk). Raises nothing for stage failures:
-    a failed node is recorded, its dependants are 'not_run', and the caller checks the statuses."""
+    a failed node is recorded, its dependants are 'not_run', and the caller checks the statuses. Raises
+    LeaseHeld when another run holds the workdir or a root, LeaseLost when this run loses its lease."""
     for n in list(force) + ([until] if until else []):
         if n not in dag.nodes:
             raise VillaxError(f"{dag.path}: no node '{n}' (nodes: {', '.join(dag.nodes)})")
     selected = set(dag.nodes) if until is None else dag.ancestors(until) | {until}
+    with lease.hold_all(dag_leases(dag, ctx.workdir, selected), f"DAG {dag.name}", covers=False) as held:
+        return _run_nodes(dag, ctx, force, selected, held, log)
+
+
+def _run_nodes(
+    dag: Dag, ctx: RunContext, force: set[str], selected: set[str], held: list[lease.Lease], log
+) -> list[dict[str, Any]]:
     run_id = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ") + "-" + uuid.uuid4().hex[:6]
     fps: dict[str, str] = {}
     rows: list[dict[str, Any]] = []
@@ -86,6 +104,8 @@ def run_dag(
         fp = fingerprint(node, [fps[i] for i in node.inputs])
         fps[nid] = fp
         started = datetime.now(UTC).isoformat(timespec="seconds")
+        for h in held:
+            h.check()
         if any(i in failed for i in node.inputs):
             failed.add(nid)
             rows.append(_row(run_id, dag, nid, "not_run", fp, started, 0.0, None, "an input failed"))
@@ -100,6 +120,8 @@ def run_dag(
         t0 = time.monotonic()
         try:
             result = _run_node(ledger, unit, node, ctx)
+        except LeaseLost:
+            raise  # this run may no longer write here: stop, record nothing
         except Exception as exc:  # recorded, not raised: the run record must say what failed and why
             wall = time.monotonic() - t0
             failed.add(nid)
@@ -116,6 +138,8 @@ def run_dag(
             f"quarantined {result.count_quarantined}, {wall:.1f}s{rate}"
         )
         rows.append(_row(run_id, dag, nid, "completed", fp, started, wall, result))
+    for h in held:
+        h.check()
     write_run_record(ctx.workdir, run_id, rows)
     return rows
 

@@ -73,6 +73,7 @@ def quickstart_local(tmp_path_factory):
     from tests.quickstart_run import run_quickstart
 
     w = tmp_path_factory.mktemp("quickstart")
-    r = run_quickstart(w)
+    # The failpoints it passes (pipeline/faults.py): what tests/faults/ draws its kill schedules from.
+    r = run_quickstart(w, env={"VILLAX_FAULT_TRACE": str(w / "faults.trace")})
     assert r.returncode == 0, r.stderr[-3000:]
     return w

@@ -3,8 +3,6 @@
 Runs the real CLI in subprocesses (its own Ray each), so this is the slowest test of the suite.
 """
 
-import hashlib
-import json
 import os
 import shutil
 import signal
@@ -17,39 +15,12 @@ import pytest
 
 from pipeline import schema
 from pipeline.store import EpisodeStore
-from tests.quickstart_run import DAG, LAM_STEPS, VILLAX, run_quickstart
+from tests.quickstart_run import DAG, LAM_STEPS, VILLAX, dag_outputs, dag_status, run_quickstart
 
 _run = run_quickstart
 
 
-def _status(workdir):
-    out = subprocess.run(
-        [*VILLAX, "dag", "status", "--workdir", str(workdir), "--json"], capture_output=True, text=True, check=True
-    )
-    return json.loads(out.stdout)
-
-
-def _sha(path):
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def _outputs(workdir):
-    """Everything the DAG produces that must not depend on whether it was interrupted."""
-    root = Path(workdir) / "root"
-    # Work-unit ids hash source paths, which name the workdir: compare the label rows, not unit names.
-    parts = (root / "labels").rglob("part-*.parquet")
-    rows = [row for p in parts for row in schema.read(str(p), "latent_label").to_pylist()]
-    labels = sorted(json.dumps({k: v for k, v in row.items() if k != "unit"}, sort_keys=True) for row in rows)
-    manifest = json.loads((root / "mixtures" / "quickstart" / "manifest.json").read_text())
-    store = EpisodeStore(str(root))
-    out = dict(
-        episodes={d: store.episodes(d).to_pylist() for d in ("demo_rlds", "demo_ego")},
-        shards=[(s["path"], s["sha256"]) for s in manifest["shards"]],
-        checkpoint=_sha(root / "lam" / "quickstart" / "final" / "model.safetensors"),
-        labels=labels,
-    )
-    # Paths inside the tables name the workdir; everything else must be identical.
-    return json.loads(json.dumps(out, default=str).replace(str(workdir), "<W>"))
+_status, _outputs = dag_status, dag_outputs
 
 
 @pytest.fixture()
@@ -96,8 +67,7 @@ def test_second_run_skips_everything_in_seconds(finished):
 
 def test_sigkill_half_way_then_rerun_equals_uninterrupted(finished, tmp_path):
     w = tmp_path / "killed"
-    # Same inputs as the uninterrupted run: the generated sample is copied, not regenerated, because
-    # x264 output for the sample MP4s is not byte-reproducible across processes (docs/decisions.md).
+    # The sample is copied rather than regenerated only to save time (tests/faults/ regenerates it).
     shutil.copytree(Path(finished) / "sample", w / "sample")
     cmd = [*VILLAX, "dag", "run", DAG, "--workdir", str(w), "--param", f"lam_steps={LAM_STEPS}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)

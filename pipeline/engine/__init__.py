@@ -5,7 +5,8 @@
 
 :mod:`~pipeline.engine.units` (WorkUnit, UnitOutcome, Counts), :mod:`~pipeline.engine.ledger` (the
 marker-last commit protocol and the reader's view of committed files), :mod:`~pipeline.engine.executors`
-(where units run) and :mod:`~pipeline.engine.run` (the loop).
+(where units run), :mod:`~pipeline.engine.run` (the loop) and :mod:`~pipeline.engine.lease` (one writer per
+output scope: a second run writing the same scope is refused, naming the holder).
 """
 
 from pipeline.engine.context import RunContext, StageResult

@@ -22,9 +22,9 @@ from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 from typing import Any
 
-from pipeline import storage
+from pipeline import faults, storage
 from pipeline.engine.units import Counts, UnitOutcome, WorkUnit
-from pipeline.layout import unit_id_of
+from pipeline.layout import scope_kind, unit_id_of
 
 MARKER_VERSION = 2
 _READ_THREADS = 16  # markers are small: reading them is latency-bound on object stores
@@ -116,7 +116,10 @@ class UnitLedger:
             details=outcome.details,
             committed_at=datetime.now(UTC).isoformat(timespec="seconds"),
         )
+        kind = scope_kind(self.units_dir)
+        faults.point(f"marker.{kind}.before")  # the unit's files are all written, its marker is not
         storage.write_text(self.marker_uri(unit.id), json.dumps(marker, sort_keys=True, default=str))
+        faults.point(f"marker.{kind}.after")  # committed; the caller has not heard of it yet
         return marker
 
     def prune(self, keep: set[str], markers: dict[str, dict[str, Any]] | None = None) -> int:

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
 
+from pipeline.engine import lease
 from pipeline.engine.executors import Executor, InProcess
 from pipeline.engine.ledger import UnitLedger
 from pipeline.engine.units import Counts, UnitOutcome, WorkUnit
@@ -52,15 +53,25 @@ class UnitRun:
 
 
 def commit_unit(
-    ledger: UnitLedger, work: Callable[[WorkUnit], UnitOutcome], unit: WorkUnit, begin: bool = True
+    ledger: UnitLedger,
+    work: Callable[[WorkUnit], UnitOutcome],
+    unit: WorkUnit,
+    begin: bool = True,
+    guard: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """begin -> work -> reconcile -> publish, in one process. Returns the marker.
 
-    ``begin=False`` when the caller already took the old marker away (or knows there is none)."""
+    ``begin=False`` when the caller already took the old marker away (or knows there is none). Before the
+    old marker goes and before the new one is written, the lease over the scope is checked (``guard``, where
+    the unit runs away from the lease's holder; otherwise the lease this process holds over the scope, if
+    any): a run that lost its lease commits nothing more (:mod:`pipeline.engine.lease`)."""
+    check = guard or (lambda: lease.check(ledger.base))
     if begin:
+        check()
         ledger.begin(unit)
     outcome = work(unit)
     outcome.counts.check(f"{ledger.units_dir}: unit {unit.key}")
+    check()
     return ledger.publish(unit, outcome)
 
 
@@ -80,12 +91,32 @@ def run_units(
     """Run the units of a plan that are not complete; see the module docstring.
 
     ``force`` redoes every unit; ``prune`` deletes markers and files of units the plan no longer has
-    (a changed plan) before anything runs."""
+    (a changed plan) before anything runs. The scope (``ledger.base``) is written under a lease: the one
+    this process holds over it (a stage's), else its own, taken here (:func:`pipeline.engine.lease.ensure`);
+    LeaseHeld when another run holds it, LeaseLost when it is lost on the way."""
+    with lease.ensure(ledger.base, description) as held:
+        return _run_units(units, work, ledger, executor, held, description, item_name, quiet, force, prune, on_commit)
+
+
+def _run_units(
+    units: list[WorkUnit],
+    work: Callable[[WorkUnit], UnitOutcome],
+    ledger: UnitLedger,
+    executor: Executor | None,
+    held: lease.Lease,
+    description: str,
+    item_name: str,
+    quiet: bool,
+    force: bool,
+    prune: bool,
+    on_commit: Callable[[WorkUnit, dict[str, Any]], None] | None,
+) -> UnitRun:
     ids = [u.id for u in units]
     if len(set(ids)) != len(ids):
         raise AssertionError(f"{description}: duplicate unit ids in the plan")
     existing = ledger.markers(None if prune else ids)
     if prune:
+        held.check()
         ledger.prune(set(ids), existing)
     markers: dict[str, dict[str, Any]] = {}
     todo: list[WorkUnit] = []
@@ -102,14 +133,19 @@ def run_units(
         by_id = {u.id: u for u in todo}
         # The driver takes away the old markers of units it redoes (it read them anyway), so a worker
         # spends no request on a unit that never had one.
+        held.check()
         for u in todo:
             if u.id in existing:
                 ledger.begin(u)
+        commit = partial(commit_unit, begin=False, guard=held.guard())
         with progress(description, len(todo), item_name, quiet) as bar:
-            for unit_id, marker, error in executor.map(partial(commit_unit, begin=False), ledger, work, todo):
+            for unit_id, marker, error in executor.map(commit, ledger, work, todo):
                 if error is not None:
                     executor.cancel()
+                    if "LeaseLost" in error:
+                        held.check()  # this run's lease is gone: say so, not just that a unit failed
                     raise UnitFailed(description, by_id[unit_id].key, error)
+                held.check()
                 markers[unit_id] = marker
                 run.ran.append(unit_id)
                 run.items_run += int(marker.get("items", 0))

@@ -33,7 +33,9 @@ holds where it is; zeros when no such state exists, e.g. robot velocity), an emp
 frames per key goes to ``extra["action_filled"]``.
 
 Timestamps: the HDF5 ``timestamp`` (unit auto-detected from the median step: ns, us, ms or s, or set
-``timestamp_unit``) minus the first one, in seconds, strictly increasing.
+``timestamp_unit``) minus the first one, in seconds, strictly increasing; the store writer checks them
+against the registry's ``control_hz`` and for jumps. Each camera's header must agree with its frames
+(:func:`pipeline.ingest.timing.check_video`), and its frame rate with ``control_hz``.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from pipeline import storage, video
 from pipeline.errors import BadInput
+from pipeline.ingest import timing
 from pipeline.ingest.base import (
     RawEpisode,
     file_size,
@@ -297,6 +300,8 @@ class AgibotReader:
             if storage.is_infrastructure(exc):
                 raise  # could not be fetched: says nothing about the file
             raise BadInput("undecodable_video", f"{uri}: cannot probe camera '{cam}' ({exc})", uri, key) from None
+        times = video.frame_times(uri)
+        timing.check_video(uri, info, times, self.spec.timing, key, frames=(0, len(times)))
         if abs(int(info.num_frames) - n) > self.opts.max_frame_diff:
             raise BadInput(
                 "length_mismatch",

@@ -73,6 +73,9 @@ class RawEpisode:
     videos: dict[str, VideoRef] = field(default_factory=dict)
     control_hz: float | None = None  # None: the registry's value; set when inferred from the data (MCAP)
     fps: float | None = None  # frame rate of ``videos`` when it differs from control_hz
+    rate_source: str = ""  # who declared the rate, for messages ("meta/info.json fps"); "": the registry
+    # False when ``timestamps`` are step index / rate (RLDS), not a clock of the source: nothing to check them against
+    measured_time: bool = True
     extra: dict[str, Any] = field(default_factory=dict)  # JSON-serialisable: tasks, sub-task segments, ...
 
     @property

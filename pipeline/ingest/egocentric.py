@@ -16,12 +16,15 @@ annotation and container frame rates differ. Frame i of the episode is frame i o
 
 Bad input: ``missing_file``, ``zero_byte``, ``undecodable_video`` (incl. truncated), ``path_escape`` (a
 video path or the manifest leaving the root, also via symlink) fail every clip of the video;
-``bad_range`` (clip outside the video, allowing the end one frame interval past the last frame for
-annotation rounding, or holding no frame), ``non_monotonic_time`` (end not after
-start), ``bad_encoding``, ``bad_value``, ``missing_key`` fail one clip; rows that name no video at all
-come out of one extra unit with an empty video key (``"<root>#"``). Manifest-wide problems raise
-from ``list_units``. Encoding policy: :mod:`pipeline.ingest.manifests`. Captions shorter than
-``min_words`` words are skipped (a curation choice, not bad input).
+``implausible_rate``, ``duration_mismatch``, ``frame_count_mismatch`` (a header that lies about its
+frames: :func:`pipeline.ingest.timing.check_video`) fail every clip of the video too; ``bad_range`` (clip
+outside the video, allowing the end one frame interval past the last frame for annotation rounding, or
+holding no frame), ``non_monotonic_time`` (end not after start), ``rate_mismatch`` (a manifest ``fps``
+that the clip's frame times contradict; the header's rate against them is the writer's check, as are
+``time_gap`` jumps inside the clip), ``bad_encoding``, ``bad_value``, ``missing_key`` fail one clip;
+rows that name no video at all come out of one extra unit with an empty video key (``"<root>#"``).
+Manifest-wide problems raise from ``list_units``. Encoding policy: :mod:`pipeline.ingest.manifests`.
+Captions shorter than ``min_words`` words are skipped (a curation choice, not bad input).
 
 The parsed manifest is cached per process (keyed by path, mtime and size), so the per-video units of
 one dataset parse it once per worker, not once per video.
@@ -48,6 +51,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pipeline import storage, video
 from pipeline.errors import BadInput, config_error
 from pipeline.ingest import manifests as mf
+from pipeline.ingest import timing
 from pipeline.ingest.base import RawEpisode, VideoRef, file_size, file_version, source_root, video_ref
 from pipeline.paths import resolve_inside
 from pipeline.registry import DatasetSpec
@@ -226,7 +230,9 @@ class _EgoReader:
     def _open(self, root: str, rel: str) -> tuple[VideoRef, video.VideoInfo, np.ndarray]:
         uri = resolve_inside(root, rel)
         info = video.probe(uri, check_tail=self.opts.check_tail)
-        return video_ref(root, uri), info, video.frame_times(uri)
+        times = video.frame_times(uri)
+        timing.check_video(uri, info, times, self.spec.timing)  # each clip's own times: the writer's check_timing
+        return video_ref(root, uri), info, times
 
     def _episode(
         self, r: mf.ClipRow, key: str, rel: str, ref: VideoRef, info: video.VideoInfo, times: np.ndarray
@@ -252,6 +258,14 @@ class _EgoReader:
         if b == a:
             return BadInput("bad_range", f"{uri}: clip [{start}, {end}) s holds no frame", uri, key)
         ts = np.asarray(times[a:b], dtype=np.float64) - float(times[a])
+        measured = timing.measured_rate(ts)
+        if r.fps is not None and measured is not None:
+            try:
+                timing.check_agree(
+                    r.fps, "the manifest's fps", measured, "its frames are timestamped at", uri, self.spec.timing, key
+                )
+            except BadInput as bad:
+                return bad
         extra = dict(
             r.extra,
             clip_id=r.clip_id,
@@ -267,6 +281,8 @@ class _EgoReader:
             height=info.height,
             codec=info.codec,
         )
+        if r.fps is not None:
+            extra["manifest_fps"] = r.fps
         return RawEpisode(
             dataset_id=self.spec.dataset_id,
             source_key=key,
@@ -276,6 +292,7 @@ class _EgoReader:
             timestamps=ts,
             videos={self.camera: replace(ref, start_s=float(start), end_s=end)},
             fps=fps,
+            rate_source="the video header's frame rate",
             extra=extra,
         )
 

@@ -18,7 +18,9 @@ the part after the last dot (``observation.images.top`` -> ``top``) unless ``rea
 to feature keys; registry cameras, when listed, must all be present. ``image`` features (PNG bytes in
 the parquet) are decoded into ``frames``. Every clip's frame count must equal the episode length, up to
 ``reader.max_frame_diff`` (v3: the frames with from <= t < to, by :func:`pipeline.video.clip_range`, and
-the clip must lie inside the file; v2: all the file's frames). AV1 video is left to
+the clip must lie inside the file; v2: all the file's frames), and each video's header must agree with
+its frames (:func:`pipeline.ingest.timing.check_video`). info.json ``fps`` is a claim: the store writer
+checks it against the ``timestamp`` column and the videos' frame rate (``rate_mismatch``). AV1 video is left to
 :mod:`pipeline.video` (PyAV fallback); this reader never decodes video.
 """
 
@@ -42,6 +44,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from pipeline import storage, video
 from pipeline.errors import BadInput
+from pipeline.ingest import timing
 from pipeline.ingest.base import (
     RawEpisode,
     VideoRef,
@@ -314,6 +317,7 @@ class LerobotReader:
             videos=videos,
             control_hz=fps,
             fps=video_fps if video_fps and abs(video_fps - fps) > 1e-3 else None,
+            rate_source=f"{info_path} fps",
             extra=extra,
         )
 
@@ -438,8 +442,10 @@ class LerobotReader:
             except BadInput as exc:
                 raise BadInput(exc.reason, exc.message, exc.path or uri, key) from None
             vfps = float(vinfo.fps)
+            times = video.frame_times(uri)
             if end is None:
                 clip = int(vinfo.num_frames)
+                a, b = 0, len(times)
             else:
                 if start < 0 or end > vinfo.duration_s + 0.5 / vfps:
                     raise BadInput(
@@ -449,8 +455,9 @@ class LerobotReader:
                         uri,
                         key,
                     )
-                a, b = video.clip_range(video.frame_times(uri), start, end)  # the frames a decoder returns for it
+                a, b = video.clip_range(times, start, end)  # the frames a decoder returns for it
                 clip = b - a
+            timing.check_video(uri, vinfo, times, self.spec.timing, key, frames=(a, b))
             if abs(clip - n) > self.opts.max_frame_diff:
                 raise BadInput(
                     "length_mismatch",

@@ -40,6 +40,7 @@ class ClipRow:
     extra: dict[str, Any] = field(default_factory=dict)
     error: tuple[str, str] | None = None  # (reason, message) found while parsing
     order: int = 0  # position in the manifest
+    fps: float | None = None  # the frame rate the manifest declares for the video (checked, never used as the rate)
 
 
 # --- bytes, text and offsets -----------------------------------------------------------------------
@@ -313,8 +314,9 @@ def parse_ssv2(path: str, locate: Callable[[str], str], labels_path: str | None 
 def parse_generic(path: str, locate: Callable[[str], str]) -> list[ClipRow]:
     """``manifest.csv`` (header: path[, start, end, caption, id, ...]) or ``manifest.jsonl`` (same keys).
 
-    start defaults to 0, end to the end of the video, caption to ""; other columns go to ``extra``. The
-    clip id is the ``id`` column, else the row's position among the rows of the same video.
+    start defaults to 0, end to the end of the video, caption to ""; an optional ``fps`` is the frame rate
+    the manifest declares (the reader checks it against the video's frame times); other columns go to
+    ``extra``. The clip id is the ``id`` column, else the row's position among the rows of the same video.
     """
     text, data = read_text(path)
     if path.endswith(".jsonl"):
@@ -353,20 +355,27 @@ def parse_generic(path: str, locate: Callable[[str], str]) -> list[ClipRow]:
         k = per_video.get(rel, 0)
         per_video[rel] = k + 1
         cid = str(r.get("id")).strip() if r.get("id") not in (None, "") else str(k)
-        start = end = None
+        start = end = fps = None
         if err is None:
             try:
                 start, end = parse_seconds(r.get("start")), parse_seconds(r.get("end"))
                 err = time_error(path, f"{where} ({p})", start, end)
+                fps = parse_seconds(r.get("fps"))  # a positive finite number, like a time
+                if fps is not None and fps <= 0:
+                    err = ("bad_value", f"{path}: {where}: fps {fps:g} is not positive")
             except ValueError as exc:
                 err = ("bad_value", f"{path}: {where}: {exc}")
         extra = {
             k2: v
             for k2, v in r.items()
-            if k2 not in ("path", "start", "end", "caption", "id") and k2 is not None and not str(k2).startswith("__")
+            if k2 not in ("path", "start", "end", "caption", "id", "fps")
+            and k2 is not None
+            and not str(k2).startswith("__")
         }
         caption = r.get("caption")
         rows.append(
-            ClipRow(rel, cid, start, end, None, "" if caption is None else str(caption).strip(), extra, err, len(rows))
+            ClipRow(
+                rel, cid, start, end, None, "" if caption is None else str(caption).strip(), extra, err, len(rows), fps
+            )
         )
     return rows

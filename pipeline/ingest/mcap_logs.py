@@ -20,8 +20,12 @@ first sample to the earliest last sample of all used streams (their overlap). Ea
 latest sample at or before it (nearest previous; with equal stamps the later message wins);
 ``reader.tolerance_s`` (default 0) lets a sample stamped up to that much after a grid time count as at it,
 which absorbs stamp jitter when a camera runs at the control rate.
-Only the image messages picked are decoded. ``language``: the MCAP metadata record
-``reader.language_metadata`` (``name.key``, default ``episode.language``), else ``reader.language``.
+Resampling would hide a stream that jumps in time or runs slower than the grid (a grid point takes the
+last sample before it), so each stream is checked over the span the grid uses: ``time_gap`` for a step
+of more than ``timing.max_gap_periods`` median steps, ``rate_mismatch`` for a stream slower than the
+grid (:mod:`pipeline.ingest.timing`). Only the image messages picked are decoded. ``language``: the
+MCAP metadata record ``reader.language_metadata`` (``name.key``, default ``episode.language``), else
+``reader.language``.
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from pipeline import storage
 from pipeline.errors import BadInput, ConfigError
+from pipeline.ingest import timing
 from pipeline.ingest.base import RawEpisode, file_size, inside_root, reader_options
 from pipeline.registry import DatasetSpec
 
@@ -175,7 +180,9 @@ class McapReader:
         action_src = self._joint_matrix(streams[o.action_topic], names, path, rel) if o.action_topic else None
 
         stamps = {t: np.asarray(streams[t].stamps, np.int64) for t in wanted}
-        grid, start, hz_out = self._grid(stamps, next(iter(cam_topics.values()), joint_topic), path, rel)
+        first = next(iter(cam_topics.values()), joint_topic)
+        grid, start, hz_out = self._grid(stamps, first, path, rel)
+        self._check_rates(stamps, grid, hz_out, first, path, rel)
         tol = int(round(o.tolerance_s * 1e9))
         idx = {t: align_previous(st, grid, tol) for t, st in stamps.items()}
 
@@ -206,8 +213,34 @@ class McapReader:
             is_terminal=False,
             frames=frames,
             control_hz=hz_out,
+            rate_source=self._rate_source(first),
             extra=extra,
         )
+
+    def _rate_source(self, first: str) -> str:
+        if self.opts.control_hz == "infer":
+            return f"the rate inferred from '{first}'"
+        return "reader.control_hz" if self.opts.control_hz is not None else ""
+
+    def _check_rates(
+        self, stamps: dict[str, np.ndarray], grid: np.ndarray, hz_out: float | None, first: str, path: str, rel: str
+    ) -> None:
+        """Each stream over the part the grid uses (from the sample at or before its start to its end): no
+        jump in time, and no slower than the grid. Resampling hides both: a grid point inside a dropout
+        takes the last sample before it, and a grid faster than a stream repeats its samples, so the
+        episode would claim a rate its data does not have."""
+        lim = self.spec.timing
+        hz = hz_out or float(self.spec.control_hz)
+        source = self._rate_source(first) or f"the registry's control_hz of '{self.spec.dataset_id}'"
+        for topic, st in stamps.items():
+            a = max(int(np.searchsorted(st, grid[0], side="right")) - 1, 0)
+            b = int(np.searchsorted(st, grid[-1], side="right"))
+            used = st[a:b].astype(np.float64) / 1e9
+            what = f"topic '{topic}' {self.opts.time_source} stamps"
+            timing.check_gaps(used, what, path, lim, rel)
+            rate = timing.measured_rate(used)
+            if rate is not None and lim.tolerance is not None and rate < hz * (1 - lim.tolerance):
+                timing.check_agree(hz, f"the control grid ({source})", rate, f"{what} advance at", path, lim, rel)
 
     def _topics(self, streams: dict[str, _Stream], path: str, rel: str) -> tuple[dict[str, str], str]:
         """(camera -> image topic, joint-state topic): as configured, else the file's only candidates."""

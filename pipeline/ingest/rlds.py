@@ -361,6 +361,7 @@ class RldsReader:
             split=split,
             language=language,
             timestamps=(keep - keep[0]).astype(np.float64) / hz,
+            measured_time=False,  # RLDS steps carry no clock: gaps here are the steps this reader dropped
             states=states,
             actions=actions,
             is_terminal=is_terminal,

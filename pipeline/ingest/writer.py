@@ -1,7 +1,9 @@
 """RawEpisode -> episode-store rows: checks every episode, encodes image streams once, keeps nothing.
 
 Checks that apply to every source live here, so no reader can forget them: finite states/actions,
-equal lengths of timestamps/states/actions/frames, strictly increasing timestamps.
+equal lengths of timestamps/states/actions/frames, strictly increasing timestamps (:func:`check_episode`);
+and a believable timeline (:func:`check_timing`): a plausible rate, no jump in the timestamps, and the
+rate that goes into the row agreeing with the timestamps and, for robots, with the videos' frame rate.
 
 Where an episode's videos end up (``videos[].uri`` of its row):
 
@@ -24,9 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from pipeline import __version__, storage, video
+from pipeline import __version__, faults, storage, video
 from pipeline.errors import BadInput
 from pipeline.fingerprint import stable_id
+from pipeline.ingest import timing
 from pipeline.ingest.base import RawEpisode, VideoRef
 from pipeline.registry import DatasetSpec
 from pipeline.store import EpisodeStore, episode_id_for
@@ -60,6 +63,25 @@ def check_episode(ep: RawEpisode) -> None:
             ep.source_uri,
             ep.source_key,
         )
+
+
+def check_timing(ep: RawEpisode, spec: DatasetSpec, hz: float, fps: float) -> None:
+    """The rate ``hz`` (the row's ``control_hz``, i.e. the embodiment context) and ``fps`` against the
+    dataset's plausible range and against what the episode's own clock says (:mod:`pipeline.ingest.timing`)."""
+    lim, where, key = spec.timing, ep.source_uri, ep.source_key
+    source = ep.rate_source or f"the registry's control_hz of '{spec.dataset_id}'"
+    timing.check_rate(hz, f"the rate ({source})", where, lim, key)
+    if fps != hz:
+        timing.check_rate(fps, "the videos' frame rate", where, lim, key)
+    if ep.measured_time and ep.timestamps is not None:
+        timing.check_gaps(ep.timestamps, "timestamps", where, lim, key)
+        measured = timing.measured_rate(ep.timestamps)
+        if measured is not None:
+            timing.check_agree(hz, source, measured, "its timestamps advance at", where, lim, key)
+    # step i is frame i (docs/store.md): a robot's videos must run at its control rate (human clips are
+    # stepped at their frame rate, so there is nothing to compare)
+    if spec.kind == "robot" and ep.fps:
+        timing.check_agree(hz, source, ep.fps, "its videos' frame rate is", where, lim, key)
 
 
 class EpisodeWriter:
@@ -113,6 +135,7 @@ class EpisodeWriter:
         human_rate = ep.fps if self.spec.kind == "human" else None
         hz = float(ep.control_hz or human_rate or self.spec.control_hz)
         fps = float(ep.fps or hz)
+        check_timing(ep, self.spec, hz, fps)
         ts = ep.timestamps if ep.timestamps is not None else np.arange(n) / hz
         refs = []
         for cam, frames in ep.frames.items():
@@ -176,6 +199,7 @@ class EpisodeWriter:
                         is_terminal=bool(ep.is_terminal and i == n - 1),
                     )
                 )
+        faults.point("ingest.episode")  # the episode's rows and MP4s are done; the unit is not
         return eid
 
     def _placed(self, ref: VideoRef) -> str:

@@ -32,7 +32,7 @@ import ray
 from ray.data import ActorPoolStrategy, DataContext, TaskPoolStrategy
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-from pipeline import quality, storage
+from pipeline import faults, quality, storage
 from pipeline.engine import RunContext, StageResult, UnitFailed, driver_node_id
 from pipeline.errors import ConfigError, VillaxError
 from pipeline.labeling import checkpoint, labelset, manifest
@@ -241,6 +241,7 @@ def execute(cfg: Any, ctx: RunContext, lam: Any, ckpt: checkpoint.LoadedCheckpoi
                 for uid in pc.unique(batch["unit_id"]).to_pylist():
                     buf = buffers[uid]
                     n, ok = buf.add(batch.filter(pc.equal(batch["unit_id"], uid)))
+                    faults.point("label.batch")  # rows buffered, the unit not yet committed
                     stats.rows += ok
                     bar.advance(n, items=n)
                     if buf.complete:

@@ -18,6 +18,7 @@ rerun when complete: returns at once.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 from pipeline import storage
@@ -86,17 +87,45 @@ def data_overrides(settings: TrainConfig, manifest: dict[str, Any], where: str) 
     return out
 
 
+def _storage_failure(exc: BaseException) -> BaseException | None:
+    """The storage failure (a full or read-only disk, an outage) that ended a training run, if one did: Ray
+    Train reports a worker's error as a WorkerGroupError holding it in ``worker_failures``."""
+    for failure in getattr(exc, "worker_failures", {}).values():
+        e, seen = failure, set()
+        while e is not None and id(e) not in seen:
+            if storage.is_infrastructure(e):
+                return e
+            seen.add(id(e))
+            e = e.__cause__ or e.__context__
+    return None
+
+
 def run_training(
-    settings: TrainConfig, *, root: str, mixture: str, out: str, ray_address: str | None = None
+    settings: TrainConfig,
+    *,
+    root: str,
+    mixture: str,
+    out: str,
+    ray_address: str | None = None,
+    guard: Callable[[], None] | None = None,
 ) -> StageResult:
-    """Build the training data, join/start Ray, train (or resume) into ``out``, summarise."""
+    """Build the training data, join/start Ray, train (or resume) into ``out``, summarise.
+
+    ``guard`` (the stage's lease on ``out``, :class:`pipeline.engine.lease.LeaseGuard`) is checked by the
+    training worker before each checkpoint is persisted."""
     settings, data, facts = training_data(root, mixture, settings)
     fs = storage.filesystem(out)[0] if storage.is_remote(out) else None  # the pipeline's S3 settings
     ensure_ray(ray_address)
     t0 = time.monotonic()
     resumed = latest_checkpoint(out, fs)
     start = checkpoint_step(resumed, fs) if resumed else 0
-    final = fit(settings, data, out, fs)
+    try:
+        final = fit(settings, data, out, fs, guard)
+    except Exception as exc:
+        cause = _storage_failure(exc)
+        if cause is None:
+            raise
+        raise storage.StorageError(out, "training", cause) from exc  # one line, not Ray Train's tracebacks
     wall = time.monotonic() - t0
     rows = read_metrics(out, fs)
     clips = max(settings.steps - start, 0) * settings.batch_size * settings.num_workers

@@ -33,7 +33,7 @@ import pyarrow.compute as pc
 
 import pipeline.frames
 import pipeline.video.decode
-from pipeline import __version__, schema, storage
+from pipeline import __version__, faults, schema, storage
 from pipeline.engine import Counts, UnitOutcome, WorkUnit
 from pipeline.errors import BadInput, SchemaError
 from pipeline.fingerprint import bytes_digest, fingerprint
@@ -252,6 +252,7 @@ def write_shard(
                         errors.append(f"{s['dataset_id']}/{s['episode_id']}@{s['t0']}: {videos.named(str(exc))}")
                         continue
                     tw.write(member)
+                    faults.point("mixture.sample")  # a shard half written (to its temporary file)
                     per_dataset[s["dataset_id"]] += 1
                 tw.close()
             sha256 = hw.sha.hexdigest()

@@ -109,6 +109,12 @@ class Thresholds(_Strict):
         0.9, ge=0, le=1, description="drop when a larger fraction of steps is static"
     )
     min_duration_s: float | None = Field(None, ge=0, description="drop shorter episodes")
+    min_transitions: int | None = Field(
+        1,
+        ge=1,
+        description="drop episodes with fewer latent-action transitions (frame t to t+K at the dataset's "
+        "stride K); kept segments need K + this many steps",
+    )
     max_duration_s: float | None = Field(None, gt=0, description="drop longer episodes")
     min_width: int | None = Field(64, ge=1, description="drop narrower videos (native px)")
     min_height: int | None = Field(64, ge=1, description="drop lower videos (native px)")

@@ -107,9 +107,11 @@ def _stats(res: _Reservoir) -> dict[str, np.ndarray] | None:
     return M.robust_stats(rows) if rows is not None else None
 
 
-def build_context(measure_parts: list[str], resolved: Resolved, requires_language: bool) -> tuple[DatasetContext, str]:
+def build_context(
+    measure_parts: list[str], resolved: Resolved, requires_language: bool, stride: int = 1
+) -> tuple[DatasetContext, str]:
     """The dataset context from the measurement parts (in plan order) and its hash (part of every
-    decide unit's fingerprint)."""
+    decide unit's fingerprint); ``stride``: the registry's frame stride K."""
     th = resolved.thresholds
     recs: list[HashRecord] = []
     blurs: list[float] = []
@@ -141,6 +143,7 @@ def build_context(measure_parts: list[str], resolved: Resolved, requires_languag
     ctx = DatasetContext(
         kind=resolved.kind,
         requires_language=requires_language,
+        stride=stride,
         blur_median=float(np.median(blurs)) if blurs else None,
         num_episodes=len(blurs),
         state_stats=st,
@@ -158,6 +161,7 @@ def context_hash(ctx: DatasetContext) -> str:
         dict(
             kind=ctx.kind,
             lang=ctx.requires_language,
+            stride=ctx.stride,
             blur=ctx.blur_median,
             n=ctx.num_episodes,
             st=enc(ctx.state_stats),

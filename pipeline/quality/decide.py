@@ -7,15 +7,16 @@ the thresholds, and returns the quality row and the segments, in three steps:
 1. :func:`pipeline.quality.facts.episode_facts`: the episode's metrics and per-frame masks;
 2. the drop rules (:data:`pipeline.quality.rules.DROP_RULES`, in order): every rule that holds drops
    the episode and adds its reason (``undecodable``, ``nonfinite_lowdim``, ``out_of_range_lowdim``,
-   ``missing_language``, ``too_short``, ``too_long``, ``low_resolution``, ``bad_aspect``, ``duplicate``,
-   ``dark``, ``overexposed``, ``blur``, ``low_contrast``, ``shake``, ``static``);
+   ``missing_language``, ``too_short``, ``too_few_transitions`` (fewer than ``min_transitions`` frame
+   pairs t, t + K at the dataset's stride K), ``too_long``, ``low_resolution``, ``bad_aspect``,
+   ``duplicate``, ``dark``, ``overexposed``, ``blur``, ``low_contrast``, ``shake``, ``static``);
 3. otherwise the frame rules (:data:`pipeline.quality.rules.FRAME_RULES`) remove frames (static runs,
    dark and over-exposed frames, frames missing from the video); what remains is cut at scene cuts
-   (``split_at_cuts``) and pieces shorter than the minimum segment length are discarded. One segment
-   covering the episode: ``keep`` (reason ''). Cuts used: ``split``. Frames removed otherwise: ``trim``.
-   ``reason`` lists what removed frames (``scene_cut``, ``static``, ``dark``, ``overexposed``,
-   ``missing_frames``, ``short_piece``). Nothing left (or less than ``min_kept_fraction``): ``drop``
-   with those reasons.
+   (``split_at_cuts``) and pieces shorter than the minimum segment length (and than K +
+   ``min_transitions`` steps) are discarded. One segment covering the episode: ``keep`` (reason '').
+   Cuts used: ``split``. Frames removed otherwise: ``trim``. ``reason`` lists what removed frames
+   (``scene_cut``, ``static``, ``dark``, ``overexposed``, ``missing_frames``, ``short_piece``). Nothing
+   left (or less than ``min_kept_fraction``): ``drop`` with those reasons.
 
 Segments are ``[start_step, end_step)`` in episode steps (step i = frame i).
 """
@@ -37,7 +38,7 @@ from pipeline.quality.rules import ALL_REASONS, DROP_ORDER, FRAME_RULES, TRIM_OR
 __all__ = ["DECIDE_VERSION", "DatasetContext", "Decision", "decide_episode", "ALL_REASONS", "DROP_ORDER", "TRIM_ORDER"]
 
 # bumped when a rule changes what it decides: part of the decide-pass fingerprint
-DECIDE_VERSION = "1"
+DECIDE_VERSION = "2"
 
 _ROW_METRICS = ("blur", "brightness", "contrast", "shake", "dark_fraction", "overexposed_fraction", "static_fraction")
 
@@ -87,7 +88,7 @@ def _split_at_cuts(pieces: list[tuple[int, int]], cuts: list[int]) -> tuple[list
     return out, used
 
 
-def _cut(f: EpisodeFacts, th: Thresholds) -> _Cut:
+def _cut(f: EpisodeFacts, th: Thresholds, stride: int) -> _Cut:
     """Trim, split, keep or (nothing left) drop an episode that no drop rule removed."""
     n = f.num_steps
     remove, removed = _remove_frames(f, th)
@@ -96,6 +97,8 @@ def _cut(f: EpisodeFacts, th: Thresholds) -> _Cut:
     if th.split_at_cuts and f.cuts:
         pieces, used_cut = _split_at_cuts(pieces, f.cuts)
     min_len = steps_for(th.min_segment_s, f.rate, th.min_segment_steps)
+    if th.min_transitions is not None:  # a piece without a transition labels nothing
+        min_len = max(min_len, stride + th.min_transitions)
     segments = [(a, b) for a, b in pieces if b - a >= min_len]
     short = sum(b - a for a, b in pieces if b - a < min_len)
     if short:
@@ -153,7 +156,7 @@ def decide_episode(
     if drops:
         cut = _Cut("drop", drops, [], {}, 0)
     else:
-        cut = _cut(f, th)
+        cut = _cut(f, th, ctx.stride)
     f.extra["kept_steps"] = cut.kept
     f.extra["reasons"] = cut.reasons
     if cut.removed:

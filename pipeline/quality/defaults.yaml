@@ -38,6 +38,7 @@ defaults:
     duplicate_hamming: 6.0
     duplicate_length_tol: 0.1
     lowdim_nonfinite_max: 0
+    min_transitions: 1            # at the registry's stride K: an episode needs K + 1 steps to label anything
     lowdim_range_k: 10.0
     lowdim_out_of_range_max: 0
     static_diff_max: 1.0

@@ -26,6 +26,7 @@ class DatasetContext:
 
     kind: str
     requires_language: bool
+    stride: int = 1  # the registry's latent-action frame stride K
     blur_median: float | None = None
     num_episodes: int = 0
     state_stats: dict[str, np.ndarray] | None = None
@@ -38,6 +39,7 @@ class EpisodeFacts:
     """One episode's metrics and per-frame masks (see the module docstring)."""
 
     num_steps: int
+    transitions: int  # (t, t + K) frame pairs the episode holds at the dataset's stride
     rate: float
     duration_s: float | None
     width: int | None
@@ -207,6 +209,7 @@ def episode_facts(
         extra["cuts"] = [int(c) for c in cuts[:200]]
     return EpisodeFacts(
         num_steps=n,
+        transitions=max(0, n - ctx.stride),
         rate=rate,
         duration_s=n / rate if rate else None,
         width=scan.get("width") or None,

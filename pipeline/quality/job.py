@@ -74,7 +74,8 @@ def plan_dataset(root: str, spec: DatasetSpec, qcfg: QualityConfig, per_unit: in
     ledger = store.ledger(ds)
     markers = ledger.markers({unit_id_for(u.ingest_unit) for u in units})
     steps = {m["key"]: ledger.files("steps", {uid: m}) for uid, m in markers.items()}
-    return QualityPlan(ds, spec, res, table, units, steps, dataset_fingerprint(res, spec.requires_language, units))
+    fp = dataset_fingerprint(res, spec.requires_language, units, spec.frame_stride)
+    return QualityPlan(ds, spec, res, table, units, steps, fp)
 
 
 def local_source(root: str, episodes: pa.Table) -> str | None:
@@ -137,7 +138,10 @@ def decide(
     ds = plan.dataset_id
     mledger = results.measure_ledger(root, ds)
     ctx, chash = build_context(
-        _in_order(mledger, measured, plan.units, "measure"), plan.res, plan.spec.requires_language
+        _in_order(mledger, measured, plan.units, "measure"),
+        plan.res,
+        plan.spec.requires_language,
+        plan.spec.frame_stride,
     )
     units = []
     for u in plan.units:

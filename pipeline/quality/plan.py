@@ -119,6 +119,6 @@ def decide_fingerprint(res: Resolved, context_hash: str, unit: QualityUnit, meas
     return fingerprint("quality.decide", settings_fingerprint(res), context_hash, unit.content, measured)
 
 
-def dataset_fingerprint(res: Resolved, requires_language: bool, units: list[QualityUnit]) -> str:
+def dataset_fingerprint(res: Resolved, requires_language: bool, units: list[QualityUnit], stride: int = 1) -> str:
     """The whole dataset's result (``_done.json``): a matching record skips the dataset."""
-    return fingerprint(settings_fingerprint(res), requires_language, [(u.id, u.content) for u in units])
+    return fingerprint(settings_fingerprint(res), requires_language, stride, [(u.id, u.content) for u in units])

@@ -110,6 +110,7 @@ DROP_RULES: tuple[Rule, ...] = (
     above("out_of_range_lowdim", "out_of_range_count", "lowdim_out_of_range_max"),
     Rule("missing_language", "language", ("require_language",), _missing_language),
     below("too_short", "duration_s", "min_duration_s"),
+    below("too_few_transitions", "transitions", "min_transitions"),
     above("too_long", "duration_s", "max_duration_s"),
     Rule("low_resolution", "width", ("min_width", "min_height"), _low_resolution),
     Rule("bad_aspect", "width", ("aspect_min", "aspect_max"), _bad_aspect),

@@ -25,8 +25,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from pipeline import faults, schema, storage, video
 from pipeline import frames as F
-from pipeline import schema, storage, video
 from pipeline.engine import Counts, UnitOutcome, WorkUnit
 from pipeline.errors import BadInput, SchemaError
 from pipeline.fingerprint import bytes_digest
@@ -153,6 +153,7 @@ def measure_episode(ep: dict[str, Any], analysis: Analysis, lowdim: LowDim = (No
     """The pass-1 record of one episode (a row of the measurement table).
 
     A decode failure is recorded in ``error``; a storage failure raises (it says nothing about the data)."""
+    faults.point("quality.episode")  # the measure pass is part-way through a unit
     rec: dict[str, Any] = dict(
         episode_id=ep["episode_id"],
         num_steps=int(ep["num_steps"]),

@@ -10,6 +10,7 @@ from pydantic import Field
 
 from pipeline.engine import RunContext, StageResult
 from pipeline.ingest.job import run_ingest
+from pipeline.layout import StoreLayout
 from pipeline.stages.base import Stage, StageConfig, register
 
 
@@ -28,14 +29,19 @@ class IngestStage(Stage):
     name = "ingest"
     Config = IngestConfig
 
+    def leases(self, config: IngestConfig) -> list[str]:
+        return [StoreLayout(config.root).dataset_lease(config.dataset)]
+
     def run(self, config: IngestConfig, ctx: RunContext) -> StageResult:
-        return run_ingest(
-            ctx.registry().get(config.dataset),
-            config.source,
-            config.root,
-            ctx,
-            fmt=config.format,
-            crf=config.crf,
-            preset=config.preset,
-            max_units=config.max_units,
-        )
+        dataset = ctx.registry().get(config.dataset)  # an unknown dataset: refused before any lease
+        with self.leased(config):
+            return run_ingest(
+                dataset,
+                config.source,
+                config.root,
+                ctx,
+                fmt=config.format,
+                crf=config.crf,
+                preset=config.preset,
+                max_units=config.max_units,
+            )

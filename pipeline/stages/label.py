@@ -17,6 +17,7 @@ from typing import Literal
 from pydantic import Field
 
 from pipeline.engine import RunContext, StageResult
+from pipeline.layout import StoreLayout
 from pipeline.stages.base import Stage, StageConfig, register
 
 
@@ -74,10 +75,14 @@ class LabelStage(Stage):
     name = "label"
     Config = LabelConfig
 
-    def run(self, config: LabelConfig, ctx: RunContext) -> StageResult:
-        # Imported here, not at the top: the job loads torch, the model and Ray Data (~3 s measured), which
-        # every `villax` command (--help included) would pay, since importing pipeline.stages registers
-        # this stage.
-        from pipeline.labeling.job import run_label
+    def leases(self, config: LabelConfig) -> list[str]:
+        return [StoreLayout(config.root).label_lease(config.label_set)]
 
-        return run_label(config, ctx)
+    def run(self, config: LabelConfig, ctx: RunContext) -> StageResult:
+        with self.leased(config):  # first: a run refused for a held label set is refused at once
+            # Imported here, not at the top: the job loads torch, the model and Ray Data (~3 s measured), which
+            # every `villax` command (--help included) would pay, since importing pipeline.stages registers
+            # this stage.
+            from pipeline.labeling.job import run_label
+
+            return run_label(config, ctx)

@@ -17,6 +17,7 @@ from __future__ import annotations
 from pydantic import Field
 
 from pipeline.engine import RunContext, StageResult
+from pipeline.layout import lam_lease
 from pipeline.stages.base import Stage, StageConfig, register
 from villax_models.lam.train_config import TrainConfig
 
@@ -38,16 +39,21 @@ class LamTrainStage(Stage):
     name = "lam_train"
     Config = LamTrainConfig
 
-    def run(self, config: LamTrainConfig, ctx: RunContext) -> StageResult:
-        # Imported here: the training job imports torch and Ray Train, which cost ~1.6 s and ~180 MB
-        # (measured) in every process that imports the stage registry (`villax --help` included), most of
-        # which never train.
-        from pipeline.lam.job import run_training
+    def leases(self, config: LamTrainConfig) -> list[str]:
+        return [lam_lease(config.out)]
 
-        return run_training(
-            config.train_settings(),
-            root=config.root,
-            mixture=config.mixture,
-            out=config.out,
-            ray_address=ctx.ray_address,
-        )
+    def run(self, config: LamTrainConfig, ctx: RunContext) -> StageResult:
+        with self.leased(config) as (held,):  # first: a run refused for a held folder is refused at once
+            # Imported here: the training job imports torch and Ray Train, which cost ~1.6 s and ~180 MB
+            # (measured) in every process that imports the stage registry (`villax --help` included), most of
+            # which never train.
+            from pipeline.lam.job import run_training
+
+            return run_training(
+                config.train_settings(),
+                root=config.root,
+                mixture=config.mixture,
+                out=config.out,
+                ray_address=ctx.ray_address,
+                guard=held.guard(),  # checked before each checkpoint is persisted, on the training workers
+            )

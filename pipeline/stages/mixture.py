@@ -23,7 +23,7 @@ from pydantic import Field, model_validator
 from pipeline.engine import RunContext, StageResult
 from pipeline.errors import ConfigError
 from pipeline.fingerprint import bytes_digest
-from pipeline.mixture.build import build_mixture
+from pipeline.mixture.build import build_mixture, mixture_layout
 from pipeline.mixture.spec import load_spec, resolve_path
 from pipeline.stages.base import Stage, StageConfig, register
 
@@ -59,19 +59,23 @@ class MixtureStage(Stage):
     name = "mixture"
     Config = MixtureConfig
 
+    def leases(self, config: MixtureConfig) -> list[str]:
+        return [mixture_layout(load_spec(config.spec), config.root, config.out).lease]
+
     def run(self, config: MixtureConfig, ctx: RunContext) -> StageResult:
         registry = ctx.registry()
         spec = load_spec(config.spec, registry)
-        rep = build_mixture(
-            spec,
-            registry,
-            config.root,
-            config.out,
-            strict=config.strict,
-            force=config.force,
-            quiet=ctx.quiet,
-            executors=lambda cpus: ctx.tasks(num_cpus=cpus, local_source=config.root),
-        )
+        with self.leased(config):
+            rep = build_mixture(
+                spec,
+                registry,
+                config.root,
+                config.out,
+                strict=config.strict,
+                force=config.force,
+                quiet=ctx.quiet,
+                executors=lambda cpus: ctx.tasks(num_cpus=cpus, local_source=config.root),
+            )
         d = rep.details
         c = d["counts"]  # reconciled by the engine: drawn = written + dropped
         return StageResult(

@@ -25,9 +25,11 @@ from pydantic import Field
 
 from pipeline.engine import RunContext, StageResult
 from pipeline.engine.executors import Executor
+from pipeline.layout import StoreLayout
 from pipeline.quality.config import load_config
 from pipeline.quality.job import run_quality
 from pipeline.stages.base import Stage, StageConfig, register
+from pipeline.store import EpisodeStore
 
 
 class QualityStageConfig(StageConfig):
@@ -56,7 +58,17 @@ class QualityStage(Stage):
     name = "quality"
     Config = QualityStageConfig
 
+    def leases(self, config: QualityStageConfig) -> list[str]:
+        # The datasets it will score (one not in the store is refused by run_quality, with its reason).
+        present = EpisodeStore(config.root).datasets()
+        wanted = present if config.datasets is None else [d for d in config.datasets if d in present]
+        return [StoreLayout(config.root).quality_lease(d) for d in wanted]
+
     def run(self, config: QualityStageConfig, ctx: RunContext) -> StageResult:
+        with self.leased(config):
+            return self._run(config, ctx)
+
+    def _run(self, config: QualityStageConfig, ctx: RunContext) -> StageResult:
         def executor_for(local_source: str | None) -> Executor:
             return ctx.tasks(
                 config.num_cpus, local_source=local_source, max_in_flight=config.max_in_flight, in_process=config.local

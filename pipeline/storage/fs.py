@@ -28,6 +28,7 @@ from typing import Any, TypeVar
 import pyarrow as pa
 import pyarrow.fs as pafs
 
+from pipeline import faults
 from pipeline.storage.errors import StorageError, is_infrastructure
 
 log = logging.getLogger(__name__)
@@ -49,6 +50,7 @@ def call(op: str, uri: str, fn: Callable[[], T]) -> T:
     attempts, wait = _retry_settings()
     for attempt in range(1, attempts + 1):
         try:
+            faults.point(f"storage.{op}")  # a fault plan's ENOSPC / EIO arrives here, as the OS's would
             return fn()
         except StorageError:
             raise
@@ -295,9 +297,16 @@ def atomic_output(uri: str) -> Iterator[tuple[pafs.FileSystem, str]]:
 @contextlib.contextmanager
 def atomic_local_path(uri: str) -> Iterator[str]:
     """For writers that need a real local file (MP4 encoders, tar writers): a local path to write,
-    published to ``uri`` when the block completes (see :func:`atomic_output`)."""
+    published to ``uri`` when the block completes (see :func:`atomic_output`). A full or read-only disk
+    under the writer (an OSError :func:`is_infrastructure` accepts) is a StorageError naming ``uri``: a
+    plain write error names no file."""
     with atomic_output(uri) as (_, path):
-        yield path
+        try:
+            yield path
+        except OSError as exc:
+            if not is_infrastructure(exc):
+                raise
+            raise StorageError(uri, "write", exc) from exc
 
 
 def write_with(uri: str, writer: Callable[[pafs.FileSystem, str], None]) -> None:

@@ -1,7 +1,7 @@
 """The project's one video module: probe, decode (decord / PyAV) and encode (PyAV + libx264).
 
     from pipeline import video
-    info = video.probe("clip.mp4")                       # VideoInfo(fps, num_frames, width, height, duration_s, codec)
+    info = video.probe("clip.mp4")    # VideoInfo(fps, num_frames, width, height, duration_s, codec, declared_s)
     out = video.read_frames("clip.mp4", [0, 8, 16], start_s=2.0, end_s=4.0, size=(96, 128))
     for i, frame in video.iter_frames("clip.mp4", every=5): ...
     video.encode_mp4(frames, "episode.mp4", fps=10)      # EncodeInfo

@@ -103,9 +103,11 @@ def encode_mp4(
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and storage.is_infrastructure(exc):  # PyAV's names no file
+            raise storage.StorageError(path, "write", exc) from exc
         raise
     return EncodeInfo(**{**info.__dict__, "path": path})
 
@@ -131,6 +133,13 @@ def _encode(
         opts = {"g": str(g), "bf": "0"}
         if codec in ("libx264", "libx265"):
             opts.update(crf=str(int(crf)), preset=preset)
+        # One encoder thread: x264's output depends on its thread count (which defaults to the machine's
+        # core count), so the same frames would give different bytes on different nodes, and a unit redone
+        # after a kill could differ from the first try. Units run in parallel instead (docs/reliability.md).
+        if codec == "libx264":
+            opts["threads"] = "1"
+        elif codec == "libx265":
+            opts["x265-params"] = "pools=none:frame-threads=1"
         stream.options = opts
         tb = Fraction(1) / rate
         n = 0

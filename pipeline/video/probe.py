@@ -32,6 +32,9 @@ class VideoInfo:
     height: int
     duration_s: float  # last frame's time + one frame interval when the tail was decoded, else declared
     codec: str  # FFmpeg decoder name: h264, hevc, vp9, av1, mpeg4, ...
+    # the video stream's own header duration (the container's when it holds nothing else), 0.0 when the
+    # header gives none: kept apart from duration_s so a header that lies can be compared with the frames
+    declared_s: float = 0.0
 
 
 def check_file(uri: str) -> None:
@@ -229,6 +232,13 @@ def _probe(uri: str, path: str, v: Version, container, stream, check_tail: bool)
     num_frames = int(stream.frames) if stream.frames else len(times_of(v, path))
     if num_frames == 0:
         raise bad("no frames")
+    own = stream.duration * tb if stream.duration else (declared if len(container.streams) == 1 else 0.0)
     return VideoInfo(
-        fps=fps, num_frames=num_frames, width=width, height=height, duration_s=float(duration), codec=str(ctx.name)
+        fps=fps,
+        num_frames=num_frames,
+        width=width,
+        height=height,
+        duration_s=float(duration),
+        codec=str(ctx.name),
+        declared_s=float(own),
     )

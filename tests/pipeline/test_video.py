@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import subprocess
+import sys
 import tracemalloc
 
 import av
@@ -81,6 +83,25 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path, store_mp4):
     with pytest.raises(RuntimeError):
         video.encode_mp4(dies(), str(target), fps=10)
     assert target.read_bytes() == before and os.listdir(target.parent) == ["ep.mp4"]
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 cores to compare with 1")
+def test_encoded_bytes_do_not_depend_on_the_machines_cores(tmp_path):
+    """A unit redone on another node (or after a kill, under other load) must write the same MP4 bytes."""
+    code = (
+        "import os, sys, numpy as np\n"
+        "if sys.argv[2] == '1': os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})\n"
+        "from pipeline.video import encode_mp4\n"
+        "rng = np.random.default_rng(0)\n"
+        "f = np.cumsum(rng.integers(0, 255, (40, 128, 128, 3), dtype=np.uint8), axis=0, dtype=np.uint8)\n"
+        "encode_mp4(f, sys.argv[1], fps=10)\n"
+    )
+    outs = {}
+    for cores in ("1", "all"):
+        out = tmp_path / f"{cores}.mp4"
+        subprocess.run([sys.executable, "-c", code, str(out), cores], check=True)
+        outs[cores] = out.read_bytes()
+    assert outs["1"] == outs["all"]
 
 
 def test_decord_and_pyav_give_the_same_frames(x264):

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from pydantic import ValidationError
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
 from .config import LamConfig
 
@@ -171,6 +171,18 @@ def load_pretrained(build: Callable[[LamConfig], torch.nn.Module], path: str | o
     return model.eval()
 
 
+def write_file(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path``; an OSError (a full or read-only disk) names the file. (A plain write error
+    names none, and torch.save / safetensors report a full disk without an errno: serialise in memory first.)"""
+    try:
+        with open(path, "wb") as f:
+            f.write(data)
+    except OSError as exc:
+        if exc.filename:
+            raise
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+
+
 def _atomic_write(final: Path, write: Callable[[Path], None]) -> None:
     tmp = final.with_name(f".{final.name}.{uuid.uuid4().hex[:8]}.tmp")
     try:
@@ -189,9 +201,9 @@ def save_pretrained(
     state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
     official = {k: v for k, v in state.items() if not is_extension_key(k)}
     extensions = {k: v for k, v in state.items() if is_extension_key(k)}
-    _atomic_write(out / WEIGHTS_FILE, lambda p: save_file(official, str(p)))
+    _atomic_write(out / WEIGHTS_FILE, lambda p: write_file(p, save(official)))
     if extensions:
-        _atomic_write(out / EXTENSIONS_FILE, lambda p: save_file(extensions, str(p)))
+        _atomic_write(out / EXTENSIONS_FILE, lambda p: write_file(p, save(extensions)))
     else:
         (out / EXTENSIONS_FILE).unlink(missing_ok=True)  # a stale one would not match this model
     meta = {
@@ -201,5 +213,5 @@ def save_pretrained(
         "config": cfg.model_copy(update={"use_proprio_fdm": bool(extensions)}).model_dump(mode="json"),
     }
     # The config goes last: a reader that sees the new config also sees the new weights.
-    _atomic_write(out / CONFIG_FILE, lambda p: p.write_text(json.dumps(meta, indent=4) + "\n"))
+    _atomic_write(out / CONFIG_FILE, lambda p: write_file(p, (json.dumps(meta, indent=4) + "\n").encode()))
     return out

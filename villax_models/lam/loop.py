@@ -10,8 +10,10 @@ same steps as an uninterrupted one (see ``train.py``).
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import shutil
 import tempfile
 import time
 import warnings
@@ -22,6 +24,7 @@ import torch
 import torch.distributed as dist
 from safetensors.torch import save_file
 
+from .checkpoint import write_file
 from .config import LamConfig
 from .data import BatchLoader, Normaliser, TrainData, step_generator
 from .model import LatentActionModel
@@ -303,28 +306,33 @@ def _save(
         logs.flush()
         # Inside a local run folder (renamed into place), else a local temporary folder to upload.
         ckpt_dir = tempfile.mkdtemp(prefix=f".{step_dir_name(n)}.", dir=folder.path if folder.local else None)
-        st.model.save_pretrained(ckpt_dir, description=f"villax-pipeline LAM, step {n}")
-        torch.save(
-            {
-                "step": torch.tensor(n),
-                "optimizer": st.opt.state_dict(),
-                "usage": saved_usage.cpu() if st.usage is not None else torch.zeros(0),
-                "recent": st.recent.cpu() if st.recent is not None else torch.zeros(0),
-            },
-            os.path.join(ckpt_dir, STATE_FILE),
-        )
-        _write_json(os.path.join(ckpt_dir, CONFIG_FILE), config_record(cfg, data, folder), indent=1, sort_keys=True)
-        _write_json(os.path.join(ckpt_dir, NORMALISATION_FILE), data.stats, indent=1, sort_keys=True)
-        files = {name: os.path.getsize(os.path.join(ckpt_dir, name)) for name in sorted(os.listdir(ckpt_dir))}
-        _write_json(os.path.join(ckpt_dir, MANIFEST_FILE), {"step": n, "files": files}, indent=1)
+        try:
+            st.model.save_pretrained(ckpt_dir, description=f"villax-pipeline LAM, step {n}")
+            state = io.BytesIO()  # in memory first: torch.save reports a full disk without errno or file name
+            torch.save(
+                {
+                    "step": torch.tensor(n),
+                    "optimizer": st.opt.state_dict(),
+                    "usage": saved_usage.cpu() if st.usage is not None else torch.zeros(0),
+                    "recent": st.recent.cpu() if st.recent is not None else torch.zeros(0),
+                },
+                state,
+            )
+            write_file(os.path.join(ckpt_dir, STATE_FILE), state.getvalue())
+            _write_json(os.path.join(ckpt_dir, CONFIG_FILE), config_record(cfg, data, folder), indent=1, sort_keys=True)
+            _write_json(os.path.join(ckpt_dir, NORMALISATION_FILE), data.stats, indent=1, sort_keys=True)
+            files = {name: os.path.getsize(os.path.join(ckpt_dir, name)) for name in sorted(os.listdir(ckpt_dir))}
+            _write_json(os.path.join(ckpt_dir, MANIFEST_FILE), {"step": n, "files": files}, indent=1)
+        except BaseException:
+            shutil.rmtree(ckpt_dir, ignore_errors=True)  # a half-written folder would hold a full disk's space
+            raise
     session.report(dict(row), ckpt_dir, step_dir_name(n))
     if logs:
         logs.upload()
 
 
 def _write_json(path: str, obj: Any, **kw: Any) -> None:
-    with open(path, "w") as f:
-        json.dump(obj, f, **kw)
+    write_file(path, json.dumps(obj, **kw).encode())
 
 
 def _fault(cfg: TrainConfig, folder: RunFolder, st: _State, session: Session, n: int) -> None:

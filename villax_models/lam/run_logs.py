@@ -45,8 +45,11 @@ class RunLogs:
         )
 
     def write(self, row: dict[str, Any]) -> None:
-        with open(self.metrics_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
+        try:
+            with open(self.metrics_path, "a") as f:
+                f.write(json.dumps(row) + "\n")
+        except OSError as exc:  # a full disk: name the file (a plain write error names none)
+            raise OSError(exc.errno, exc.strerror or str(exc), exc.filename or self.metrics_path) from exc
         for k, v in row.items():
             if k != "step":
                 self.writer.add_scalar(f"train/{k}", v, row["step"])

@@ -1,6 +1,7 @@
 """Where the training loop runs: in this process (:class:`LocalSession`) or as a Ray Train worker
 (:class:`RaySession`). A session says which rank this is, on which device, where to resume from, and
-how a finished checkpoint folder is persisted."""
+how a finished checkpoint folder is persisted. A session's ``guard`` (a callable that raises when the run may
+no longer write its folder, e.g. it lost its lease) is called before every checkpoint is persisted."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import contextlib
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import ray.train
@@ -35,8 +36,8 @@ class LocalSession:
 
     rank, world = 0, 1
 
-    def __init__(self, folder: RunFolder):
-        self.folder = folder
+    def __init__(self, folder: RunFolder, guard: Callable[[], None] | None = None):
+        self.folder, self.guard = folder, guard
 
     def device(self) -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -50,6 +51,8 @@ class LocalSession:
     def report(self, metrics: dict[str, Any], ckpt_dir: str | None, name: str) -> None:
         if ckpt_dir is None:
             return
+        if self.guard is not None:
+            self.guard()
         if self.folder.local:
             target = self.folder.join(name)
             shutil.rmtree(target, ignore_errors=True)
@@ -63,9 +66,9 @@ class LocalSession:
 class RaySession:
     """A Ray Train worker: Ray persists checkpoints into its run folder (the same folder)."""
 
-    def __init__(self, folder: RunFolder):
+    def __init__(self, folder: RunFolder, guard: Callable[[], None] | None = None):
         ctx = ray.train.get_context()
-        self.folder = folder
+        self.folder, self.guard = folder, guard
         self.rank, self.world = ctx.get_world_rank(), ctx.get_world_size()
 
     def device(self) -> torch.device:
@@ -82,7 +85,11 @@ class RaySession:
 
     def report(self, metrics: dict[str, Any], ckpt_dir: str | None, name: str) -> None:
         # Every rank calls report (a barrier); only rank 0 hands over a folder.
+        if ckpt_dir and self.guard is not None:
+            self.guard()
         ckpt = ray.train.Checkpoint.from_directory(ckpt_dir) if ckpt_dir else None
-        ray.train.report(metrics, checkpoint=ckpt, checkpoint_dir_name=name)
-        if ckpt_dir:
-            shutil.rmtree(ckpt_dir, ignore_errors=True)
+        try:
+            ray.train.report(metrics, checkpoint=ckpt, checkpoint_dir_name=name)
+        finally:  # also when Ray could not copy it (a full disk): the temporary copy would hold the space
+            if ckpt_dir:
+                shutil.rmtree(ckpt_dir, ignore_errors=True)

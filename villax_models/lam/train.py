@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import posixpath
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,8 +69,16 @@ from .sessions import LocalSession, RaySession
 from .train_config import TrainConfig, lr_at
 
 
-def train_local(cfg: TrainConfig, data: TrainData, out: str, filesystem: pafs.FileSystem | None = None) -> str:
-    """Train (or resume) in this process, one worker, no Ray; returns the URI of ``out/final``."""
+def train_local(
+    cfg: TrainConfig,
+    data: TrainData,
+    out: str,
+    filesystem: pafs.FileSystem | None = None,
+    guard: Callable[[], None] | None = None,
+) -> str:
+    """Train (or resume) in this process, one worker, no Ray; returns the URI of ``out/final``.
+
+    ``guard``: called before each checkpoint is persisted; raises to stop the run (sessions.py)."""
     if cfg.num_workers != 1:
         raise ValueError("train_local runs one worker; use fit() for num_workers > 1")
     folder = RunFolder.at(out, filesystem)
@@ -77,14 +86,22 @@ def train_local(cfg: TrainConfig, data: TrainData, out: str, filesystem: pafs.Fi
     if done:
         return done
     folder.makedirs()
-    last = run_loop(cfg, data, folder, LocalSession(folder))
+    last = run_loop(cfg, data, folder, LocalSession(folder, guard))
     if last is None:
         raise RuntimeError(f"{folder.uri}: no checkpoint was written")
     return finalise(folder, last)
 
 
-def fit(cfg: TrainConfig, data: TrainData, out: str, filesystem: pafs.FileSystem | None = None) -> str:
+def fit(
+    cfg: TrainConfig,
+    data: TrainData,
+    out: str,
+    filesystem: pafs.FileSystem | None = None,
+    guard: Callable[[], None] | None = None,
+) -> str:
     """Train (or resume) with Ray Train TorchTrainer; returns the URI of ``out/final``.
+
+    ``guard`` (picklable): called on rank 0 before each checkpoint is persisted; raises to stop the run.
 
     Joins the running Ray (starting a local one if none). Each worker takes 1 CPU (and 1 GPU when
     ``use_gpu``); DDP over gloo on CPU, nccl on GPU. On a cluster of several machines ``out`` must be
@@ -102,7 +119,7 @@ def fit(cfg: TrainConfig, data: TrainData, out: str, filesystem: pafs.FileSystem
     folder.makedirs()
     trainer = TorchTrainer(
         train_loop,
-        train_loop_config={"config": cfg.model_dump(), "data": data, "folder": folder},
+        train_loop_config={"config": cfg.model_dump(), "data": data, "folder": folder, "guard": guard},
         scaling_config=ScalingConfig(num_workers=cfg.num_workers, use_gpu=use_gpu),
         run_config=RunConfig(
             storage_path=posixpath.dirname(folder.path),
@@ -126,7 +143,7 @@ def fit(cfg: TrainConfig, data: TrainData, out: str, filesystem: pafs.FileSystem
 
 def train_loop(args: dict[str, Any]) -> None:
     """Ray Train entry point (runs on every worker)."""
-    run_loop(TrainConfig(**args["config"]), args["data"], args["folder"], RaySession(args["folder"]))
+    run_loop(TrainConfig(**args["config"]), args["data"], args["folder"], RaySession(args["folder"], args.get("guard")))
 
 
 def _completed(cfg: TrainConfig, data: TrainData, folder: RunFolder) -> str | None:

@@ -30,6 +30,7 @@ from pipeline.ingest.base import RawEpisode
 from pipeline.ingest.rlds import RldsReader
 from pipeline.ingest.rlds_standardize import decode_zlib_float32
 from pipeline.ingest.tfrecord import _crc_reg_py, crc32c, masked_crc32c
+from pipeline.ingest.writer import check_timing
 from pipeline.registry import DatasetSpec, load_registry
 
 REAL_BRIDGE = Path(__file__).resolve().parents[3].parent / "shared/data/rlds/bridge_dataset/1.0.0"
@@ -420,6 +421,29 @@ def test_nan_state_and_length_mismatch(fixtures, registry, tmp_path):
     assert [getattr(i, "reason", "ok") for i in items] == ["non_finite", "ok", "length_mismatch", "ok"]
     assert "step 1" in items[0].message and items[0].episode == f"train/{Path(shard).name}#0"
     assert "wrist_image" in items[2].message
+
+
+def test_dropped_idle_steps_are_no_time_jump(registry, tmp_path):
+    """RLDS steps carry no clock (step time = index / control_hz): the holes drop_zero_action_steps leaves
+    are this reader's own doing, so the store writer's jump check must not quarantine them."""
+    spec = registry.get("droid")
+    vdir = write_rlds("droid", tmp_path, 1, 16, image_size=SIZE, seed=7)
+    (shard,) = RldsReader(spec).list_units(str(vdir))
+
+    def idle(ex):  # steps 3..9 stand still (velocity 0): dropped, as OpenVLA drops DROID's idle frames
+        v = ex.features.feature["steps/action_dict/cartesian_velocity"].float_list.value
+        for i in range(3 * 6, 10 * 6):
+            v[i] = 0.0
+
+    _rewrite_record(shard, 0, idle)
+    (ep,) = list(RldsReader(spec).read_unit(shard))
+    assert np.diff(ep.timestamps).max() * spec.control_hz == pytest.approx(8.0)  # step 2 -> step 10
+    assert 8.0 > spec.timing.max_gap_periods
+    check_timing(ep, spec, spec.control_hz, spec.control_hz)  # accepted: no clock to have jumped
+    ep.measured_time = True  # the same times read from a source's clock are a jump
+    with pytest.raises(BadInput) as exc:
+        check_timing(ep, spec, spec.control_hz, spec.control_hz)
+    assert exc.value.reason == "time_gap" and str(shard) in exc.value.message
 
 
 def test_missing_camera_key_fails_the_unit(fixtures, registry):

@@ -99,6 +99,21 @@ def test_static_run_with_zero_action_is_trimmed_exactly():
     assert d.removed == {"static": 12}
 
 
+def test_pieces_too_short_for_one_transition_are_discarded():
+    scan = _scan()
+    scan["frames"]["diff"][9:20] = 0.0  # frames 8..19 identical, actions zero: trimmed, [0, 8) and [20, 40) left
+    scan["frames"]["changed_px"][9:20] = 0.0
+    a = _actions()
+    a[8:20, :6] = 0.0
+    d = decide_episode(_ep(), scan, _ctx(), _th(), actions=a)
+    assert [(s["start_step"], s["end_step"]) for s in d.segments] == [(0, 8), (20, 40)]
+    d = decide_episode(_ep(), scan, _ctx(stride=10), _th(), actions=a)  # [0, 8) holds no t -> t + 10 pair
+    assert [(s["start_step"], s["end_step"]) for s in d.segments] == [(20, 40)]
+    assert d.row["reason"] == "static,short_piece" and d.removed == {"static": 12, "short_piece": 8}
+    d = decide_episode(_ep(n=10), _scan(n=10), _ctx(stride=10), _th(), actions=_actions(10))
+    assert d.row["decision"] == "drop" and d.row["reason"] == "too_few_transitions"
+
+
 def test_frozen_frames_with_moving_actions_are_not_static_for_robots():
     scan = _scan()
     scan["frames"]["diff"][16:27] = 0.0
@@ -213,6 +228,7 @@ def test_rules_name_a_metric_a_threshold_and_a_reason():
             "out_of_range_lowdim",
             "missing_language",
             "too_short",
+            "too_few_transitions",
             "too_long",
             "low_resolution",
             "bad_aspect",

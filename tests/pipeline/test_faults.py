@@ -1,0 +1,70 @@
+"""Failpoints: off by default, counted across processes, and their faults are the real ones."""
+
+from __future__ import annotations
+
+import errno
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from pipeline import faults, storage
+
+
+def test_no_plan_is_a_no_op(monkeypatch):
+    monkeypatch.delenv("VILLAX_FAULTS", raising=False)
+    for _ in range(3):
+        faults.point("anything")
+
+
+def test_nth_hit_and_onwards(monkeypatch, tmp_path):
+    monkeypatch.setenv("VILLAX_FAULT_STATE", str(tmp_path / "state"))
+    monkeypatch.setenv("VILLAX_FAULTS", "a@2=enospc;b@2+=eio")
+    faults.point("a")
+    with pytest.raises(OSError) as e:
+        faults.point("a")
+    assert e.value.errno == errno.ENOSPC and "failpoint 'a', hit 2" in str(e.value)
+    faults.point("a")  # only the 2nd
+    faults.point("b")
+    for _ in range(3):
+        with pytest.raises(OSError) as e:
+            faults.point("b")
+        assert e.value.errno == errno.EIO
+
+
+@pytest.mark.parametrize("spec", ["a=explode", "a@x=kill", "@2=kill", "a@2"])
+def test_malformed_plan_is_refused(monkeypatch, tmp_path, spec):
+    monkeypatch.setenv("VILLAX_FAULT_STATE", str(tmp_path))
+    monkeypatch.setenv("VILLAX_FAULTS", spec)
+    with pytest.raises(ValueError, match="VILLAX_FAULTS"):
+        faults.point("a")
+
+
+def test_kill_counts_across_processes_and_ends_the_process_group(tmp_path):
+    env = {"VILLAX_FAULT_STATE": str(tmp_path / "s"), "VILLAX_FAULTS": "p@3=kill", "PATH": "/usr/bin:/bin"}
+    code = "from pipeline import faults; faults.point('p'); print('survived', flush=True)"
+    outs = [
+        subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, start_new_session=True)
+        for _ in range(4)
+    ]
+    assert [o.returncode for o in outs] == [0, 0, -signal.SIGKILL, 0]
+    assert outs[2].stdout == "" and outs[3].stdout == "survived\n"
+
+
+def test_injected_disk_full_is_a_storage_error_after_retries(monkeypatch, tmp_path):
+    monkeypatch.setenv("VILLAX_FAULT_STATE", str(tmp_path / "state"))
+    monkeypatch.setenv("VILLAX_FAULTS", "storage.write@1+=enospc")
+    monkeypatch.setenv("VILLAX_STORAGE_RETRIES", "2")
+    monkeypatch.setenv("VILLAX_STORAGE_BACKOFF_S", "0.01")
+    target = tmp_path / "root" / "x.json"
+    with pytest.raises(storage.StorageError, match="after 2 attempts.*No space left"):
+        storage.write_text(str(target), "{}")
+    assert not target.exists() and not list((tmp_path / "root").glob(".*tmp*"))
+
+
+def test_trace_lists_every_point_reached(monkeypatch, tmp_path):
+    monkeypatch.delenv("VILLAX_FAULTS", raising=False)
+    monkeypatch.setenv("VILLAX_FAULT_TRACE", str(tmp_path / "trace"))
+    storage.write_text(str(tmp_path / "a.json"), "{}")
+    assert "storage.write" in (tmp_path / "trace").read_text().split()
