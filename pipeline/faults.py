@@ -50,20 +50,40 @@ def _plan(spec: str) -> Plan:
     return plan
 
 
-def _count(name: str) -> int:
-    """This hit's number (1-based) across every process of the run: one byte appended per hit, so a kill
-    at any instant leaves a count that is right or one short, never reset."""
+def _state_dir() -> str:
     state = os.environ.get("VILLAX_FAULT_STATE")
     if not state:
         raise ValueError("VILLAX_FAULTS is set but VILLAX_FAULT_STATE (a directory for hit counters) is not")
     os.makedirs(state, exist_ok=True)
-    fd = os.open(os.path.join(state, name + ".count"), os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    return state
+
+
+def _hit(name: str, plan: Plan, pgid: int) -> tuple[int, str | None]:
+    """This hit's number (1-based) across every process of the run, and the action it sets off. One byte is
+    appended per hit, so a kill at any instant leaves a count that is right or one short, never reset.
+
+    One kill per run: the first process to fire a kill leaves a flag for its process group, under the same
+    lock as the counting, and a process that gets to any planned point after it dies without counting (a
+    Ray worker sits in a process group of its own and outlives the killed group by a moment)."""
+    state = _state_dir()
+    lock = os.open(os.path.join(state, ".lock"), os.O_WRONLY | os.O_CREAT, 0o644)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        os.write(fd, b".")
-        return os.fstat(fd).st_size
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        killed = os.path.join(state, f"killed-{pgid}")
+        if os.path.exists(killed):
+            return 0, "die"
+        fd = os.open(os.path.join(state, name + ".count"), os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        try:
+            os.write(fd, b".")
+            n = os.fstat(fd).st_size
+        finally:
+            os.close(fd)
+        action = next((a for hit, onwards, a in plan[name] if n == hit or (onwards and n > hit)), None)
+        if action == "kill":
+            open(killed, "w").close()
+        return n, action
     finally:
-        os.close(fd)
+        os.close(lock)
 
 
 def adopt_run() -> None:
@@ -85,13 +105,13 @@ def point(name: str) -> None:
     plan = _plan(spec)
     if name not in plan:
         return
-    n = _count(name)
-    action = next((a for hit, onwards, a in plan[name] if n == hit or (onwards and n > hit)), None)
+    pgid = int(os.environ.get("VILLAX_FAULT_PGID") or os.getpgrp())
+    n, action = _hit(name, plan, pgid)
     if action is None:
         return
-    if action == "kill":
-        pgid = int(os.environ.get("VILLAX_FAULT_PGID") or os.getpgrp())
-        os.killpg(pgid, signal.SIGKILL)
-        os.kill(os.getpid(), signal.SIGKILL)  # not in that group: still never return
+    if action in ("kill", "die"):
+        if action == "kill":
+            os.killpg(pgid, signal.SIGKILL)
+        os.kill(os.getpid(), signal.SIGKILL)  # not in that group (or too late for it): still never return
     code = errno.ENOSPC if action == "enospc" else errno.EIO
     raise OSError(code, f"{os.strerror(code)} (injected at failpoint {name!r}, hit {n})")

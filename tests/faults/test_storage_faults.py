@@ -373,7 +373,13 @@ class ReadOnly:
 
     def on(self) -> None:
         if self.ns:
-            self.ns.must(f"mount --bind {self.root} {self.root} && mount -o remount,bind,ro {self.root}")
+            # Bound and made read-only beside the root, then moved over it in one step: a bind straight onto
+            # the root is writable until its remount, and a file the run opens for writing in between makes
+            # the remount fail (EBUSY).
+            stage = self.root.parent / f".{self.root.name}.ro-stage"
+            stage.mkdir(exist_ok=True)
+            ro = f"mount --bind {self.root} {stage} && mount -o remount,bind,ro {stage}"
+            self.ns.must(f"{ro} && mount --move {stage} {self.root}")
         else:
             for d in self._folders():
                 d.chmod(stat.S_IMODE(d.stat().st_mode) & ~0o222)

@@ -104,6 +104,30 @@ def test_encoded_bytes_do_not_depend_on_the_machines_cores(tmp_path):
     assert outs["1"] == outs["all"]
 
 
+def test_encoded_bytes_do_not_depend_on_what_the_heap_held_before(tmp_path):
+    """The same frames give the same bytes whatever memory the encoder is handed: glibc's MALLOC_PERTURB_ fills
+    every allocation with a different byte, so an encoder that reads memory it never wrote shows it (x264's
+    mbtree with B-frames did: the demo sample's videos changed after TensorFlow ran in the process)."""
+    code = (
+        "import sys, numpy as np\n"
+        "from pipeline.fixtures.video import write_synthetic_video\n"
+        "from pipeline.video import encode_mp4\n"
+        "rng = np.random.default_rng(0)\n"
+        "f = np.cumsum(rng.integers(0, 255, (40, 64, 64, 3), dtype=np.uint8), axis=0, dtype=np.uint8)\n"
+        "encode_mp4(f, sys.argv[1] + '/store.mp4', fps=10)\n"
+        "for m in ('shake', 'translate', 'objects'):\n"
+        "    write_synthetic_video(f'{sys.argv[1]}/{m}.mp4', 60, (64, 64), 10, seed=2, motion=m)\n"
+    )
+    outs = []
+    for perturb in ("0", "165", "90"):
+        out = tmp_path / perturb
+        out.mkdir()
+        env = dict(os.environ, MALLOC_PERTURB_=perturb)
+        subprocess.run([sys.executable, "-c", code, str(out)], check=True, env=env)
+        outs.append({p.name: p.read_bytes() for p in sorted(out.iterdir())})
+    assert len(outs[0]) == 4 and outs[0] == outs[1] == outs[2]
+
+
 def test_decord_and_pyav_give_the_same_frames(x264):
     for idx in (None, [29, 0, 7, 7, 15]):
         a = video.read_frames(x264.path, idx, decoder="decord")
