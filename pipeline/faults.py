@@ -28,8 +28,10 @@ import errno
 import fcntl
 import os
 import signal
+import time
 
 ACTIONS = ("kill", "enospc", "eio")
+STRAGGLER_S = 120.0  # how long after a kill a process of the killed run may still reach a failpoint
 
 
 Plan = dict[str, list[tuple[int, bool, str]]]
@@ -58,26 +60,36 @@ def _state_dir() -> str:
     return state
 
 
+def _recent(flag: str) -> bool:
+    """A kill flag of the last two minutes: its run's stragglers are gone long before, and a process group id
+    that comes round again (pids wrap at ``pid_max``) does not inherit an old run's death."""
+    try:
+        return time.time() - os.path.getmtime(flag) < STRAGGLER_S
+    except FileNotFoundError:
+        return False
+
+
 def _hit(name: str, plan: Plan, pgid: int) -> tuple[int, str | None]:
     """This hit's number (1-based) across every process of the run, and the action it sets off. One byte is
     appended per hit, so a kill at any instant leaves a count that is right or one short, never reset.
 
-    One kill per run: the first process to fire a kill leaves a flag for its process group, under the same
-    lock as the counting, and a process that gets to any planned point after it dies without counting (a
-    Ray worker sits in a process group of its own and outlives the killed group by a moment)."""
+    A killed run stays dead: the first process to fire a kill leaves a flag for its process group, under the
+    same lock as the counting, and a process of that run that gets to a planned point after it (a Ray worker
+    sits in a process group of its own and outlives the killed group by a moment) counts its hit and dies
+    there, whatever the plan says of that hit: the run is being killed, and nothing of it goes on."""
     state = _state_dir()
     lock = os.open(os.path.join(state, ".lock"), os.O_WRONLY | os.O_CREAT, 0o644)
     try:
         fcntl.flock(lock, fcntl.LOCK_EX)
         killed = os.path.join(state, f"killed-{pgid}")
-        if os.path.exists(killed):
-            return 0, "die"
         fd = os.open(os.path.join(state, name + ".count"), os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         try:
             os.write(fd, b".")
             n = os.fstat(fd).st_size
         finally:
             os.close(fd)
+        if _recent(killed):
+            return n, "die"
         action = next((a for hit, onwards, a in plan[name] if n == hit or (onwards and n > hit)), None)
         if action == "kill":
             open(killed, "w").close()

@@ -125,8 +125,9 @@ def test_kills_anywhere_then_reruns_equal_an_uninterrupted_run(quickstart_local,
             break
         assert code == -signal.SIGKILL, log.read_text()[-3000:]
         new = [f for f in _fired(plan, state) if f not in before]
-        assert killer or len(new) == 1, f"attempt {attempt}: killed by {new or 'nothing planned'}"
-        landed.append((killer or new[0], _node_of(w)))
+        assert killer or new, f"attempt {attempt}: killed by nothing planned"
+        # usually one kill; two when a second Ray worker got to its planned point as the run died
+        landed += [(what, _node_of(w)) for what in ([killer] if killer else []) + new]
     else:
         pytest.fail(f"the DAG never completed; kills so far: {landed}")
 

@@ -52,7 +52,7 @@ def test_kill_counts_across_processes_and_ends_the_process_group(tmp_path):
     assert outs[2].stdout == "" and outs[3].stdout == "survived\n"
 
 
-def test_one_kill_per_run_a_straggler_of_a_killed_run_dies_without_counting(tmp_path):
+def test_a_straggler_of_a_killed_run_dies_at_its_next_planned_point(tmp_path):
     env = {"VILLAX_FAULT_STATE": str(tmp_path / "s"), "VILLAX_FAULTS": "p@1=kill;q@1=kill", "PATH": "/usr/bin:/bin"}
     code = "import sys; from pipeline import faults; faults.point(sys.argv[1]); print('survived', flush=True)"
     first = subprocess.Popen([sys.executable, "-c", code, "p"], env=env, start_new_session=True)
@@ -61,9 +61,11 @@ def test_one_kill_per_run_a_straggler_of_a_killed_run_dies_without_counting(tmp_
     straggler = dict(env, VILLAX_FAULT_PGID=str(first.pid))
     late = subprocess.run([sys.executable, "-c", code, "q"], env=straggler, capture_output=True, text=True)
     assert late.returncode == -signal.SIGKILL and late.stdout == ""
-    assert not (tmp_path / "s" / "q.count").exists()  # q@1 is still to come, in the next run
-    rerun = subprocess.run([sys.executable, "-c", code, "q"], env=env, capture_output=True, start_new_session=True)
-    assert rerun.returncode == -signal.SIGKILL and (tmp_path / "s" / "q.count").stat().st_size == 1
+    assert (tmp_path / "s" / "q.count").stat().st_size == 1  # q@1 was reached, in the killed run
+    again = subprocess.run([sys.executable, "-c", code, "p"], env=straggler, capture_output=True, text=True)
+    assert again.returncode == -signal.SIGKILL  # p@2 is not planned, but that run is over
+    rerun = subprocess.run([sys.executable, "-c", code, "q"], env=env, capture_output=True, text=True)
+    assert rerun.returncode == 0 and rerun.stdout == "survived\n"  # q@2 is not planned
 
 
 def test_injected_disk_full_is_a_storage_error_after_retries(monkeypatch, tmp_path):

@@ -20,6 +20,8 @@ from pipeline.store import EpisodeStore
 from tests.pipeline.ingest.s3util import episode_rows, step_rows, upload_tree
 
 BRIDGE = Path(__file__).parents[3].parent / "shared" / "data" / "rlds" / "bridge_dataset" / "1.0.0"
+if not BRIDGE.is_dir():  # a clone elsewhere (CI): the shared data where the workplace keeps it
+    BRIDGE = Path("/work/shared/data/rlds/bridge_dataset/1.0.0")
 
 
 @pytest.fixture(scope="module")
