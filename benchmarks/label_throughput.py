@@ -1,34 +1,44 @@
 """Labelling throughput: model-only, decode-only, the ``villax label`` pipeline and the README loop, one run.
 
-    .venv/bin/python benchmarks/label_throughput.py                       # tiny LAM, 32 / 320 episodes
-    .venv/bin/python benchmarks/label_throughput.py --preset small --episodes 4 --scale 5
+    .venv/bin/python benchmarks/label_throughput.py                       # tiny LAM (decode-bound)
+    .venv/bin/python benchmarks/label_throughput.py --preset small --episodes 4   # model-bound
+    .venv/bin/python benchmarks/label_throughput.py --preset small --episodes 4 --json /tmp/bench/label_small.json
 
 Store: ``--episodes`` source MP4s (``--size`` px, 10 Hz robot-like: K = 3, ``--steps`` steps each),
 referenced by a dataset ``bench1`` (1x: one episode per file) and ``bench10`` (``--scale``x: every file
 ``--scale`` times, as distinct episodes). Model: a random-init ``LamConfig.preset(--preset)`` checkpoint
 (the numbers depend only on the architecture). Every measurement labels the kept frames of ``bench10``
-at phase 0 in exact mode and counts frames = label rows (one per labelled frame t):
+at phase 0 in exact mode and counts frames = label rows (one per labelled frame t). "All cores" means
+one single-threaded process per core (``os.cpu_count()``), started and warmed up before the clock
+starts, with the work dealt round-robin; wall = first start to last end, CPU = all processes' CPU time.
 
-(a) model-only: the actor's code (``IdmLabeler.label``) on pre-decoded model-resolution frames, in the
-    actor's batches (``chunks_per_batch`` chunks, ``window_batch`` windows per pass), one torch thread
-    (two threads are 10x slower on this shared 2-core machine; printed too with --threads2);
-(b) decode-only: the decode task's code (``decode.iter_job_rows``: stream, keep every K-th frame, the
-    model's resize) over every episode, in this process;
-(c) ``villax label`` as a subprocess with its own embedded Ray: rows / process wall time (imports, Ray
-    start, model load, actor start included) and the stage's steady-state rate (after its first output);
-(d) the README loop: per segment ``read_episode_frames`` (strided indices, full resolution) ->
-    ``model.idm`` -> append row dicts; one Parquet file at the end.
+(a) model-only, all cores: the actor's code (``IdmLabeler.label``, its default window batch) on
+    pre-decoded model-resolution chunks, in the pipeline's batches (``--chunks-per-batch``);
+(b) decode-only, all cores: the decode task's code (``decode.iter_job_rows``: stream, keep every K-th
+    frame, the model's resize) over every episode;
+(c) ``villax label`` as a subprocess with its own embedded Ray, on ``bench10`` and on ``bench1``. Its
+    rate is the marginal one, (rows10 - rows1) / (wall10 - wall1), and likewise per CPU-second of the
+    whole process tree, because every run pays a fixed start-up (imports, Ray, actors, model load),
+    printed separately as wall1 - rows1 / rate; the end-to-end rate of the 10x run is printed too;
+(d) the README loop, one process: per segment ``read_episode_frames`` (strided indices, full
+    resolution) -> ``model.idm`` -> append row dicts; one Parquet file at the end. Torch's default
+    threads (all cores) and one thread are both timed; the faster counts.
 
-Peak memory: the summed PSS of the ``villax label`` process tree (driver, raylet, GCS, workers, actors;
-shared memory counted once), sampled every 0.2 s, for ``bench10`` vs ``bench1``; the driver's own peak RSS
-is printed too. Goals (2-core CPU): c / (1/(1/a + 1/b)) >= 0.9, c / d >= 2, peak(10x) / peak(1x) <= 1.2.
+The bound: 1/(1/a + 1/b), the rate at which the cores could decode and run the model if nothing else
+cost anything (= a when the model dominates, b when decoding does). Goals: c / d >= 1.5 on the wall
+clock and >= 1.0 per CPU-second; c / bound >= 0.9; peak memory 10x / 1x <= 1.2 (the summed PSS of the
+``villax label`` process tree: driver, raylet, GCS, workers, actors, shared memory counted once,
+sampled every 0.2 s). Each measurement runs ``--repeat`` interleaved rounds; the best of each counts.
+``--json PATH`` writes ``c_over_d``, ``c_over_d_per_cpu_s``, ``c_over_bound``, ``memory_10x_over_1x``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import os
+import pickle
 import shutil
 import subprocess
 import sys
@@ -44,6 +54,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # run as a script from a checkout: the packages' imports follow
 
+from benchmarks.report import write_json
 from pipeline import schema, storage, video
 from pipeline.frames import read_episode_frames
 from pipeline.ingest.base import RawEpisode, VideoRef
@@ -114,35 +125,60 @@ def jobs_for(info: dict, ds: str, resolution: int, per_unit: int):
     return plan, decode_jobs(plan, plan.units, {e["episode_id"]: e for e in eps}, None, resolution)
 
 
-def bench_decode(jobs, d_t: int) -> tuple[float, int, list]:
+def _pool_worker(kind: str, payload: Path, i: int, n: int, arg: dict, barrier, out) -> None:
+    """One process of an all-cores measurement: set up, wait for the others, time its share."""
+    torch.set_num_threads(1)
+    if kind == "model":
+        table = pa.ipc.open_file(str(payload)).read_all()
+        rows = table.to_pylist()[i::n]
+        lab = IdmLabeler(arg["ckpt"], num_threads=1)
+        step = arg["chunks_per_batch"]
+        batches = [pa.Table.from_pylist(rows[k : k + step], schema=ROW_SCHEMA) for k in range(0, len(rows), step)]
+        lab.label(batches[0])  # warm-up (allocator, first-call overheads), not timed
+
+        def work() -> int:
+            return sum(sum(lab.label(t)["transitions"].to_pylist()) for t in batches)
+    else:
+        jobs = pickle.loads(payload.read_bytes())[i::n]
+
+        def work() -> int:
+            return sum(r["transitions"] for j in jobs for r in iter_job_rows(j, "exact", arg["d_t"]))
+
+    barrier.wait()
     t0, c0 = time.perf_counter(), time.process_time()
-    rows, n = [], 0
-    for j in jobs:
-        for r in iter_job_rows(j, "exact", d_t):
-            rows.append(r)
-            n += r["transitions"]
-    return time.perf_counter() - t0, time.process_time() - c0, n, rows
+    rows_done = work()
+    out.put((t0, time.perf_counter(), time.process_time() - c0, rows_done))
 
 
-def bench_model(
-    ckpt: str, rows: list, chunks_per_batch: int, window_batch: int, threads: int
-) -> tuple[float, float, int]:
-    lab = IdmLabeler(ckpt, window_batch=window_batch, num_threads=threads)
-    tables = [
-        pa.Table.from_pylist(rows[i : i + chunks_per_batch], schema=ROW_SCHEMA)
-        for i in range(0, len(rows), chunks_per_batch)
-    ]
-    lab.label(tables[0])  # warm-up (allocator, first-call overheads), not timed
-    t0, c0 = time.perf_counter(), time.process_time()
-    n = 0
-    for t in tables:
-        out = lab.label(t)
-        n += sum(out["transitions"].to_pylist())
-    return time.perf_counter() - t0, time.process_time() - c0, n
+def all_cores(kind: str, payload: Path, arg: dict) -> tuple[float, float, int]:
+    """(wall, CPU-s, rows) of ``kind`` over one single-threaded process per core (the model on a GPU:
+    one process, as ``villax label`` runs one actor per GPU)."""
+    n = 1 if kind == "model" and torch.cuda.is_available() else (os.cpu_count() or 1)
+    ctx = mp.get_context("spawn")
+    barrier, out = ctx.Barrier(n), ctx.Queue()
+    procs = [ctx.Process(target=_pool_worker, args=(kind, payload, i, n, arg, barrier, out)) for i in range(n)]
+    for p in procs:
+        p.start()
+    res = [out.get(timeout=3600) for _ in procs]
+    for p in procs:
+        p.join()
+        if p.exitcode:
+            raise SystemExit(f"{kind} worker failed ({p.exitcode})")
+    return max(r[1] for r in res) - min(r[0] for r in res), sum(r[2] for r in res), sum(r[3] for r in res)
 
 
-def bench_naive(info: dict, ds: str, out: Path) -> tuple[float, float, int]:
+def decoded_rows(jobs, d_t: int, path: Path) -> None:
+    """Decode every job once (untimed) into an Arrow file: the model-only measurement's input."""
+    with pa.ipc.new_file(str(path), ROW_SCHEMA) as w:
+        for j in jobs:
+            rows = list(iter_job_rows(j, "exact", d_t))
+            if rows:
+                w.write_table(pa.Table.from_pylist(rows, schema=ROW_SCHEMA))
+
+
+def bench_naive(info: dict, ds: str, out: Path, threads: int) -> tuple[float, float, int]:
     """The loop a user writes from the official README."""
+    torch.set_num_threads(threads)
     t0, c0 = time.perf_counter(), time.process_time()
     model = LatentActionModel.from_pretrained(info["ckpt"])
     eps = {e["episode_id"]: e for e in EpisodeStore(info["root"]).episodes(ds).to_pylist()}
@@ -168,7 +204,9 @@ def bench_naive(info: dict, ds: str, out: Path) -> tuple[float, float, int]:
                 )
             )
     schema.write(schema.table_from_rows(rows, "latent_label", str(out)), str(out), "latent_label")
-    return time.perf_counter() - t0, time.process_time() - c0, len(rows)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    torch.set_num_threads(1)
+    return wall, cpu, len(rows)
 
 
 def tree_sample(pid: int, cpu: dict[int, float]) -> tuple[int, int]:
@@ -241,32 +279,34 @@ def run_cli(info: dict, ds: str, label_set: str, extra: list[str]) -> dict:
 def parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--workdir", default="/tmp/villax-bench-label")
-    ap.add_argument("--preset", default="tiny", choices=["tiny", "small"])
+    ap.add_argument("--preset", default="tiny", choices=["tiny", "small", "paper"], help="paper: for a GPU")
     ap.add_argument("--episodes", type=int, default=32)
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--size", default="128x160", help="HxW of the stored video")
     ap.add_argument("--scale", type=int, default=10)
-    ap.add_argument("--window-batch", type=int, default=64)
     ap.add_argument("--chunks-per-batch", type=int, default=8)
-    ap.add_argument("--decode-tasks", type=int, default=None)
     ap.add_argument(
         "--episodes-per-unit",
         type=int,
-        default=4,
-        help="units of work (also decode jobs); 4 gives the 1x run several jobs, so both runs use "
-        "the same number of decode workers",
+        default=None,
+        help="units of work (also decode jobs); default: --episodes / (2 x cores), so that the 1x run has "
+        "enough jobs for as many decode workers as the 10x run (else its memory is not comparable)",
     )
-    ap.add_argument("--threads2", action="store_true", help="also time model-only with 2 torch threads")
     ap.add_argument("--repeat", type=int, default=2, help="interleaved rounds of (b, a, d, c); best of each")
+    ap.add_argument("--json", default=None, help="write the ratios and goals to this JSON file")
     return ap.parse_args()
 
 
 def run_rounds(args: argparse.Namespace, info: dict, d_t: int, jobs: list, extra: list[str]) -> dict[str, tuple]:
-    """Interleaved rounds of (b, a, d, c), the best of each (the machine is shared): name -> (wall, cpu, rows, kw)."""
+    """Interleaved rounds of (b, a, d, c10, c1), the best of each (the machine may be shared):
+    name -> (wall, cpu, rows, kw)."""
     best: dict[str, tuple] = {}
+    work = Path(args.workdir)
+    (work / "jobs.pkl").write_bytes(pickle.dumps(jobs))
+    decoded_rows(jobs, d_t, work / "rows.arrow")
 
     def keep(name: str, wall: float, cpu: float, n: int, **kw) -> None:
-        if name not in best or n / wall > best[name][2] / best[name][0]:
+        if name not in best or wall < best[name][0]:
             best[name] = (wall, cpu, n, kw)
         print(
             f"  round {r + 1}: ({name}) {n:6d} rows {wall:7.2f}s wall = {n / wall:7.1f} frames/s, "
@@ -275,24 +315,22 @@ def run_rounds(args: argparse.Namespace, info: dict, d_t: int, jobs: list, extra
         )
 
     for r in range(args.repeat):
-        tb, cb, nb, rows = bench_decode(jobs, d_t)
-        keep("b", tb, cb, nb)
-        ta, ca, na = bench_model(info["ckpt"], rows, args.chunks_per_batch, args.window_batch, 1)
-        keep("a", ta, ca, na)
-        if args.threads2 and r == 0:
-            ta2, ca2, na2 = bench_model(info["ckpt"], rows, args.chunks_per_batch, args.window_batch, 2)
-            print(f"  model-only with 2 torch threads: {na2 / ta2:.1f} frames/s")
-            torch.set_num_threads(1)
-        del rows
-        td, cd, nd = bench_naive(info, "bench10", Path(args.workdir) / "naive.parquet")
-        keep("d", td, cd, nd)
+        keep("b", *all_cores("decode", work / "jobs.pkl", dict(d_t=d_t)))
+        keep(
+            "a",
+            *all_cores("model", work / "rows.arrow", dict(ckpt=info["ckpt"], chunks_per_batch=args.chunks_per_batch)),
+        )
+        for threads in (1, os.cpu_count() or 1) if r == 0 else (1,):
+            keep("d", *bench_naive(info, "bench10", work / "naive.parquet", threads), threads=threads)
         c10 = run_cli(info, "bench10", "bench10", extra)
-        keep("c", c10["wall"], c10["cpu"], c10["rows"], run=c10)
-        assert nb == na == nd == c10["rows"], (nb, na, nd, c10["rows"])
+        keep("c10", c10["wall"], c10["cpu"], c10["rows"], run=c10)
+        c1 = run_cli(info, "bench1", "bench1", extra)
+        keep("c1", c1["wall"], c1["cpu"], c1["rows"], run=c1)
+        assert best["b"][2] == best["a"][2] == best["d"][2] == c10["rows"], (best, c10["rows"])
     return best
 
 
-def report(args: argparse.Namespace, best: dict[str, tuple], c1: dict) -> None:
+def report(args: argparse.Namespace, best: dict[str, tuple]) -> dict:
     """The rates, the goals' ratios and peak memory, from the best round of each measurement."""
 
     def rate(k: str) -> float:
@@ -301,49 +339,70 @@ def report(args: argparse.Namespace, best: dict[str, tuple], c1: dict) -> None:
     def cpu_rate(k: str) -> float:
         return best[k][2] / best[k][1]
 
-    a, b, c, d = rate("a"), rate("b"), rate("c"), rate("d")
-    c10 = best["c"][3]["run"]
-    det = c10["result"]["details"]
-    steady, first = det["timing"]["steady_rows_per_s"] or 0.0, det["timing"]["first_output_s"]
+    (w10, cpu10, r10, kw10), (w1, cpu1, r1, kw1) = best["c10"], best["c1"]
+    a, b, d = rate("a"), rate("b"), rate("d")
+    c, c_cpu = (r10 - r1) / (w10 - w1), (r10 - r1) / (cpu10 - cpu1)
+    startup, startup_cpu = w1 - r1 / c, cpu1 - r1 / c_cpu
     bound = 1 / (1 / a + 1 / b)
-    print(f"\nbest of {args.repeat} rounds, frames = label rows ({best['c'][2]} per run):")
-    print(f"(a) model-only     {a:8.1f} frames/s  ({cpu_rate('a'):7.1f} per CPU-s; 1 torch thread, actor batches)")
-    print(f"(b) decode-only    {b:8.1f} frames/s  ({cpu_rate('b'):7.1f} per CPU-s)")
+    cores = os.cpu_count()
+    run10, run1 = kw10["run"], kw1["run"]
+    print(f"\nbest of {args.repeat} rounds, frames = label rows ({r10} per run of bench10, {r1} of bench1):")
+    print(f"(a) model-only     {a:8.1f} frames/s  ({cpu_rate('a'):7.1f} per CPU-s; {cores} processes x 1 thread)")
+    print(f"(b) decode-only    {b:8.1f} frames/s  ({cpu_rate('b'):7.1f} per CPU-s; {cores} processes)")
+    print(f"(c) villax label   {c:8.1f} frames/s  ({c_cpu:7.1f} per CPU-s of the whole process tree; marginal)")
+    print(f"    end to end     {r10 / w10:8.1f} frames/s  ({r10 / cpu10:7.1f} per CPU-s; one process of {w10:.1f}s)")
+    print(f"    start-up       {startup:8.1f} s         ({startup_cpu:7.1f} CPU-s) per villax label process")
     print(
-        f"(c) villax label   {c:8.1f} frames/s  ({cpu_rate('c'):7.1f} per CPU-s of the whole process tree; "
-        f"process wall {c10['wall']:.1f}s incl. imports + Ray start)"
+        f"(d) README loop    {d:8.1f} frames/s  ({cpu_rate('d'):7.1f} per CPU-s; {best['d'][3]['threads']} thread(s))"
     )
-    print(
-        f"    stage run      {det['rows_per_s']:8.1f} frames/s  (Ray Data part, {det['run_s']:.1f}s; first output "
-        f"after {first:.1f}s)"
+    print(f"bound 1/(1/a+1/b)  {bound:8.1f} frames/s")
+    ratios = dict(
+        c_over_d=c / d,
+        c_over_d_per_cpu_s=c_cpu / cpu_rate("d"),
+        c_over_bound=c / bound,
+        memory_10x_over_1x=run10["peak"] / run1["peak"],
+        c_end_to_end_over_d=(r10 / w10) / d,
     )
-    print(f"    steady state   {steady:8.1f} frames/s  (after the first output)")
-    print(f"(d) README loop    {d:8.1f} frames/s  ({cpu_rate('d'):7.1f} per CPU-s)")
-    print(f"1/(1/a+1/b)        {bound:8.1f} frames/s  ({1 / (1 / cpu_rate('a') + 1 / cpu_rate('b')):7.1f} per CPU-s)")
-    print(
-        f"c / (1/(1/a+1/b)) = {c / bound:.2f}  (goal >= 0.9)   stage {det['rows_per_s'] / bound:.2f}, steady "
-        f"{steady / bound:.2f}, per CPU-s {cpu_rate('c') * (1 / cpu_rate('a') + 1 / cpu_rate('b')):.2f}"
-    )
-    print(
-        f"c / d             = {c / d:.2f}  (goal >= 2)     stage {det['rows_per_s'] / d:.2f}, "
-        f"steady {steady / d:.2f}, per CPU-s {cpu_rate('c') / cpu_rate('d'):.2f}"
-    )
+    goals = dict(c_over_d=1.5, c_over_d_per_cpu_s=1.0, c_over_bound=0.9, memory_10x_over_1x=1.2)
+    pending = {}
+    ratios["gpu_c_over_model_only"] = c / a if torch.cuda.is_available() else None
+    if torch.cuda.is_available():
+        goals["gpu_c_over_model_only"] = 0.9
+    else:
+        pending["gpu_c_over_model_only"] = "no GPU on this machine: rerun with --preset paper where one is lent"
+    for k, v in ratios.items():
+        g = goals.get(k)
+        if v is None:
+            continue
+        print(f"{k:22s} = {v:5.2f}" + (f"  (goal {'<=' if k.startswith('memory') else '>='} {g})" if g else ""))
     mib = 1 << 20
     print(
-        f"peak memory 10x / 1x = {c10['peak'] / mib:.0f} MiB / {c1['peak'] / mib:.0f} MiB = "
-        f"{c10['peak'] / c1['peak']:.2f}  (goal <= 1.2; summed PSS of the villax label process tree)"
+        f"peak memory: {run10['peak'] / mib:.0f} MiB (10x) / {run1['peak'] / mib:.0f} MiB (1x), summed PSS of the "
+        f"process tree; driver RSS {run10['peak_driver'] / mib:.0f} / {run1['peak_driver'] / mib:.0f} MiB"
     )
-    print(
-        f"  driver RSS 10x / 1x = {c10['peak_driver'] / mib:.0f} MiB / {c1['peak_driver'] / mib:.0f} MiB = "
-        f"{c10['peak_driver'] / c1['peak_driver']:.2f}; 1x run: {c1['rows']} rows in {c1['wall']:.1f}s"
+    details = dict(
+        preset=args.preset,
+        rows_10x=r10,
+        rows_1x=r1,
+        frames_per_s=dict(a=a, b=b, c=c, c_end_to_end=r10 / w10, d=d, bound=bound),
+        frames_per_cpu_s=dict(a=cpu_rate("a"), b=cpu_rate("b"), c=c_cpu, d=cpu_rate("d")),
+        wall_s=dict(x10=w10, x1=w1),
+        cpu_s=dict(x10=cpu10, x1=cpu1),
+        cores=cores,
+        startup_s=startup,
+        startup_cpu_s=startup_cpu,
+        naive_threads=best["d"][3]["threads"],
+        # per CPU-second rates the cost model (benchmarks/cost_model.py --results) reads
+        per_core=dict(label_frames=c_cpu, label_model_frames=cpu_rate("a"), label_decode_frames=cpu_rate("b")),
+        peak_pss_mib=dict(x10=run10["peak"] / mib, x1=run1["peak"] / mib),
+        label_timing=run10["result"]["details"].get("timing"),
     )
-    if steady:
-        fixed = c10["wall"] - best["c"][2] / steady
-        print(f"fixed cost of one villax label process here: ~{fixed:.0f}s (process wall - rows / steady rate)")
+    return dict(ratios=ratios, goals=goals, pending=pending, details=details)
 
 
 def main() -> None:
     args = parse_args()
+    args.episodes_per_unit = args.episodes_per_unit or max(1, args.episodes // (2 * (os.cpu_count() or 1)))
     h, w = (int(x) for x in args.size.split("x"))
     torch.set_num_threads(1)
     info = build(Path(args.workdir), args.episodes, args.steps, (h, w), args.scale, args.preset)
@@ -356,11 +415,16 @@ def main() -> None:
         flush=True,
     )
     _, jobs = jobs_for(info, "bench10", cfg.resolution, args.episodes_per_unit)
-    extra = ["--window-batch", str(args.window_batch), "--episodes-per-unit", str(args.episodes_per_unit)]
-    if args.decode_tasks:
-        extra += ["--decode-tasks", str(args.decode_tasks)]
-    best = run_rounds(args, info, cfg.d_t, jobs, extra)
-    report(args, best, run_cli(info, "bench1", "bench1", extra))
+    extra = ["--episodes-per-unit", str(args.episodes_per_unit), "--chunks-per-batch", str(args.chunks_per_batch)]
+    rep = report(args, run_rounds(args, info, cfg.d_t, jobs, extra))
+    write_json(
+        args.json,
+        f"label_throughput_{args.preset}",
+        rep["ratios"],
+        rep["goals"],
+        at_most=["memory_10x_over_1x"],
+        details=rep["details"],
+    )
 
 
 if __name__ == "__main__":

@@ -34,6 +34,10 @@ FORWARDED_ENV = (
 )
 
 
+# A resource the embedded cluster advertises: its real core count (its CPU resource is oversubscribed).
+CORES = "villax_cores"
+
+
 def job_env() -> dict[str, str]:
     return {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}
 
@@ -62,4 +66,15 @@ def ensure_ray(address: str | None = None) -> None:
     if address and address != "local":
         ray.init(address=address, **kwargs)
     else:
-        ray.init(address="local", num_cpus=max(4, 2 * (os.cpu_count() or 1)), **kwargs)
+        cores = os.cpu_count() or 1
+        # Ray nices its workers (15) to keep a driver responsive; a batch job's workers doing the work
+        # at nice 15 lose every core to anything else running here, the driver included.
+        os.environ.setdefault("RAY_worker_niceness", "0")
+        ray.init(address="local", num_cpus=max(4, 2 * cores), resources={CORES: cores}, **kwargs)
+
+
+def cluster_cores() -> int:
+    """Cores the connected cluster really has: the embedded cluster's own count, else its CPU resource
+    (``ray start`` advertises one per core unless told otherwise)."""
+    res = ray.cluster_resources()
+    return max(1, int(res.get(CORES) or res.get("CPU", 1)))

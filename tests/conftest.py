@@ -44,12 +44,13 @@ def ray_cluster(s3_server):
     """
     import ray
 
-    from pipeline.ray_env import job_env
+    from pipeline.ray_env import CORES, job_env
 
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
     ray.init(
         address="local",
         num_cpus=4,
+        resources={CORES: os.cpu_count() or 1},
         include_dashboard=False,
         log_to_driver=False,
         configure_logging=False,

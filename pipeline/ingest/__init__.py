@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import sys
 
 from pipeline.errors import ConfigError
 from pipeline.registry import DatasetSpec
@@ -38,3 +39,13 @@ def reader_class(fmt: str) -> type:
 def reader_for(spec: DatasetSpec, fmt: str | None = None):
     """Build the reader for a dataset (its registry format unless ``fmt`` overrides it)."""
     return reader_class(fmt or spec.source_format)(spec)
+
+
+def clear_caches() -> None:
+    """Forget what the loaded readers cache per process and file version (parsed metadata, manifests,
+    probes), so that a benchmark pass starts as cold as a fresh worker."""
+    for name in set(READER_MODULES.values()):
+        module = sys.modules.get(name)
+        for obj in vars(module).values() if module is not None else ():
+            if callable(getattr(obj, "cache_clear", None)) and hasattr(obj, "cache_info"):
+                obj.cache_clear()

@@ -77,9 +77,10 @@ class IngestWork:
         try:
             read, quarantine = self._read(spec, unit, writer)
             writer.finish()  # every MP4 and media copy uploaded before the parts and the marker
+            files = store.write_parts(spec.dataset_id, unit.key, writer.episodes, writer.steps, quarantine)
+            writer.synced()  # ... and every local MP4 fsynced before the marker
         finally:
             writer.close()
-        files = store.write_parts(spec.dataset_id, unit.key, writer.episodes, writer.steps, quarantine)
         files["videos"] = sorted(writer.videos)
         if writer.media:
             files["media"] = sorted(writer.media)

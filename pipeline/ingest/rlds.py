@@ -7,8 +7,9 @@ parsed with tfds' ``ExampleParserNp`` and the features we need are decoded with 
 
 Units are shard files: ``list_units(<tfds version dir>)`` returns their absolute paths (or URIs, for a
 source in an object store), sorted, all splits. A remote shard is fetched once into the node's bounded
-cache (:func:`pipeline.storage.local_copy`) and read from there; the version dir's metadata costs one
-LIST and a GET per metadata file.
+cache (:func:`pipeline.storage.local_copy`) and read from there; the version dir's metadata is parsed
+once per process and version of ``dataset_info.json`` + ``features.json`` (one LIST and a GET per metadata
+file), so a unit costs a stat (a HEAD) of each of the two to know the parsed copy is current.
 Per-dataset layout (state/action/gripper/language) comes from the registry's ``reader:`` options, see
 :mod:`pipeline.ingest.rlds_standardize`.
 """
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import fnmatch
+import functools
 import json
 import os
 import re
@@ -32,7 +34,7 @@ import pyarrow.fs as pafs
 
 from pipeline import storage
 from pipeline.errors import BadInput, ConfigError
-from pipeline.ingest.base import RawEpisode, file_size
+from pipeline.ingest.base import RawEpisode, file_size, file_version
 from pipeline.ingest.rlds_standardize import (
     RldsOptions,
     build_vector,
@@ -136,6 +138,25 @@ def _local_metadata(vdir: str, files: dict[str, int]) -> Iterator[str]:
         yield d
 
 
+@functools.lru_cache(maxsize=8)
+def _load_version_dir(vdir: str, info_version: tuple[int, int], features_version: tuple[int, int]) -> _VersionDir:
+    """The parsed metadata of a version dir, once per process and version of its two metadata files: an
+    ingest unit builds its own reader, and parsing features.json costs ~20 ms per unit (measured)."""
+    files = dict(storage.list_sizes(vdir))
+    with _tolerate_blocked_tensorflow():
+        try:
+            meta = json.loads(storage.read_text(storage.join(vdir, "dataset_info.json")))
+            with _local_metadata(vdir, files) as local:
+                features = tfds.features.FeatureConnector.from_config(local)
+            parser = example_parser.ExampleParserNp(features.get_serialized_info())
+        except Exception as exc:  # noqa: BLE001 - any parse problem of the metadata
+            if storage.is_infrastructure(exc):
+                raise
+            raise BadInput("bad_encoding", f"{vdir}: cannot read TFDS metadata: {exc}", path=vdir) from None
+    name = meta.get("name") or storage.basename(storage.parent(vdir))
+    return _VersionDir(name=name, features=features, parser=parser, shards=_shard_names(meta, name))
+
+
 class RldsReader:
     """SourceReader for ``source_format: rlds``; see the module docstring."""
 
@@ -193,23 +214,14 @@ class RldsReader:
     def _version_dir(self, vdir: str) -> _VersionDir:
         if vdir in self._dirs:
             return self._dirs[vdir]
-        files = dict(storage.list_sizes(vdir))
+        versions = []
         for f in _METADATA:
-            if storage.join(vdir, f) not in files:
+            v = file_version(storage.join(vdir, f))
+            if v is None:
                 uri = storage.join(vdir, f)
                 raise BadInput("missing_file", f"{uri}: TFDS metadata file missing", path=uri)
-        with _tolerate_blocked_tensorflow():
-            try:
-                meta = json.loads(storage.read_text(storage.join(vdir, "dataset_info.json")))
-                with _local_metadata(vdir, files) as local:
-                    features = tfds.features.FeatureConnector.from_config(local)
-                parser = example_parser.ExampleParserNp(features.get_serialized_info())
-            except Exception as exc:  # noqa: BLE001 - any parse problem of the metadata
-                if storage.is_infrastructure(exc):
-                    raise
-                raise BadInput("bad_encoding", f"{vdir}: cannot read TFDS metadata: {exc}", path=vdir) from None
-        name = meta.get("name") or storage.basename(storage.parent(vdir))
-        info = _VersionDir(name=name, features=features, parser=parser, shards=_shard_names(meta, name))
+            versions.append(v)
+        info = _load_version_dir(vdir, *versions)
         self._dirs[vdir] = info
         return info
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -109,6 +110,11 @@ class EpisodeWriter:
         # the next episode; finish() waits for them, before the unit's parts and marker are written.
         # Off, every add() returns with its files in place (what callers that never call finish() need).
         self._uploads = storage.Uploads() if background_uploads and storage.is_remote(store.root) else None
+        # ... and on a local root, the fsync of each encoded MP4 overlaps the next episode (fsync is a wait
+        # on the disk, not CPU work); synced() waits for them, so the marker is still written last.
+        local_sync = background_uploads and not storage.is_remote(store.root)
+        self._syncer = ThreadPoolExecutor(1, thread_name_prefix="villax-fsync") if local_sync else None
+        self._syncs: list[Future] = []
 
     def finish(self) -> None:
         """Wait for the unit's uploads (raises the first StorageError); call before writing the parts."""
@@ -117,7 +123,20 @@ class EpisodeWriter:
                 self._uploads.wait()
                 self.uploaded = dict(self._uploads.sizes)
             finally:
-                self.close()
+                self._uploads.close()
+                self._uploads = None
+
+    def synced(self) -> None:
+        """Wait for the fsyncs of the unit's MP4s on a local root (raises the first failure); call after
+        writing the parts (their writes overlap the last fsyncs) and before the marker."""
+        syncs, self._syncs = self._syncs, []
+        try:
+            errors = [f.exception() for f in syncs]
+            first = next((e for e in errors if e is not None), None)
+            if first is not None:
+                raise first
+        finally:
+            self.close()
 
     def close(self) -> None:
         """Release the upload threads and their temporary files (after finish(), or when the unit failed:
@@ -125,6 +144,9 @@ class EpisodeWriter:
         if self._uploads is not None:
             self._uploads.close()
             self._uploads = None
+        if self._syncer is not None:
+            self._syncer.shutdown(wait=True)
+            self._syncer = None
 
     def add(self, ep: RawEpisode) -> str:
         check_episode(ep)
@@ -140,7 +162,17 @@ class EpisodeWriter:
         refs = []
         for cam, frames in ep.frames.items():
             uri = self.store.video_uri(self.spec.dataset_id, cam, eid)
-            video.encode_mp4(frames, uri, fps=hz, crf=self.crf, preset=self.preset, uploads=self._uploads)
+            video.encode_mp4(
+                frames,
+                uri,
+                fps=hz,
+                crf=self.crf,
+                preset=self.preset,
+                uploads=self._uploads,
+                fsync=self._syncer is None,
+            )
+            if self._syncer is not None:
+                self._syncs.append(self._syncer.submit(_fsync, uri))
             self.videos.append(uri)
             refs.append(dict(camera=cam, uri=uri, start_s=0.0, end_s=n / hz, num_frames=n, encoded=True))
             self.frames_written += n
@@ -218,6 +250,20 @@ class EpisodeWriter:
                     storage.upload(ref.uri, dst)
             self.media.append(dst)
         return dst
+
+
+def _fsync(path: str) -> None:
+    """Make a finished local file durable (background thread of :class:`EpisodeWriter`)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        if storage.is_infrastructure(exc):
+            raise storage.StorageError(path, "write", exc) from exc
+        raise
 
 
 def _current_copy(src: str, dst: str) -> bool:

@@ -351,7 +351,8 @@ def _decode_pass(
     want = [st for st in range(f0, stop, every) if st in need]
     out: list[dict[str, Any]] = []
     seen = 0
-    with video.iter_frames(uri, start_s=start_s, end_s=end_s, every=every) as stream:
+    # one decode task per core already: frame threads would only add CPU per frame
+    with video.iter_frames(uri, start_s=start_s, end_s=end_s, every=every, threaded=False) as stream:
         for i, frame in stream:
             step = f0 + i
             if step not in need:

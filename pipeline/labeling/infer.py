@@ -15,6 +15,7 @@ labels match CPU labels to the same tolerance.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Any
 
@@ -63,6 +64,25 @@ def _list_array(
     return pa.ListArray.from_arrays(pa.array(offsets), pa.array(values, type=typ), mask=mask)
 
 
+PRECISIONS = ("fp32", "bf16", "fp16")
+# Activation elements of one encoder pass (windows x frames x tokens x width) past which a CPU pass
+# slows down: the pass falls out of cache. Measured on this project's 2-core machines with the `small`
+# preset: 8 windows of 8x64x192 (786k) run at the single-window rate, 16 and more 40 % slower.
+CPU_PASS_ELEMENTS = 8 * 8 * 64 * 192
+
+
+def auto_window_batch(cfg: Any, device: torch.device, precision: str = "fp32") -> int:
+    """Windows per encoder pass: on a CPU the most that stay in cache; on a GPU as many as half of the
+    free memory holds (per window: the widest activation, the MLP's, times a margin for the rest)."""
+    per_window = cfg.d_t * cfg.embed_tokens * cfg.encoder_embed_dim
+    if device.type != "cuda":
+        return int(max(1, min(1024, CPU_PASS_ELEMENTS // per_window)))
+    free, _ = torch.cuda.mem_get_info(device)
+    bytes_per = 2 if precision != "fp32" else 4
+    need = per_window * (cfg.mlp_ratio + 8) * bytes_per
+    return int(max(1, min(4096, free * 0.5 // need)))
+
+
 class IdmLabeler:
     """The model side of labelling, usable without Ray (tests, benchmarks): ``label(table) -> table``."""
 
@@ -70,49 +90,90 @@ class IdmLabeler:
         self,
         checkpoint: CheckpointSource | str,
         *,
-        window_batch: int = 64,
+        window_batch: int | None = None,
         store_vectors: bool = False,
         store_tokens: bool = False,
         num_threads: int | None = None,
         device: str | None = None,
+        precision: str = "fp32",
     ):
         """``checkpoint``: a local folder or URI, or the driver's :class:`CheckpointSource` (loaded here, on
-        this worker's node: see :mod:`pipeline.labeling.checkpoint`)."""
+        this worker's node: see :mod:`pipeline.labeling.checkpoint`). ``window_batch`` None: chosen for
+        the device (:func:`auto_window_batch`). ``precision`` "bf16" / "fp16": autocast the encoder (GPU
+        throughput; codes may then differ from fp32 at near-ties, so exact labels stay fp32)."""
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if num_threads:
             torch.set_num_threads(int(num_threads))
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         if self.device.type == "cuda":
             torch.backends.cudnn.allow_tf32 = False
             torch.backends.cuda.matmul.allow_tf32 = False
-        self.model = load_for_actor(checkpoint).to(self.device).eval()
+        model = load_for_actor(checkpoint)
+        for name in ("decoder", "proprio_fdm", "embodiment"):  # labelling runs the IDM and the VQ only
+            if hasattr(model, name):
+                delattr(model, name)
+        self.model = model.to(self.device).eval()
         self.cfg = self.model.config
-        self.window_batch = int(window_batch)
+        self.precision = precision
+        self.window_batch = int(window_batch or auto_window_batch(self.cfg, self.device, precision))
         self.store_vectors, self.store_tokens = store_vectors, store_tokens
+
+    def _to_device(self, arr: np.ndarray) -> Any:
+        t = torch.from_numpy(arr.copy())
+        if self.device.type == "cuda":  # page-locked, so the copy overlaps the previous pass
+            return t.pin_memory().to(self.device, non_blocking=True)
+        return t
 
     def __call__(self, batch: pa.Table) -> pa.Table:
         return self.label(batch)
 
     # ------------------------------------------------------------------
-    def _encode_all(self, items: list[tuple[Any, int, int]]) -> list[Any]:
-        """items: (normalised frames [n, C, res, res], start, length) -> pre-VQ [length-1, 1, n*d] each."""
+    def _encode_all(self, items: list[tuple[int, Any, int, int, int]]) -> list[Any]:
+        """items: (chunk, normalised frames [n, C, res, res], start, length, keep) -> pre-VQ
+        [length-1-keep, 1, n*d] each (the window's transitions keep.., the only ones it contributes).
+
+        Each chunk's per-frame features are computed once and shared by every window over them (exact
+        mode: a frame is in d_t windows); windows are grouped by (length, keep), because both set the
+        pass's shape, and stacked ``window_batch`` at a time."""
         outs: list[Any] = [None] * len(items)
-        by_len: dict[int, list[int]] = {}
-        for i, (_, _, length) in enumerate(items):
-            by_len.setdefault(length, []).append(i)
-        for length, idx in by_len.items():
+        feats: dict[tuple[int, int], Any] = {}
+        groups: dict[tuple[int, int], list[int]] = {}
+        for i, (chunk, x, _, length, keep) in enumerate(items):
+            if (chunk, length) not in feats:
+                feats[(chunk, length)] = self._features(x, length)
+            groups.setdefault((length, keep), []).append(i)
+        enc = self.model.encoder
+        for (length, keep), idx in groups.items():
             for k in range(0, len(idx), self.window_batch):
                 part = idx[k : k + self.window_batch]
-                clips = torch.stack([items[i][0][items[i][1] : items[i][1] + length] for i in part])
-                tok = self.model.idm_windows(clips, preprocessed=True)["tokens"]  # [B, L-1, 1, n*d]
+                f = torch.stack([feats[(items[i][0], length)][items[i][2] : items[i][2] + length] for i in part])
+                with self._autocast():
+                    tok = enc.from_frame_features(f, keep).float()  # [B, L-1-keep, 1, n*d]
                 for j, i in enumerate(part):
                     outs[i] = tok[j]
         return outs
 
+    def _features(self, x: Any, length: int) -> Any:
+        """Per-frame features of one chunk, a few frames per pass (bounded activations)."""
+        step = max(1, self.window_batch)
+        with self._autocast():
+            return torch.cat(
+                [self.model.window_features(x[None, i : i + step], length)[0] for i in range(0, x.shape[0], step)]
+            )
+
+    def _autocast(self) -> Any:
+        if self.precision == "fp32":
+            return contextlib.nullcontext()
+        dtype = torch.bfloat16 if self.precision == "bf16" else torch.float16
+        return torch.autocast(self.device.type, dtype=dtype)
+
+    @torch.inference_mode()
     def label(self, batch: pa.Table) -> pa.Table:
         rows = batch.to_pylist()
         cfg, res_n, dim = self.cfg, self.cfg.num_learned_tokens, self.cfg.latent_dim
-        items: list[tuple[Any, int, int]] = []
-        jobs: list[tuple[int, str, list[tuple[int, int, int]]]] = []  # (row, kind, [(item, keep_from, count)])
+        items: list[tuple[int, Any, int, int, int]] = []
+        jobs: list[tuple[int, str, list[tuple[int, int]]]] = []  # (row, kind, [(item, count)])
         for r_i, r in enumerate(rows):
             if r["status"] != "ok":
                 continue
@@ -120,25 +181,25 @@ class IdmLabeler:
             if res != cfg.resolution:
                 raise ValueError(f"decoded at {res} px but the model wants {cfg.resolution} px")
             arr = np.frombuffer(r["frames"], np.uint8).reshape(r["n_frames"], cfg.in_channels, res, res)
-            x = normalize(torch.from_numpy(arr.copy()).to(self.device))
+            x = normalize(self._to_device(arr))
             w = r["windows"]
             wins = [tuple(w[k : k + 4]) for k in range(0, len(w), 4)]
             pieces = []
             for start, length, keep, _first_transition in wins:
-                items.append((x, start, length))
-                pieces.append((len(items) - 1, keep, length - 1 - keep))
+                items.append((r_i, x, start, length, keep))
+                pieces.append((len(items) - 1, length - 1 - keep))
             jobs.append((r_i, "main", pieces))
             if r["check"]:  # a whole sequence: also run the release's plan on it
                 pieces = []
                 for win in idm_window_plan(r["n_frames"], cfg.d_t):
-                    items.append((x, win.start, win.length))
-                    pieces.append((len(items) - 1, win.keep_from, win.count))
+                    items.append((r_i, x, win.start, win.length, win.keep_from))
+                    pieces.append((len(items) - 1, win.count))
                 jobs.append((r_i, "check", pieces))
         outs = self._encode_all(items) if items else []
         # assemble each chunk's transitions, then quantise everything in one VQ pass
         assembled: list[Any] = []
         for _, _, pieces in jobs:
-            assembled.append(torch.cat([outs[i].narrow(0, keep, cnt) for i, keep, cnt in pieces]))
+            assembled.append(torch.cat([outs[i][:cnt] for i, cnt in pieces]))
         if assembled:
             tokens = torch.cat(assembled)  # [R, 1, n*d]
             vq, _, idx = self.model.vq(tokens)

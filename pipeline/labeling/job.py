@@ -50,7 +50,7 @@ from pipeline.labeling.plan import (
 from pipeline.labeling.writer import AGREEMENT_KEYS, LabelWriter, UnitBuffer
 from pipeline.layout import StoreLayout
 from pipeline.progress import progress
-from pipeline.ray_env import job_env
+from pipeline.ray_env import cluster_cores, job_env
 from pipeline.store import EpisodeStore
 
 
@@ -181,7 +181,10 @@ def _pipeline(cfg: Any, lam: Any, source: checkpoint.CheckpointSource, jobs: lis
     dctx.enable_progress_bars = False
     dctx.execution_options.preserve_order = False
     gpus = float(ray.cluster_resources().get("GPU", 0) or 0)
-    actors = cfg.num_actors or (max(1, int(gpus)) if gpus >= 1 else 1)
+    # One actor per GPU; on CPUs one single-threaded actor per core (intra-op threads of one process
+    # stall whenever a decode task takes one of their cores; separate processes just share them).
+    threads = cfg.model_threads or 1
+    actors = cfg.num_actors or (max(1, int(gpus)) if gpus >= 1 else max(1, cluster_cores() // threads))
     decode_tasks = cfg.decode_tasks or max(1, min(len(jobs), int(ray.cluster_resources().get("CPU", 2)) // 2))
     decode_args, actor_args = _worker_args(cfg, jobs)
     items = [{"job": pickle.dumps(j)} for j in jobs]
@@ -215,6 +218,7 @@ def _pipeline(cfg: Any, lam: Any, source: checkpoint.CheckpointSource, jobs: lis
             store_vectors=cfg.store_vectors,
             store_tokens=cfg.store_tokens,
             num_threads=cfg.model_threads,
+            precision=cfg.precision,
         ),
         **actor_args,
     )
@@ -229,7 +233,7 @@ def execute(cfg: Any, ctx: RunContext, lam: Any, ckpt: checkpoint.LoadedCheckpoi
     writer = LabelWriter(cfg.root, cfg.label_set, ckpt.hash, cfg.mode, lam.num_learned_tokens, lam.latent_dim)
     buffers = {u.unit_id: UnitBuffer(u) for u in work.pending}
     stats = RunStats()
-    first_s, first_rows = None, 0  # seconds to the first output batch, rows in it: startup vs steady state
+    first_s, first_rows = None, 0  # seconds to the first output batch (start-up), rows in it
     total = sum(u.eligible for u in work.pending)
     batches = ds.iter_batches(batch_format="pyarrow", batch_size=None)
     with progress(f"label {cfg.label_set} ({cfg.mode}, {len(work.pending)} units)", total, "rows", ctx.quiet) as bar:
@@ -366,7 +370,7 @@ def _result(cfg: Any, work: LabelWork, ckpt_hash: str, run: RunStats, wall: floa
         device=run.timing.get("device"),
         units=sum(len(p.units) for p in work.plans.values()),
         units_run=sum(p["units_run"] for p in per.values()),
-        timing=_steady(run.timing, run.rows),
+        timing=run.timing,
     )
     if cfg.mode == "fast":
         details["agreement"] = _agreement(dict(agree), cfg.agreement_fraction)
@@ -393,15 +397,6 @@ def _agreement(totals: dict[str, int], fraction: float) -> dict[str, Any]:
         note="fast vs exact codes on the sampled sequences; 'ctx' = transitions j >= d_t-1, the only "
         "ones whose windows differ (the first d_t-1 transitions use the same window in both modes)",
     )
-
-
-def _steady(timing: dict[str, Any], rows: int) -> dict[str, Any]:
-    """Startup (Ray Data start, actor start, model load: until the first output) vs steady-state rate."""
-    out = dict(timing)
-    f, r0 = timing.get("first_output_s"), timing.get("first_output_rows", 0)
-    run_s = timing.get("run_s")
-    out["steady_rows_per_s"] = round((rows - r0) / (run_s - f), 3) if f is not None and run_s and run_s > f else None
-    return out
 
 
 def _update_manifest(cfg: Any, man: dict[str, Any], work: LabelWork, result: StageResult) -> None:

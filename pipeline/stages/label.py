@@ -42,14 +42,21 @@ class LabelConfig(StageConfig):
     episodes_per_unit: int = Field(
         default=16, ge=1, le=100_000, description="episodes per unit (one part file per unit and phase)"
     )
-    window_batch: int = Field(default=64, ge=1, le=65_536, description="IDM windows per encoder pass")
+    window_batch: int | None = Field(
+        default=None, ge=1, le=65_536, description="IDM windows per encoder pass; None: chosen for the device"
+    )
+    precision: Literal["fp32", "bf16", "fp16"] = Field(
+        default="fp32", description="encoder precision; bf16/fp16 autocast is for GPUs (codes may differ at near-ties)"
+    )
     chunks_per_batch: int = Field(
         default=8, ge=1, le=4096, description="decoded chunks per actor call (windows of all are batched)"
     )
     max_chunk_frames: int = Field(
         default=256, ge=2, le=1_000_000, description="longest frame chunk handed to the actor (memory bound)"
     )
-    num_actors: int | None = Field(default=None, ge=1, le=1024, description="IDM actors; None: one per GPU, else 1")
+    num_actors: int | None = Field(
+        default=None, ge=1, le=1024, description="IDM actors; None: one per GPU, else one per core / model_threads"
+    )
     actor_num_cpus: float = Field(
         default=0.5, gt=0, le=64, description="Ray CPUs per actor (fractional on small machines)"
     )
@@ -58,7 +65,7 @@ class LabelConfig(StageConfig):
         default=None, ge=1, le=4096, description="concurrent decode tasks; None: cluster CPUs / 2"
     )
     model_threads: int | None = Field(
-        default=None, ge=1, le=256, description="torch threads in each actor; None: Ray's default"
+        default=None, ge=1, le=256, description="torch threads in each actor; None: 1 on CPU, torch's default on GPU"
     )
     agreement_fraction: float = Field(
         default=0.01,

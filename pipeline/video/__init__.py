@@ -10,8 +10,13 @@ Time: frame times are seconds on the file's timeline, first frame at 0 (``probe.
 [start_s, end_s) holds the frames with start_s <= t < end_s; frame i of a clip is the i-th of them.
 
 Encoding (``encode_mp4``), and why:
-* H.264 (libx264) in MP4, ``crf=18``, ``preset=veryfast``: plays everywhere, decord and PyAV read it,
-  crf 18 is the customary "visually lossless" setting (errors below).
+* H.264 (libx264) in MP4, ``crf=18``, ``preset=veryfast`` with cheaper motion analysis on top
+  (``encode.STORE_X264_ANALYSIS``: diamond search, subme 1, no sub-16x16 partitions, no weighted
+  prediction; 0.53-0.83x the encode time, 7-16 % larger files, same error: docs/decisions.md, "Ingest:
+  encoding"): plays everywhere, decord and PyAV read it, crf 18 is the customary "visually lossless"
+  setting (errors below).
+* Colour: RGB -> yuv420p by ``encode.rgb_to_i420`` (BT.601 limited range, each 2x2 block's mean chroma;
+  integer arithmetic, ~6x cheaper than swscale inside the encoder and slightly closer after decoding).
 * Pixel format: yuv420p when height and width are even (every decoder and browser handles it); yuv444p
   (High 4:4:4 profile) when either is odd, because 4:2:0 H.264 cannot represent odd sizes and padding
   would change the decoded size. Decoded size always equals the input size; robot cameras are
@@ -39,7 +44,9 @@ Encoding (``encode_mp4``), and why:
   footage of its size. Tests assert mean <= 4.0 and p99.9 <= 40 on the fixture
   (``tests/pipeline/test_video.py``); the max is reported, not asserted (a few pixels at sharp colour
   edges, where 4:2:0 chroma cannot follow). Encode speed: ~270 fr/s at 640x272, ~60 fr/s at 1280x720,
-  1,600-2,300 fr/s at 96x128 (2 shared cores).
+  1,600-2,300 fr/s at 96x128 (2 shared cores). These figures predate issue 14's colour conversion and
+  analysis settings, which moved the mean errors by less than 0.15 and cut the encode time to
+  0.53-0.83x (docs/decisions.md, "Ingest: encoding").
 
 Decoding: see :mod:`pipeline.video.decode` for the decoder choice and the speed measurements.
 

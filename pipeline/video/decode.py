@@ -299,18 +299,26 @@ class FrameStream:
 
     decoder = "pyav"
 
-    def __init__(self, uri: str, start_s: float, end_s: float | None, size: tuple[int, int] | None, every: int):
+    def __init__(
+        self,
+        uri: str,
+        start_s: float,
+        end_s: float | None,
+        size: tuple[int, int] | None,
+        every: int,
+        threaded: bool = True,
+    ):
         if every < 1:
             raise ValueError(f"every must be >= 1, not {every}")
         self._v = version(uri)
         _check_range(uri, start_s, end_s)
         self.uri = uri
-        self._gen = self._run(start_s, end_s, size, every)
+        self._gen = self._run(start_s, end_s, size, every, threaded)
 
-    def _run(self, start_s, end_s, size, every):
+    def _run(self, start_s, end_s, size, every, threaded):
         n = 0
         with local_path(self.uri, self._v) as path:  # a remote file stays in the cache while the stream is open
-            for i, _, frame, _ in _decode_clip(_Src(self.uri, path, self._v), start_s, end_s):
+            for i, _, frame, _ in _decode_clip(_Src(self.uri, path, self._v), start_s, end_s, threaded):
                 n = i + 1
                 if i % every == 0:
                     yield i, _resize(frame.to_ndarray(format="rgb24"), size)
@@ -334,11 +342,20 @@ class FrameStream:
 
 
 def iter_frames(
-    uri: str, *, start_s: float = 0.0, end_s: float | None = None, size: tuple[int, int] | None = None, every: int = 1
+    uri: str,
+    *,
+    start_s: float = 0.0,
+    end_s: float | None = None,
+    size: tuple[int, int] | None = None,
+    every: int = 1,
+    threaded: bool = True,
 ) -> FrameStream:
     """Stream the clip's frames as (index within the clip, frame), keeping every ``every``-th (index % every == 0).
 
     Memory is one decoded frame (plus the decoder's few reference frames), whatever the video length.
     Same clip rule and errors as :func:`read_frames`; errors surface on iteration for decode failures.
+    ``threaded=False``: FFmpeg's own slice threads instead of frame threads ("AUTO"): slower for one
+    stream alone, but 10-45 % less CPU per frame on small frames (``benchmarks/decoders.py``), which
+    is what counts where every core already runs a decode task or an actor.
     """
-    return FrameStream(uri, start_s, end_s, size, every)
+    return FrameStream(uri, start_s, end_s, size, every, threaded)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from fractions import Fraction
 
 import av
+import cv2
 import numpy as np
 
 from pipeline import storage
@@ -31,6 +32,15 @@ class EncodeInfo:
     crf: int
     gop: int  # keyframe interval in frames
     bytes: int
+
+
+# Motion analysis of the store's x264 encodes at the default preset (veryfast), on top of it: diamond
+# search, one subpixel refinement pass, no partitions below 16x16, no weighted prediction. Measured
+# (docs/decisions.md, "Ingest: encoding"): 0.53-0.83x the encode time of plain veryfast on real footage
+# and the fixtures, 7-16 % larger files at the same crf, the same reconstruction error and decode speed.
+# Any other preset is used as x264 defines it (a slower one is asked for its better compression).
+STORE_X264_ANALYSIS = "me=dia:subme=1:partitions=none:weightp=0"
+_STORE_ANALYSIS_PRESETS = ("veryfast",)
 
 
 def default_gop(fps: float) -> int:
@@ -55,6 +65,31 @@ def _check(frame: np.ndarray, shape: tuple[int, ...] | None, i: int) -> np.ndarr
     return np.ascontiguousarray(frame)
 
 
+# BT.601 full-range chroma (OpenCV's RGB -> YCrCb) -> limited range (16..240): c' = 128 + (c - 128) * 224 / 255
+_CHROMA_TO_LIMITED = np.clip(np.round(128 + (np.arange(256) - 128) * 224 / 255), 0, 255).astype(np.uint8)
+
+
+def rgb_to_i420(frame: np.ndarray) -> np.ndarray:
+    """RGB uint8 [H, W, 3] (even H and W) -> planar yuv420p [H * 3 / 2, W]: BT.601 limited range (what
+    swscale writes and every decoder assumes for an untagged stream), chroma = the mean of each 2x2 block.
+
+    Y is OpenCV's RGB -> I420 luma. Its chroma would be each block's top-left pixel, so U and V come from
+    the block means instead (INTER_AREA at exactly 1/2: integer means) through OpenCV's full-range
+    YCrCb and a table to the limited range (within 1 level of the exact value). Integer arithmetic
+    throughout, so bit-exact on every CPU; ~6x cheaper than swscale's conversion inside
+    ``stream.encode``, and a little closer to the input after decoding (docs/decisions.md, "Ingest:
+    encoding")."""
+    h, w = frame.shape[:2]
+    out = cv2.cvtColor(frame, cv2.COLOR_RGB2YUV_I420)
+    half = cv2.resize(frame, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    ycc = cv2.LUT(cv2.cvtColor(half, cv2.COLOR_RGB2YCrCb), _CHROMA_TO_LIMITED)
+    q = (h // 2) * (w // 2)
+    chroma = out[h:].reshape(-1)
+    chroma[:q] = ycc[..., 2].reshape(-1)  # U = Cb
+    chroma[q:] = ycc[..., 1].reshape(-1)  # V = Cr
+    return out
+
+
 def encode_mp4(
     frames: np.ndarray | Iterable[np.ndarray],
     path: str,
@@ -65,6 +100,7 @@ def encode_mp4(
     codec: str = "libx264",
     gop: int | None = None,
     uploads: storage.Uploads | None = None,
+    fsync: bool = True,
 ) -> EncodeInfo:
     """Encode RGB frames to ``path`` (H.264 MP4); the file appears under its name only when complete.
 
@@ -72,7 +108,9 @@ def encode_mp4(
     ``gop``: keyframe interval (default :func:`default_gop`). Raises ValueError for empty or malformed
     input; on any error no file is left at ``path`` and the temporary file is removed. ``uploads``: for
     an object-store ``path``, upload in the background (the caller waits on it before relying on the
-    file); without it the upload finishes before this returns.
+    file); without it the upload finishes before this returns. ``fsync=False`` (a local ``path``): the
+    complete file is renamed into place without an fsync; the caller syncs it before it writes anything
+    that declares the file durable (ingest: before the unit's marker, from a background thread).
     """
     if fps <= 0:
         raise ValueError(f"fps must be > 0, got {fps}")
@@ -100,8 +138,9 @@ def encode_mp4(
     tmp = storage.tmp_name(path)  # same directory, so os.replace is an atomic rename
     try:
         info = _encode(first, it, tmp, fps, crf, preset, codec, gop)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
+        if fsync:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException as exc:
         with contextlib.suppress(OSError):
@@ -138,6 +177,8 @@ def _encode(
         # after a kill could differ from the first try. Units run in parallel instead (docs/reliability.md).
         if codec == "libx264":
             opts["threads"] = "1"
+            if preset in _STORE_ANALYSIS_PRESETS:
+                opts["x264-params"] = STORE_X264_ANALYSIS
         elif codec == "libx265":
             opts["x265-params"] = "pools=none:frame-threads=1"
         stream.options = opts
@@ -145,7 +186,10 @@ def _encode(
         n = 0
         for i, frame in enumerate(_chain(first, rest)):
             frame = _check(frame, first.shape, i)
-            vf = av.VideoFrame.from_ndarray(frame, format="rgb24")
+            if pix_fmt == "yuv420p":  # converted here, not by swscale inside stream.encode (rgb_to_i420)
+                vf = av.VideoFrame.from_numpy_buffer(rgb_to_i420(frame), format="yuv420p")  # no copy
+            else:
+                vf = av.VideoFrame.from_ndarray(frame, format="rgb24")
             vf.pts, vf.time_base = i, tb
             for packet in stream.encode(vf):
                 container.mux(packet)

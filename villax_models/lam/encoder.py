@@ -60,20 +60,38 @@ class IdmEncoder(nn.Module):
             self.pe_spatial.copy_(spatial_pe(cfg.encoder_embed_dim, cfg.grid_size))
             self.pe_temporal.copy_(temporal_pe(cfg.encoder_embed_dim, cfg.d_t))
 
-    def forward(self, clips: torch.Tensor) -> torch.Tensor:
-        """clips [B, T, C, H, W] normalised, T <= d_t -> pre-VQ latent actions [B, T-1, 1, n*d].
+    def forward(self, clips: torch.Tensor, keep_from: int = 0) -> torch.Tensor:
+        """clips [B, T, C, H, W] normalised, T <= d_t -> pre-VQ latent actions [B, T-1-keep_from, 1, n*d]
+        (transitions keep_from..T-2; the labeller's exact-mode windows keep only their last one).
 
         Temporal positions are 0..T-1 relative to the clip start (that is why windowing matters).
         """
-        b, t = clips.shape[:2]
+        t = clips.shape[1]
         if t > self.d_t:
             raise ValueError(f"encoder window has {t} frames but the temporal PE holds d_t={self.d_t}")
         if t < 2:  # one frame has no transition (the release also returns an empty result)
-            return clips.new_zeros(b, 0, 1, self.latent_dim)
-        x = self.embed(clips) + self.pe_spatial  # [B, T, N, D]
+            return clips.new_zeros(clips.shape[0], 0, 1, self.latent_dim)
+        return self.from_frame_features(self.frame_features(clips), keep_from)
+
+    def frame_features(self, frames: torch.Tensor) -> torch.Tensor:
+        """[B, T, C, H, W] -> [B, T, N, D]: patch embedding, spatial PE and layer 0's spatial attention,
+        all per frame (the part of a window's pass that overlapping windows can compute once)."""
+        return self.layers[0].spatial(self.embed(frames) + self.pe_spatial)
+
+    def from_frame_features(self, x: torch.Tensor, keep_from: int = 0) -> torch.Tensor:
+        """:meth:`frame_features` of one window per row [B, T, N, D] -> [B, T-1-keep_from, 1, n*d].
+
+        Transition j reads frames j and j+1 of the last layer, and the last layer's MLP is per token, so
+        only frames keep_from.. go through it; every earlier layer runs on the whole window."""
+        b, t = x.shape[:2]
+        if not 0 <= keep_from <= t - 2:
+            raise ValueError(f"keep_from={keep_from} outside 0..{t - 2} for a window of {t} frames")
+        last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            x = layer(x, self.pe_temporal if i == 0 else None)
+            pe = self.pe_temporal if i == 0 else None
+            out_from = keep_from if i == last else 0
+            x = layer.temporal_mlp(x, pe, out_from) if i == 0 else layer(x, pe, out_from)
         x = self.norm(x)
-        x = (x[:, :-1] + x[:, 1:]) / 2  # [B, T-1, N, D]: one token set per transition
-        z = self.map_block(x.flatten(0, 1))  # [B*(T-1), n, d]
-        return z.reshape(b, t - 1, 1, -1)
+        x = (x[:, :-1] + x[:, 1:]) / 2  # [B, T-1-keep_from, N, D]: one token set per transition
+        z = self.map_block(x.flatten(0, 1))  # [B*(T-1-keep_from), n, d]
+        return z.reshape(b, t - 1 - keep_from, 1, -1)

@@ -90,10 +90,18 @@ class LatentActionModel(nn.Module):
         rounding (~1e-6); we keep it for bit-level closeness. When d_t - L >= p the release crashes;
         we then skip the padding (the mathematically intended result).
         """
-        pad = self.config.d_t - clips.shape[1]
-        if 0 < pad < self.config.patch_size:
-            clips = F.pad(clips, (0, 0, 0, pad))
-        return self.encoder(clips)
+        return self.encoder(self._pad_quirk(clips, clips.shape[1]))
+
+    def _pad_quirk(self, frames: torch.Tensor, window_length: int) -> torch.Tensor:
+        pad = self.config.d_t - window_length
+        return F.pad(frames, (0, 0, 0, pad)) if 0 < pad < self.config.patch_size else frames
+
+    def window_features(self, frames: torch.Tensor, window_length: int) -> torch.Tensor:
+        """Per-frame features [B, T, C, res, res] -> [B, T, N, D] (``IdmEncoder.frame_features``) for
+        windows of ``window_length`` frames cut from them, with `_encode`'s padding quirk applied, so
+        ``encoder.from_frame_features(features[:, s:s + L])`` equals ``_encode(frames[:, s:s + L])``
+        to float rounding. Overlapping exact-mode windows then compute each frame's share once."""
+        return self.encoder.frame_features(self._pad_quirk(frames, window_length))
 
     def _idm_result(self, tokens: torch.Tensor, return_dict: bool, return_vq_tokens: bool) -> Any:
         """tokens [B, T-1, 1, n*d] pre-VQ -> the release's output forms."""

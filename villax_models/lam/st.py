@@ -28,21 +28,31 @@ class STBlock(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
         self.attn_temp = SelfAttention(dim, n_heads, qk_norm, causal=True)
 
-    def forward(self, x: torch.Tensor, temporal_pe: torch.Tensor | None = None) -> torch.Tensor:
-        """x [B, T, N, D]; temporal_pe [1, T, D] (layer 0 only) -> [B, T, N, D]."""
+    def spatial(self, x: torch.Tensor) -> torch.Tensor:
+        """The spatial half: full attention among the N tokens of each frame, frame by frame. In layer 0
+        a frame's result does not depend on the window it is in, so windows sharing frames can share it."""
         b, t, n, d = x.shape
-        shift_a, scale_a, gate_a, shift_m, scale_m, gate_m = self.scale_shift_table.chunk(6, dim=0)
-
-        # Spatial: full attention among the N tokens of each frame.
+        shift_a, scale_a, gate_a = self.scale_shift_table[:3].chunk(3, dim=0)
         y = self.norm1(x) * (1 + scale_a) + shift_a
-        x = x + gate_a * self.attn(y.reshape(b * t, n, d)).view(b, t, n, d)
+        return x + gate_a * self.attn(y.reshape(b * t, n, d)).view(b, t, n, d)
 
+    def temporal_mlp(self, x: torch.Tensor, temporal_pe: torch.Tensor | None = None, out_from: int = 0) -> torch.Tensor:
+        """The rest of the block on the spatial half's output; only frames ``out_from``.. are returned
+        (their values are those of the whole block: the MLP is per token, so frames nobody reads skip it)."""
+        b, t, n, d = x.shape
+        gate_a = self.scale_shift_table[2]
+        shift_m, scale_m, gate_m = self.scale_shift_table[3:].chunk(3, dim=0)
         # Temporal: causal attention along time for each spatial position separately.
         y = x.permute(0, 2, 1, 3).reshape(b * n, t, d)  # [B*N, T, D]
         if temporal_pe is not None:
             y = y + temporal_pe[:, :t]
         y = self.attn_temp(y).view(b, n, t, d).permute(0, 2, 1, 3)  # [B, T, N, D]
         x = x + gate_a * y
-
+        if out_from:
+            x = x[:, out_from:]
         y = self.norm2(x) * (1 + scale_m) + shift_m
         return x + gate_m * self.mlp(y)
+
+    def forward(self, x: torch.Tensor, temporal_pe: torch.Tensor | None = None, out_from: int = 0) -> torch.Tensor:
+        """x [B, T, N, D]; temporal_pe [1, T, D] (layer 0 only) -> [B, T - out_from, N, D]."""
+        return self.temporal_mlp(self.spatial(x), temporal_pe, out_from)
