@@ -358,6 +358,16 @@ def main() -> None:
                     f"(stage-reported {thr or 0:.0f} frames/s)  ratio {med[(f, base_row)] / dt:.2f}"
                 )
                 details["ray"][f] = dict(wall_s=round(dt, 3), episodes=e, ratio=round(med[(f, base_row)] / dt, 4))
+        per_core = {}  # per CPU-second, default settings, for benchmarks/cost_model.py --results
+        for f, key, what in (
+            ("rlds", "ingest_robot_frames", "frames"),
+            ("video_manifest", "ingest_probe_clips", "episodes"),
+        ):
+            row = details["formats"].get(f, {})
+            cpu = (row.get("rows") or {}).get(f"{DEFAULT_PRESET}_crf{DEFAULT_CRF}", {}).get("ingest_cpu_s")
+            if cpu:
+                per_core[key] = round(row[what] / cpu, 2)
+        details["per_core"] = per_core
         rep = write_json(args.json, "ingest", ratios, goals, pending=pending, details=details)
         if args.json:
             verdicts = []

@@ -181,6 +181,8 @@ def bench_naive(info: dict, ds: str, out: Path, threads: int) -> tuple[float, fl
     torch.set_num_threads(threads)
     t0, c0 = time.perf_counter(), time.process_time()
     model = LatentActionModel.from_pretrained(info["ckpt"])
+    if torch.cuda.is_available():  # what the user would do with a GPU
+        model = model.to("cuda")
     eps = {e["episode_id"]: e for e in EpisodeStore(info["root"]).episodes(ds).to_pylist()}
     rows = []
     for s in kept_segments(info["root"], ds).to_pylist():

@@ -1,25 +1,48 @@
 """Query benchmark: a synthetic label table (default 50M rows, n=4 int16 codes) under a real root layout.
 
     .venv/bin/python benchmarks/query.py                         # 50M rows, 10 datasets, all sections
+    .venv/bin/python benchmarks/query.py --sections hist --keep --json /tmp/bench/query.json
     .venv/bin/python benchmarks/query.py --rows 5e6 --keep       # smaller; keep the generated root
     .venv/bin/python benchmarks/query.py --sections reader       # only the ACT reader vs decode limit
 
-Sections (each engine reads the Parquet files itself, end to end; the OS page cache is warm after the
-first run of each, the figures are the best of ``--repeat`` runs):
+The generated root is reused when its ``_bench.json`` matches (same rows, datasets, layout version), which
+needs ``--keep`` on the run that made it (without it the root is removed at the end).
+
+Sections (each engine reads the Parquet files itself, end to end; ``--repeat`` rounds interleave the
+engines, so a load spike on the shared machine hits them alike, and each figure is an engine's best
+round; the OS page cache is warm after the first round):
 
     hist     code histogram per dataset and token position (dataset_id, pos, code, n):
-             DuckDB over the ``label_codes`` view of pipeline.query, polars over ``open_labels``
-             (explode + group_by), pipeline.query.stats.code_stats (pyarrow + numpy bincount per part,
-             threads; cold = no cache, cached = per-part counts from <root>/_cache/query, warmed by
-             the runs before it), DuckDB over connect(code_counts=True) (that cache), pandas
-             (read_parquet + explode + groupby, one file at a time, else the Python lists of 50M rows
-             do not fit in memory); every result is checked equal to DuckDB's
+             sql                  what ``villax query --root ROOT SQL`` runs for the SQL a user types,
+                                  SELECT dataset_id, pos, code, count(*) AS n FROM label_codes GROUP BY ALL:
+                                  connect, query, the Arrow result; cold (no cache of the project's)
+             sql_unnest_labels    the same histogram unnesting ``codes`` of the labels view (what
+                                  label_codes did before the per-position columns of schema 1.1)
+             sql_before           the label_codes view as it was: unnest over the Arrow dataset of the
+                                  parts (DuckDB's Arrow scan, as before local roots had DuckDB's reader)
+             polars               baseline: pl.scan_parquet over the files, explode the list + group_by
+             polars_code_columns  polars over the stored per-position columns code_0 ... (informative)
+             code_stats_cold      pipeline.query.stats.code_stats (pyarrow + numpy bincount per part)
+             code_stats_cached    the same from the per-part counts in <root>/_cache/query
+             duckdb_code_counts_cached  DuckDB over connect(code_counts=True) (that cache)
+             pandas               baseline, vectorised: pyarrow read, numpy reshape of the flat code
+                                  values, value_counts per position
+             every result is checked equal to the SQL one
     join     a selective filter-join: the labels of one dataset whose code sequence equals a pattern,
-             joined with their episode's language instruction
+             joined with their episode's language instruction (SQL through run_query as ``villax query``;
+             polars scan_parquet; pandas vectorised); every result checked equal
     reader   pipeline.act.ActDataset samples/s on a small world with frames, vs the decode limit
-             (pipeline.frames.read_episode_frames of the same single frames, nothing else)
+             (pipeline.frames.read_episode_frames of the same single frames, nothing else); no goal
 
-Disk: ~6 bytes/row (int16 codes compress well, strings are dictionary-encoded): ~0.3 GB for 50M.
+``--json PATH`` writes benchmarks/report.py's shape: ``hist_sql_cold_s`` (goal: at most 2.0 s, wall
+clock), and informative: ``hist_sql_cold_cpu_s`` (the CPU seconds of that run, all threads: on the
+shared 2-core machine the wall time depends on the other jobs, this much less), ``hist_sql_over_<engine>``
+and ``join_sql_over_<engine>`` (the other engine's seconds over the SQL's), ``hist_code_stats_cold_s``,
+``hist_code_stats_cold_over_pandas``, ``reader_over_decode_limit`` (ActDataset over the decode limit).
+Each result line also carries ``cpu_seconds`` (the least of the rounds).
+
+Disk: ~5.4 bytes/row (int16 codes, the list and the per-position columns; strings dictionary-encoded):
+~0.27 GB for 50M.
 """
 
 from __future__ import annotations
@@ -28,6 +51,7 @@ import argparse
 import glob
 import json
 import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -39,18 +63,21 @@ import numpy as np
 import pandas as pd
 import polars as pl
 import pyarrow as pa
+import pyarrow.parquet as pq
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from a checkout
 
+from benchmarks.report import write_json
 from pipeline import schema, storage
 from pipeline.act import ActConfig, ActDataset, MixtureSampler
 from pipeline.engine import Counts, UnitOutcome, WorkUnit, commit_unit
 from pipeline.fixtures.video import _texture
 from pipeline.frames import read_episode_frames
 from pipeline.labeling import labelset
+from pipeline.labeling.writer import code_columns
 from pipeline.layout import StoreLayout
-from pipeline.query import connect, open_episodes, open_labels
+from pipeline.query import connect, run_query
 from pipeline.query.stats import code_stats
 from pipeline.store import EpisodeStore, unit_id_for
 from tests.pipeline.query import factory as F
@@ -72,7 +99,7 @@ def generate(root: str, rows: int, datasets: int, chunk: int = 2_500_000, seed: 
         commit_unit(ledger, work, WorkUnit(unit_id_for(key), key, "bench"))
 
     marker = os.path.join(root, "_bench.json")
-    want = dict(rows=rows, datasets=datasets, chunk=chunk, seed=seed, n=N_TOK, K=N_CODES, ep_len=EP_LEN, v=4)
+    want = dict(rows=rows, datasets=datasets, chunk=chunk, seed=seed, n=N_TOK, K=N_CODES, ep_len=EP_LEN, v=5)
     if os.path.exists(marker) and json.loads(open(marker).read()).get("want") == want:
         return json.loads(open(marker).read())
     shutil.rmtree(root, ignore_errors=True)
@@ -112,6 +139,7 @@ def generate(root: str, rows: int, datasets: int, chunk: int = 2_500_000, seed: 
                     ),
                     "checkpoint_hash": constant("bench"),
                     "unit": constant(f"{ds}/{k}"),
+                    **code_columns(codes.ravel(), N_TOK),  # as pipeline.labeling.writer writes them
                 }
             )
             uri = StoreLayout(root).label_part(LABEL_SET, ds, unit_id_for(f"{ds}/{k}"))
@@ -180,6 +208,41 @@ def generate(root: str, rows: int, datasets: int, chunk: int = 2_500_000, seed: 
 
 
 # ----------------------------------------------------------------------------------------------- timing
+HIST_SQL = "SELECT dataset_id, pos, code, count(*) AS n FROM label_codes GROUP BY ALL"
+# the same histogram unnesting the stored list of the labels view (what label_codes was before the
+# per-position columns of schema latent_label 1.1)
+HIST_SQL_UNNEST = """SELECT dataset_id, pos, code, count(*) AS n
+    FROM (SELECT dataset_id, unnest(range(len(codes))) AS pos, unnest(codes) AS code FROM labels) GROUP BY ALL"""
+
+
+# the label_codes view before schema latent_label 1.1, on the Arrow dataset every view used to read
+# (still registered on the connection as _labels_parts): the "before" of this benchmark's figures
+HIST_SQL_BEFORE = """SELECT dataset_id, pos, code, count(*) AS n
+    FROM (SELECT dataset_id, unnest(range(len(codes))) AS pos, unnest(codes) AS code FROM _labels_parts) GROUP BY ALL"""
+
+
+def interleaved(engines: dict, repeat: int) -> dict[str, tuple[float, object, float]]:
+    """``repeat`` rounds, every engine once per round (so a load spike on the shared machine hits all of
+    them alike); per engine the best wall time, its result and the least CPU time (this process, all
+    threads: what the engine needs of the cores, whatever else the machine runs)."""
+    best: dict[str, tuple[float, object, float]] = {}
+    for _ in range(repeat):
+        for name, fn in engines.items():
+            c, t = _cpu(), time.perf_counter()
+            out = fn()
+            s, cpu = time.perf_counter() - t, _cpu() - c
+            if name not in best:
+                best[name] = (s, out, cpu)
+            else:
+                best[name] = (min(s, best[name][0]), out, min(cpu, best[name][2]))
+    return best
+
+
+def _cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def best_of(fn, repeat: int):
     times, out = [], None
     for _ in range(repeat):
@@ -189,25 +252,65 @@ def best_of(fn, repeat: int):
     return min(times), out
 
 
-def hist_duckdb(root: str):
-    con = connect(root)
+def label_files(root: str, ds: str = "*") -> list[str]:
+    """The label parts as a pandas / polars user finds them (a glob; the benchmark's units are all committed)."""
+    return sorted(glob.glob(f"{root}/labels/{LABEL_SET}/dataset_id={ds}/part-*.parquet"))
+
+
+def hist_sql(root: str):
+    """What ``villax query --root ROOT HIST_SQL`` runs: connect (the views over the committed parts), the
+    query, the result as Arrow. Nothing cached by the project (no code_counts)."""
 
     def run():
-        return con.sql("SELECT dataset_id, pos, code, count(*) AS n FROM label_codes GROUP BY ALL").fetchall()
+        return run_query(root, HIST_SQL).to_pylist()
+
+    return run
+
+
+def hist_sql_unnest(root: str):
+    def run():
+        return run_query(root, HIST_SQL_UNNEST).to_pylist()
+
+    return run
+
+
+def hist_sql_before(root: str):
+    def run():
+        return run_query(root, HIST_SQL_BEFORE).to_pylist()
 
     return run
 
 
 def hist_polars(root: str):
+    """polars as its users write it: scan_parquet over the files, explode the list with its positions."""
+    files = label_files(root)
+
     def run():
-        lf = open_labels(root, LABEL_SET).select("dataset_id", "codes")
         return (
-            lf.with_columns(pos=pl.int_ranges(0, pl.col("codes").list.len(), dtype=pl.UInt8))
+            pl.scan_parquet(files)
+            .select("dataset_id", "codes")
+            .with_columns(pos=pl.int_ranges(0, pl.col("codes").list.len(), dtype=pl.UInt8))
             .explode("codes", "pos")
             .group_by("dataset_id", "pos", "codes")
             .len()
             .collect()
         )
+
+    return run
+
+
+def hist_polars_code_columns(root: str):
+    """polars over the stored per-position columns code_0 ... (schema 1.1): one group_by per position."""
+    files = label_files(root)
+
+    def run():
+        lf = pl.scan_parquet(files)
+        return pl.concat(
+            [
+                lf.group_by("dataset_id", pl.lit(j, pl.UInt8).alias("pos"), pl.col(f"code_{j}").alias("code")).len()
+                for j in range(N_TOK)
+            ]
+        ).collect()
 
     return run
 
@@ -241,18 +344,34 @@ def hist_duckdb_counts(root: str):
 
 
 def hist_pandas(root: str):
-    files = sorted(glob.glob(f"{root}/labels/{LABEL_SET}/dataset_id=*/part-*.parquet"))
+    """pandas vectorised: pyarrow reads dataset_id (as a dictionary: a categorical) and the codes, whose flat
+    values numpy reshapes to [labels, n]; a groupby per position (the fastest of the pandas forms tried
+    here: value_counts per position, a long frame with groupby or value_counts over three keys, or file by
+    file, took longer)."""
+    files = label_files(root)
 
     def run():
-        parts = []
-        for f in files:
-            df = pd.read_parquet(f, columns=["dataset_id", "codes"])
-            df["pos"] = [list(range(N_TOK))] * len(df)  # every label has n codes
-            long = df.explode(["codes", "pos"])
-            parts.append(long.groupby(["dataset_id", "pos", "codes"]).size())
-        return pd.concat(parts).groupby(level=[0, 1, 2]).sum()
+        t = pq.read_table(files, columns=["dataset_id", "codes"], read_dictionary=["dataset_id"], partitioning=None)
+        ds = t["dataset_id"].combine_chunks()
+        codes = t["codes"].combine_chunks()
+        df = pd.DataFrame(codes.values.to_numpy().reshape(len(codes), N_TOK), columns=[f"c{p}" for p in range(N_TOK)])
+        df["dataset_id"] = pd.Categorical.from_codes(ds.indices.to_numpy(), ds.dictionary.to_pylist())
+        return pd.concat(
+            {p: df.groupby(["dataset_id", f"c{p}"], observed=True).size() for p in range(N_TOK)}, names=["pos"]
+        )
 
     return run
+
+
+def as_hist(res) -> dict[tuple[str, int, int], int]:
+    """Any engine's histogram as {(dataset_id, pos, code): n}."""
+    if isinstance(res, pl.DataFrame):  # columns dataset_id, pos, code (or codes), len
+        return {(d, int(p), int(c)): int(n) for d, p, c, n in res.iter_rows()}
+    if isinstance(res, pd.Series):  # index pos, dataset_id, code
+        return {(d, int(p), int(c)): int(n) for (p, d, c), n in res.items()}
+    if res and isinstance(res[0], dict):
+        return {(r["dataset_id"], int(r["pos"]), int(r["code"])): int(r["n"]) for r in res}
+    return {(d, int(p), int(c)): int(n) for d, p, c, n in res}
 
 
 def join_pattern(root: str) -> tuple[str, list[int]]:
@@ -263,23 +382,25 @@ def join_pattern(root: str) -> tuple[str, list[int]]:
     return "ds03", [int(c) for c in row[0]]
 
 
-def join_duckdb(root: str, ds: str, pattern: list[int]):
-    con = connect(root)
+def join_sql(root: str, ds: str, pattern: list[int]):
     q = f"""SELECT l.episode_id, l.t, e.language FROM labels l JOIN episodes e USING (dataset_id, episode_id)
             WHERE l.dataset_id = '{ds}' AND l.codes = {pattern}::SMALLINT[]"""
 
     def run():
-        return con.sql(q).fetchall()
+        return run_query(root, q).to_pylist()
 
     return run
 
 
 def join_polars(root: str, ds: str, pattern: list[int]):
+    files = label_files(root, ds)
+    eps = sorted(glob.glob(f"{root}/episodes/{ds}/episodes/part-*.parquet"))
+
     def run():
-        lab = open_labels(root, LABEL_SET, ds).filter(pl.col("codes") == pl.lit(pattern, dtype=pl.List(pl.Int16)))
+        lab = pl.scan_parquet(files).filter(pl.col("codes") == pl.lit(pattern, dtype=pl.List(pl.Int16)))
         return (
             lab.join(
-                open_episodes(root, ds).select("dataset_id", "episode_id", "language"), on=["dataset_id", "episode_id"]
+                pl.scan_parquet(eps).select("dataset_id", "episode_id", "language"), on=["dataset_id", "episode_id"]
             )
             .select("episode_id", "t", "language")
             .collect()
@@ -289,13 +410,15 @@ def join_polars(root: str, ds: str, pattern: list[int]):
 
 
 def join_pandas(root: str, ds: str, pattern: list[int]):
-    files = sorted(glob.glob(f"{root}/labels/{LABEL_SET}/dataset_id={ds}/part-*.parquet"))
+    """pandas vectorised: the codes compared as a [labels, n] array, then a merge with the episodes."""
+    files = label_files(root, ds)
     eps = f"{root}/episodes/{ds}/episodes"
 
     def run():
-        lab = pd.concat([pd.read_parquet(f, columns=["dataset_id", "episode_id", "t", "codes"]) for f in files])
-        pat = tuple(pattern)
-        lab = lab[[tuple(c) == pat for c in lab["codes"]]]
+        t = pq.read_table(files, columns=["dataset_id", "episode_id", "t", "codes"], partitioning=None)
+        codes = t["codes"].combine_chunks()
+        hit = (codes.values.to_numpy().reshape(len(codes), N_TOK) == np.asarray(pattern, np.int16)).all(1)
+        lab = t.drop_columns(["codes"]).filter(pa.array(hit)).to_pandas()
         ep = pd.read_parquet(eps, columns=["dataset_id", "episode_id", "language"])
         return lab.merge(ep, on=["dataset_id", "episode_id"])[["episode_id", "t", "language"]]
 
@@ -305,54 +428,61 @@ def join_pandas(root: str, ds: str, pattern: list[int]):
 def bench_queries(root: str, sections: list[str], repeat: int, skip_pandas: bool) -> list[dict]:
     out = []
     if "hist" in sections:
-        ref = None
-
-        shutil.rmtree(os.path.join(root, "_cache"), ignore_errors=True)  # cold: count every part
-        for name, mk in (
-            ("duckdb", hist_duckdb),
-            ("polars", hist_polars),
-            ("code_stats_cold", hist_stats_cold),
-            ("code_stats_cached", hist_stats),
-            ("duckdb_code_counts_cached", hist_duckdb_counts),
-            ("pandas", hist_pandas),
-        ):
-            if name == "pandas" and skip_pandas:
-                continue
-            fn = mk(root)
-            if name.endswith("_cached"):
-                fn()  # fill the per-part cache first; the timed runs read it
-            s, res = best_of(fn, 1 if name == "pandas" else repeat)
-            if name == "duckdb":
-                ref = {(d, int(p), int(c)): int(n) for d, p, c, n in res}
-            else:
-                got = (
-                    {(d, int(p), int(c)): int(n) for d, p, c, n in res.iter_rows()}
-                    if name == "polars"
-                    else {(d, int(p), int(c)): int(n) for d, p, c, n in res}
-                    if name != "pandas"
-                    else {(d, int(p), int(c)): int(n) for (d, p, c), n in res.items()}
-                )
-                assert got == ref, f"{name} histogram differs from DuckDB's"
+        shutil.rmtree(os.path.join(root, "_cache"), ignore_errors=True)  # cold: nothing counted yet
+        engines = dict(
+            sql=hist_sql(root),
+            sql_unnest_labels=hist_sql_unnest(root),
+            sql_before=hist_sql_before(root),
+            polars=hist_polars(root),
+            polars_code_columns=hist_polars_code_columns(root),
+            code_stats_cold=hist_stats_cold(root),
+            code_stats_cached=hist_stats(root),
+            duckdb_code_counts_cached=hist_duckdb_counts(root),
+        )
+        if not skip_pandas:
+            engines["pandas"] = hist_pandas(root)
+        engines["code_stats_cached"]()  # fill the per-part cache; the timed runs of the *_cached read it
+        best = interleaved(engines, repeat)
+        ref = as_hist(best["sql"][1])
+        for name, (s, res, cpu) in best.items():
+            assert as_hist(res) == ref, f"{name} histogram differs from the SQL one"
             out.append(
                 dict(
                     section="hist",
                     engine=name,
                     seconds=round(s, 3),
-                    groups=len(ref or []),
-                    rows_counted=sum((ref or {}).values()) // N_TOK,
+                    cpu_seconds=round(cpu, 3),
+                    groups=len(ref),
+                    rows_counted=sum(ref.values()) // N_TOK,
                 )
             )
     if "join" in sections:
         ds, pattern = join_pattern(root)
-        ref = None
-        for name, mk in (("duckdb", join_duckdb), ("polars", join_polars), ("pandas", join_pandas)):
-            if name == "pandas" and skip_pandas:
-                continue
-            s, res = best_of(mk(root, ds, pattern), 1 if name == "pandas" else repeat)
-            n = len(res)
-            ref = n if ref is None else ref
-            assert n == ref, f"{name} join returned {n} rows, DuckDB {ref}"
-            out.append(dict(section="join", engine=name, seconds=round(s, 3), rows=n, pattern=pattern, dataset=ds))
+        engines = dict(sql=join_sql(root, ds, pattern), polars=join_polars(root, ds, pattern))
+        if not skip_pandas:
+            engines["pandas"] = join_pandas(root, ds, pattern)
+        best = interleaved(engines, repeat)
+        ref = sorted((r["episode_id"], r["t"], r["language"]) for r in best["sql"][1])
+        for name, (s, res, cpu) in best.items():
+            rows = (
+                ref
+                if name == "sql"
+                else sorted(
+                    res.iter_rows() if isinstance(res, pl.DataFrame) else res.itertuples(index=False, name=None)
+                )
+            )
+            assert [tuple(r) for r in rows] == ref, f"{name} join differs from the SQL one"
+            out.append(
+                dict(
+                    section="join",
+                    engine=name,
+                    seconds=round(s, 3),
+                    cpu_seconds=round(cpu, 3),
+                    rows=len(ref),
+                    pattern=pattern,
+                    dataset=ds,
+                )
+            )
     return out
 
 
@@ -439,6 +569,42 @@ def bench_reader(workdir: str, samples: int, size: int) -> list[dict]:
     return out
 
 
+GOALS = {"hist_sql_cold_s": 2.0}  # issue 14: the SQL histogram over 50M labels, cold, at most 2 s
+AT_MOST = ["hist_sql_cold_s"]
+
+
+def ratios(results: list[dict]) -> tuple[dict[str, float | None], dict[str, str]]:
+    """The figures written with --json: seconds of the SQL histogram, and each baseline's time over the
+    project's (x times faster), the ACT reader's rate over its decode limit."""
+    sec = {(x["section"], x["engine"]): x["seconds"] for x in results if "seconds" in x}
+    out: dict[str, float | None] = {}
+    pending: dict[str, str] = {}
+
+    def over(key: str, section: str, base: str, ours: str) -> None:
+        if (section, base) in sec and sec.get((section, ours)):
+            out[key] = sec[(section, base)] / sec[(section, ours)]
+
+    out["hist_sql_cold_s"] = sec.get(("hist", "sql"))
+    cpu = {x["engine"]: x["cpu_seconds"] for x in results if x["section"] == "hist"}
+    if "sql" in cpu:  # informative: the CPU the query needs, less dependent on what else the machine runs
+        out["hist_sql_cold_cpu_s"] = cpu["sql"]
+    if out["hist_sql_cold_s"] is None:
+        pending["hist_sql_cold_s"] = "section hist not run (--sections)"
+    else:
+        out["hist_code_stats_cold_s"] = sec[("hist", "code_stats_cold")]
+    for base in ("pandas", "polars", "sql_unnest_labels", "sql_before"):
+        over(f"hist_sql_over_{base}", "hist", base, "sql")
+    over("hist_code_stats_cold_over_pandas", "hist", "pandas", "code_stats_cold")
+    for base in ("pandas", "polars"):
+        over(f"join_sql_over_{base}", "join", base, "sql")
+    rd = {x["what"]: x["samples_per_s"] for x in results if x["section"] == "reader"}
+    limit = next((v for k, v in rd.items() if k.startswith("decode limit")), None)
+    one = next((v for k, v in rd.items() if k.startswith("ActDataset")), None)
+    if limit and one:
+        out["reader_over_decode_limit"] = one / limit
+    return out, pending
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rows", type=float, default=50e6)
@@ -450,34 +616,35 @@ def main() -> None:
     ap.add_argument("--keep", action="store_true", help="keep the generated root (reused by the next run)")
     ap.add_argument("--reader-samples", type=int, default=300)
     ap.add_argument("--reader-size", type=int, default=128, help="frame side of the reader world (px)")
+    ap.add_argument("--json", default=None, help="write the figures here (benchmarks/report.py's shape)")
     args = ap.parse_args()
     sections = args.sections.split(",")
     os.makedirs(args.workdir, exist_ok=True)
     root = os.path.join(args.workdir, "label-root")
-    report: dict = dict(
-        cpus=os.cpu_count(),
-        load_avg_before=[round(x, 2) for x in os.getloadavg()],
-        command=" ".join([os.path.basename(sys.executable)] + sys.argv),
-    )
+    details: dict = dict(load_avg_before=[round(x, 2) for x in os.getloadavg()], repeat=args.repeat)
     results = []
     if {"hist", "join"} & set(sections):
         info = generate(root, int(args.rows), args.datasets)
-        report.update(rows=int(args.rows), datasets=args.datasets, generated=info)
+        details.update(rows=int(args.rows), datasets=args.datasets, generated=info)
         results += bench_queries(root, sections, args.repeat, args.skip_pandas)
     if "reader" in sections:
         results += bench_reader(args.workdir, args.reader_samples, args.reader_size)
-    report["load_avg_after"] = [round(x, 2) for x in os.getloadavg()]
-    for sec in ("hist", "join"):
-        r = {x["engine"]: x["seconds"] for x in results if x["section"] == sec}
-        if "pandas" in r:
-            for eng in ("duckdb", "polars", "code_stats_cold", "code_stats_cached", "duckdb_code_counts_cached"):
-                if eng in r and r[eng]:
-                    report[f"{sec}_speedup_{eng}_vs_pandas"] = round(r["pandas"] / r[eng], 1)
-    report["results"] = results
+    details["load_avg_after"] = [round(x, 2) for x in os.getloadavg()]
+    details["results"] = results
     for x in results:
         print("  ".join(f"{k}={v}" for k, v in x.items()))
-    print(json.dumps(report, indent=1))
-    if not args.keep:
+    got, pending = ratios(results)
+    rep = write_json(
+        args.json,
+        "query",
+        got,
+        {k: v for k, v in GOALS.items() if k in got},
+        at_most=AT_MOST,
+        pending=pending,
+        details=details,
+    )
+    print(json.dumps({k: rep[k] for k in ("ratios", "goals", "pending", "machine")}, indent=1))
+    if not args.keep and {"hist", "join"} & set(sections):
         shutil.rmtree(root, ignore_errors=True)
 
 

@@ -36,6 +36,23 @@ AGREEMENT_KEYS = (
 )
 
 
+# schema latent_label 1.1: code_0 ... code_7, each token's code again as a plain int16 column (readers that
+# scan per position, the label_codes view, read them instead of unnesting ``codes``; see docs/decisions.md)
+CODE_COLUMNS = tuple(f.name for f in schema.load("latent_label").arrow if f.name.removeprefix("code_").isdigit())
+
+
+def code_columns(codes: np.ndarray, n_tokens: int) -> dict[str, pa.Array]:
+    """The per-position columns of ``codes`` (int16, the flat values of n_tokens codes per label): code_j =
+    token j's code for j < n_tokens, NULL beyond; all NULL when n_tokens exceeds the columns (readers then
+    use ``codes``)."""
+    m = len(codes) // n_tokens if n_tokens else 0
+    v = np.asarray(codes, np.int16).reshape(m, n_tokens) if n_tokens <= len(CODE_COLUMNS) else None
+    return {
+        name: pa.array(v[:, j]) if v is not None and j < n_tokens else pa.nulls(m, pa.int16())
+        for j, name in enumerate(CODE_COLUMNS)
+    }
+
+
 def _list(values: np.ndarray, width: int, typ: pa.DataType) -> pa.Array:
     n = len(values) // width if width else 0
     offsets = pa.array(np.arange(n + 1, dtype=np.int32) * width)
@@ -105,6 +122,7 @@ def label_table(buf: UnitBuffer, label_set: str, ckpt_hash: str, n_tokens: int, 
     t = np.asarray(pc.list_flatten(out["t"]).to_numpy(), np.int64)
     stride = np.asarray(out["stride"].to_numpy(), np.int64)[rep]
     total = len(t)
+    codes = np.asarray(pc.list_flatten(out["codes"]).to_numpy(), np.int16)
     cols: dict[str, Any] = dict(
         label_set=pa.array([label_set] * total, pa.string()),
         dataset_id=pa.array([unit.dataset_id] * total, pa.string()),
@@ -114,9 +132,10 @@ def label_table(buf: UnitBuffer, label_set: str, ckpt_hash: str, n_tokens: int, 
         t_next=pa.array(t + stride),
         stride=pa.array(stride.astype(np.int32)),
         phase=pc.take(out["phase"], pa.array(rep)),
-        codes=_list(np.asarray(pc.list_flatten(out["codes"]).to_numpy(), np.int16), n_tokens, pa.int16()),
+        codes=_list(codes, n_tokens, pa.int16()),
         checkpoint_hash=pa.array([ckpt_hash] * total, pa.string()),
         unit=pa.array([unit.unit_id] * total, pa.string()),
+        **code_columns(codes, n_tokens),
     )
     for name in ("code_vectors", "tokens"):
         if out[name].null_count < len(out):

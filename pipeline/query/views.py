@@ -10,7 +10,10 @@ Views (one per table of docs/store.md), each over the table's committed part fil
 (:mod:`pipeline.query.sources`: a unit's files count once its marker is written, never from a listing):
 
     labels        schema latent_label   <root>/labels/<set>/dataset_id=<id>/part-<unit>.parquet
-    label_codes   one row per (label, token position): label columns + pos (0-based) + code
+    label_codes   one row per (label, token position): label columns + pos (0-based) + code; on a local
+                  root read from the parts' per-position columns code_0 ... (schema latent_label 1.1;
+                  ``codes`` unnested where a part has none), on an object store ``codes`` unnested;
+                  ``labels`` and :func:`open_labels` leave the code_j columns out
     episodes      schema episode        <root>/episodes/<id>/episodes/part-<unit>.parquet
     steps         schema step           <root>/episodes/<id>/steps/part-<unit>.parquet
     quality       schema quality        <root>/quality/<id>/scores/part-<unit>.parquet
@@ -26,9 +29,12 @@ Views (one per table of docs/store.md), each over the table's committed part fil
 Every view is fixed when ``connect`` is called: the units committed then (connect again to see later
 ones). The Parquet views are pyarrow datasets opened with pipeline.storage's file systems, registered on
 the connection: DuckDB scans them as Arrow, pushing projections and filters into pyarrow, so a root on
-an object store needs no DuckDB extension, and the connection is made with extension autoloading and
-autoinstalling off (nothing is downloaded at run time). A part written under an older minor schema
-version reads with the newer columns as NULL, as ``pipeline.schema.read`` does. A storage failure
+an object store needs no DuckDB extension. On a local root, ``labels`` and ``label_codes`` read the same
+committed parts with DuckDB's own Parquet reader instead (on the code histogram 2x faster over the
+list, 4x over the per-position columns: it hands the aggregation dictionary-encoded vectors; see
+docs/decisions.md), with the same columns, types and rows. The connection is made with extension
+autoloading and autoinstalling off (nothing is downloaded at run time). A part written under an older
+minor schema version reads with the newer columns as NULL, as ``pipeline.schema.read`` does. A storage failure
 during a scan is a :class:`pipeline.storage.StorageError` from :func:`run_sql` / :func:`sql` /
 :func:`collect` (retried first), never an empty or short answer.
 """
@@ -36,16 +42,19 @@ during a scan is a :class:`pipeline.storage.StorageError` from :func:`run_sql` /
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import duckdb
 import polars as pl
 import pyarrow as pa
+import pyarrow.parquet as pq
 
-from pipeline import storage
+from pipeline import schema, storage
 from pipeline.errors import VillaxError
+from pipeline.labeling.writer import CODE_COLUMNS
 from pipeline.query.manifests import label_sets_table, mixture_tables
-from pipeline.query.sources import TABLES, Snapshot, store_root
+from pipeline.query.sources import TABLES, Part, Snapshot, store_root
 from pipeline.query.stats import code_counts_table
 
 # Never fetch or load an extension behind the user's back: the views need none (see the module doc).
@@ -80,11 +89,13 @@ def connect(
         con.execute(f"SET memory_limit = {_sql_str(memory_limit)}")
     for name in TABLES:
         con.register(f"_{name}_parts", snap.dataset(name))
-        con.execute(f"CREATE OR REPLACE VIEW {name} AS SELECT * FROM _{name}_parts")
-    con.execute("""CREATE OR REPLACE VIEW label_codes AS
-        SELECT label_set, dataset_id, episode_id, segment_index, t, t_next, stride, phase,
-               unnest(range(len(codes))) AS pos, unnest(codes) AS code
-        FROM labels""")
+        if name != "labels":
+            con.execute(f"CREATE OR REPLACE VIEW {name} AS SELECT * FROM _{name}_parts")
+    label_parts = snap.parts("labels")
+    native = _native_labels(con, label_parts) if label_parts and not storage.is_remote(snap.root) else None
+    con.execute(f"CREATE OR REPLACE VIEW _labels_all AS {native or 'SELECT * FROM _labels_parts'}")
+    con.execute(f"CREATE OR REPLACE VIEW labels AS SELECT * EXCLUDE ({', '.join(CODE_COLUMNS)}) FROM _labels_all")
+    con.execute(f"CREATE OR REPLACE VIEW label_codes AS {_label_codes_sql('_labels_all', native is not None)}")
     side = dict(zip(SIDE_VIEWS, (*mixture_tables(snap.root), *label_sets_table(snap.root, snap))))
     if code_counts:
         side["code_counts"] = code_counts_table(snap.root, snapshot=snap)
@@ -92,6 +103,67 @@ def connect(
         con.register(f"_{name}_arrow", tbl)
         con.execute(f"CREATE OR REPLACE VIEW {name} AS SELECT * FROM _{name}_arrow")
     return con
+
+
+_LABEL_KEYS = "label_set, dataset_id, episode_id, segment_index, t, t_next, stride, phase"
+
+
+def _label_codes_sql(src: str, per_position: bool) -> str:
+    """``label_codes`` over the labels view ``src``: one row per (label, token position), the same rows and
+    types either way.
+
+    ``per_position`` (DuckDB's own reader, a local root): without unnesting where the part has the plain
+    int16 columns ``code_j`` (schema latent_label 1.1), one branch per token position, NULL where the
+    labels have no token j (a branch over an all-NULL column is skipped from the Parquet statistics);
+    labels without them (parts of schema 1.0, or n above the columns) have code_0 NULL and are unnested
+    from ``codes``. Otherwise (the Arrow dataset, an object store) ``codes`` unnested in one scan: there
+    each branch would be a scan of its own, and every scan its own requests for the same files
+    (measured on the loopback S3 server: 2.3x the time of one unnest)."""
+    unnest = f"SELECT {_LABEL_KEYS}, unnest(range(len(codes))) AS pos, unnest(codes) AS code FROM {src}"
+    if not per_position:
+        return unnest
+    per_pos = [
+        f"SELECT {_LABEL_KEYS}, CAST({j} AS BIGINT) AS pos, {c} AS code FROM {src} WHERE {c} IS NOT NULL"
+        for j, c in enumerate(CODE_COLUMNS)
+    ]
+    return "\nUNION ALL ".join([*per_pos, f"{unnest} WHERE {CODE_COLUMNS[0]} IS NULL"])
+
+
+def _native_labels(con: duckdb.DuckDBPyConnection, parts: list[Part]) -> str | None:
+    """SQL reading the committed label parts of a local root with DuckDB's own Parquet reader (the Arrow scan
+    of ``_labels_parts`` decodes and groups 2-4x slower), as the Arrow dataset reads them: the schema's
+    columns in its order and types, a column that a part lacks (an older minor version) NULL, dataset_id
+    from the part's ``dataset_id=`` folder (a filter on it skips the other folders' files unopened).
+
+    The parts are grouped by the columns their footers hold, one ``read_parquet`` per group. None when a
+    footer cannot be read (a part gone or damaged): the Arrow dataset then reads the labels, so the
+    query reports it as before."""
+    sch = schema.load("latent_label").arrow
+    types = dict((r[0], r[1]) for r in con.sql("DESCRIBE SELECT * FROM _labels_parts").fetchall())
+
+    def present(p: Part) -> tuple[tuple[str, str], ...]:
+        return tuple((f.name, str(f.type)) for f in pq.read_schema(p.uri) if f.name in sch.names)
+
+    try:
+        with ThreadPoolExecutor(max_workers=min(8, len(parts))) as ex:
+            keys = list(ex.map(present, parts))
+    except (OSError, pa.ArrowException):
+        return None
+    groups: dict[tuple[tuple[str, str], ...], list[str]] = {}
+    for p, k in zip(parts, keys):
+        groups.setdefault(k, []).append(p.uri)
+    selects = []
+    for key, uris in groups.items():
+        have = {n for n, _ in key} | {"dataset_id"}
+        cols = ", ".join(
+            f"CAST({n} AS {types[n]}) AS {n}" if n in have else f"CAST(NULL AS {types[n]}) AS {n}" for n in sch.names
+        )
+        files = ", ".join(_sql_str(u) for u in uris)
+        selects.append(
+            f"SELECT {cols} FROM read_parquet([{files}], hive_partitioning = true, "
+            "hive_types = {'dataset_id': VARCHAR}, union_by_name = false)"
+        )
+    return "\nUNION ALL ".join(selects)
 
 
 def run_sql(con: duckdb.DuckDBPyConnection, query: str, root: str) -> pa.Table:
@@ -156,8 +228,9 @@ def _scan(
 
 
 def open_labels(root: str | os.PathLike, label_set: str | None = None, dataset_id: str | None = None) -> pl.LazyFrame:
-    """Labels (schema latent_label) of one label set (all sets when None), optionally one dataset."""
-    return _scan(root, "labels", dataset_id, label_set)
+    """Labels (schema latent_label) of one label set (all sets when None), optionally one dataset; without
+    the per-position copies code_0 ... of ``codes`` (as the ``labels`` view)."""
+    return _scan(root, "labels", dataset_id, label_set).drop(CODE_COLUMNS)
 
 
 def open_episodes(root: str | os.PathLike, dataset_id: str | None = None) -> pl.LazyFrame:

@@ -22,6 +22,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import torch
 import yaml
 
@@ -30,6 +32,7 @@ from pipeline.engine import Counts, UnitOutcome, WorkUnit, commit_unit
 from pipeline.ingest.base import RawEpisode
 from pipeline.ingest.writer import EpisodeWriter
 from pipeline.labeling import labelset
+from pipeline.labeling.writer import code_columns
 from pipeline.layout import StoreLayout
 from pipeline.mixture.build import build_mixture as _build
 from pipeline.mixture.spec import parse_spec
@@ -203,6 +206,18 @@ def world_labels(
     return out
 
 
+def with_code_columns(table: pa.Table) -> pa.Table:
+    """The per-position columns code_0 ... as the label writer fills them (labels of one n only; a part
+    whose labels hold different numbers of codes keeps them NULL, and is read from ``codes``)."""
+    lens = set(pc.list_value_length(table["codes"]).to_pylist())
+    if len(lens) != 1:
+        return table
+    cols = code_columns(np.asarray(pc.list_flatten(table["codes"]).to_numpy(), np.int16), lens.pop())
+    for name, col in cols.items():
+        table = table.set_column(table.schema.get_field_index(name), name, col)
+    return table
+
+
 def write_labels(
     root: str, label_set: str, dataset_id: str, rows: list[dict], parts: int = 1, commit: bool = True
 ) -> list[str]:
@@ -215,7 +230,7 @@ def write_labels(
         uri = layout.label_part(label_set, dataset_id, unit.id)
 
         def work(_: WorkUnit, chunk=chunk, uri=uri) -> UnitOutcome:
-            schema.write(schema.table_from_rows(chunk, "latent_label", uri), uri, "latent_label")
+            schema.write(with_code_columns(schema.table_from_rows(chunk, "latent_label", uri)), uri, "latent_label")
             return UnitOutcome(
                 files={labelset.LABELS: [uri]},
                 counts=Counts(read=len(chunk), written=len(chunk)),

@@ -7,6 +7,7 @@ import io
 import json
 import math
 import shutil
+import uuid
 
 import numpy as np
 import polars as pl
@@ -15,10 +16,13 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
+from pipeline import schema, storage
 from pipeline.cli import app as villax
 from pipeline.engine import Counts, UnitOutcome, WorkUnit, commit_unit
 from pipeline.errors import VillaxError
 from pipeline.labeling import labelset
+from pipeline.labeling.writer import CODE_COLUMNS, code_columns
+from pipeline.layout import StoreLayout
 from pipeline.query import (
     connect,
     list_label_sets,
@@ -32,6 +36,7 @@ from pipeline.query import (
     sql,
 )
 from pipeline.query.stats import code_stats, perplexity, usage
+from pipeline.store import unit_id_for
 from tests.pipeline.query import factory as F
 
 # The tiny set by hand: bridge pos0 {1: 2, 4: 1}, pos1 {2: 2, 3: 1}; demo_ego pos0 {1: 1, 0: 1}, pos1 {2: 1, 0: 1}
@@ -270,3 +275,112 @@ def test_code_counts_cache_and_view(world, tmp_path):
     st = code_stats(root, "tiny")
     assert st.labels["bridge"] == 1 and st.counts["bridge"].tolist() == [[0, 1, 0, 0, 0], [0, 0, 1, 0, 0]]
     assert code_stats(root, "tiny", cache=False).counts["bridge"].tolist() == st.counts["bridge"].tolist()
+
+
+@pytest.mark.parametrize("where", ["local", "s3"])
+def test_label_codes_over_every_part_layout(where, tmp_path, request):
+    """label_codes gives every (label, position) once whatever the part holds: the per-position columns
+    (schema 1.1, as the writer fills them), only ``codes`` (a 1.1 part with them NULL, as for n > 8), or
+    a 1.0 part without them; ``labels`` and open_labels show the same columns as before them."""
+    root = str(tmp_path) if where == "local" else f"s3://villax-test/{uuid.uuid4().hex[:12]}"
+    if where == "s3":
+        request.getfixturevalue("s3_server")
+
+    def rows(ds, codes):
+        return [
+            dict(
+                label_set="s",
+                dataset_id=ds,
+                episode_id=f"e{i}",
+                segment_index=0,
+                t=i,
+                t_next=i + 2,
+                stride=2,
+                phase=0,
+                codes=c,
+                checkpoint_hash="h",
+                unit="u",
+            )
+            for i, c in enumerate(codes)
+        ]
+
+    flat = [[1, 2, 3], [1, 0, 3]]
+    nine = [list(range(9)), [8] * 9]
+    F.write_labels(root, "s", "bridge", rows("bridge", flat))
+    uri = StoreLayout(root).label_part("s", "jaco_play", unit_id_for("nine"))
+    listed = schema.table_from_rows(rows("jaco_play", nine), "latent_label", uri)  # code_* all NULL
+    assert listed["code_0"].null_count == 2
+
+    def work(_, tbl=listed, uri=uri):
+        schema.write(tbl, uri, "latent_label")
+        return UnitOutcome(files={labelset.LABELS: [uri]}, counts=Counts(2, 2))
+
+    commit_unit(labelset.ledger(root, "s"), work, WorkUnit(unit_id_for("nine"), "nine", "t"))
+    old_uri = StoreLayout(root).label_part("s", "demo_ego", unit_id_for("old"))
+    old = schema.table_from_rows(rows("demo_ego", [[4, 4], [5, 6]]), "latent_label", old_uri)
+    old = old.drop_columns(list(CODE_COLUMNS)).replace_schema_metadata(
+        {b"villax.schema": b"latent_label", b"villax.schema_version": b"1.0"}
+    )
+
+    def work_old(_, uri=old_uri):
+        storage.write_with(uri, lambda fs, path: pq.write_table(old, path, filesystem=fs))
+        return UnitOutcome(files={labelset.LABELS: [uri]}, counts=Counts(2, 2))
+
+    commit_unit(labelset.ledger(root, "s"), work_old, WorkUnit(unit_id_for("old"), "old", "t"))
+    want: dict = {}
+    for ds, codes in (("bridge", flat), ("jaco_play", nine), ("demo_ego", [[4, 4], [5, 6]])):
+        for c in codes:
+            for p, k in enumerate(c):
+                want[(ds, p, k)] = want.get((ds, p, k), 0) + 1
+    con = connect(root)
+    q = "SELECT dataset_id, pos, code, count(*) AS n FROM label_codes GROUP BY ALL"
+    assert {(d, p, c): n for d, p, c, n in con.sql(q).fetchall()} == want
+    plan = con.sql("EXPLAIN " + q).fetchall()[0][1]  # local: DuckDB's own reader; s3: the Arrow dataset
+    assert ("READ_PARQUET" in plan) == (where == "local") and ("ARROW" in plan) == (where == "s3")
+    assert con.sql("SELECT typeof(pos), typeof(code) FROM label_codes LIMIT 1").fetchall() == [("BIGINT", "SMALLINT")]
+    one = con.sql("SELECT t, pos, code FROM label_codes WHERE dataset_id = 'bridge' AND t = 1 ORDER BY pos")
+    assert one.fetchall() == [(1, 0, 1), (1, 1, 0), (1, 2, 3)]
+    names = [r[0] for r in con.sql("DESCRIBE labels").fetchall()]
+    assert names == [n for n in schema.load("latent_label").arrow.names if n not in CODE_COLUMNS]
+    assert open_labels(root, "s").collect_schema().names() == names
+    got = {
+        (d, p, c): n
+        for d, p, c, n in open_label_codes(root, "s").group_by("dataset_id", "pos", "code").len().collect().iter_rows()
+    }
+    assert got == want
+
+
+def test_code_columns_as_the_writer_fills_them():
+    cols = code_columns(np.array([1, 2, 3, 4], np.int16), 2)
+    assert list(cols) == list(CODE_COLUMNS) and len(CODE_COLUMNS) == 8
+    assert cols["code_0"].to_pylist() == [1, 3] and cols["code_1"].to_pylist() == [2, 4]
+    assert all(cols[c].null_count == 2 for c in CODE_COLUMNS[2:])
+    wide = code_columns(np.arange(18, dtype=np.int16), 9)  # more tokens than columns: all NULL, codes only
+    assert all(wide[c].null_count == 2 and wide[c].type == pa.int16() for c in CODE_COLUMNS)
+
+
+def test_a_damaged_label_part_fails_the_query_not_the_connection(tmp_path):
+    """A committed part whose footer cannot be read: connect still works (the labels fall back to the Arrow
+    dataset) and the query over the labels fails with the file's error, as before DuckDB read them."""
+    row = dict(
+        label_set="s",
+        dataset_id="bridge",
+        episode_id="e",
+        segment_index=0,
+        t=0,
+        t_next=2,
+        stride=2,
+        phase=0,
+        codes=[1, 2],
+        checkpoint_hash="h",
+        unit="u",
+    )
+    (uri,) = F.write_labels(str(tmp_path), "s", "bridge", [row])
+    assert run_query(str(tmp_path), "SELECT count(*) AS n FROM label_codes").to_pylist() == [{"n": 2}]
+    with open(uri, "r+b") as f:
+        f.seek(-12, 2)
+        f.write(b"garbage-tail")
+    con = connect(str(tmp_path))
+    assert con.sql("SELECT count(*) FROM episodes").fetchall() == [(0,)]
+    with pytest.raises(VillaxError, match="query failed"):
+        run_query(str(tmp_path), "SELECT count(*) FROM labels")
