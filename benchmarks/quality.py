@@ -2,12 +2,16 @@
 
     .venv/bin/python benchmarks/quality.py                 # default mix: robot-like + human-like videos
     .venv/bin/python benchmarks/quality.py --repeat 5 --stage
+    .venv/bin/python benchmarks/quality.py --json /tmp/bench/quality.json   # also the report (benchmarks/report.py)
 
 Builds a small episode store in a temporary folder (robot episodes encoded by the real ingest writer,
 human clips referencing source MP4s), then, per episode and alternating to share any machine noise:
 
 * decode-only: ``pipeline.video.iter_frames`` plus :func:`pipeline.quality.metrics.downscale` to the
-  analysis size (exactly the frames the scorer consumes, made the same way), nothing else;
+  analysis size (exactly the frames the scorer consumes, made the same way), nothing else, measured two
+  ways: in this thread ("plain"), and through the stage's own reader (``scan.DecodeAhead``: the same
+  decode and downscale in a thread of its own, batches dropped unscored); the faster of the two, per
+  measure, is the baseline;
 * scored: ``pipeline.quality.scan.measure_episode`` (the stage's pass-1 work: same decode plus every
   metric, hashes, cut detection, low-dimensional checks; states/actions read as the stage reads them,
   from the step parts its plan takes from the ingest markers, ``pipeline.quality.job.plan_dataset``).
@@ -33,6 +37,7 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout: the pipeline below
 
+from benchmarks.report import write_json  # noqa: E402
 from pipeline import frames as F  # noqa: E402
 from pipeline import video  # noqa: E402
 from pipeline.engine import RunContext  # noqa: E402
@@ -41,7 +46,7 @@ from pipeline.ingest.writer import EpisodeWriter  # noqa: E402
 from pipeline.quality.config import Analysis, QualityConfig, load_config  # noqa: E402
 from pipeline.quality.job import plan_dataset  # noqa: E402
 from pipeline.quality.metrics import analysis_size, downscale  # noqa: E402
-from pipeline.quality.scan import measure_episode, read_lowdim  # noqa: E402
+from pipeline.quality.scan import DecodeAhead, measure_episode, read_lowdim  # noqa: E402
 from pipeline.registry import load_registry  # noqa: E402
 from pipeline.stages.quality import QualityStage, QualityStageConfig  # noqa: E402
 from pipeline.store import EpisodeStore  # noqa: E402
@@ -131,6 +136,7 @@ def build(
 
 
 def decode_only(ep: dict, analysis) -> int:
+    """Decode-only in this thread: ``iter_frames`` + the scorer's ``downscale``, nothing else."""
     ref = F.video_ref(ep, analysis.camera)
     info = video.probe(ref["uri"], check_tail=False) if "hw" not in ep else None
     hw = ep.get("hw") or analysis_size(info.height, info.width, analysis.short_side)
@@ -142,6 +148,19 @@ def decode_only(ep: dict, analysis) -> int:
                 break
             downscale(f, hw)  # the same downscale the scorer does: decode-only = the frames it consumes
             n += 1
+    return n
+
+
+def decode_reader(ep: dict, analysis) -> int:
+    """Decode-only through the stage's own reader (:class:`pipeline.quality.scan.DecodeAhead`: the same
+    decoding and downscale in a thread of its own), every batch taken and dropped unscored."""
+    feed = DecodeAhead.of_episode(ep, analysis)
+    n = 0
+    try:
+        for batch in feed:
+            n += len(batch)
+    finally:
+        feed.close()
     return n
 
 
@@ -164,24 +183,31 @@ def bench_dataset(b: dict, ds: str, cfg: QualityConfig, args: argparse.Namespace
         lowdim.update(read_lowdim(plan.steps.get(iu, []), [e["episode_id"] for e in eps if e["has_state"]]))
     for e in eps:  # warm-up: file cache, imports (scipy for phash, scenedetect), decoder init
         decode_only(e, analysis)
+        decode_reader(e, analysis)
     measure_episode(eps[0], analysis, lowdim.get(eps[0]["episode_id"], (None, None)))
-    best_dec = best_sc = best_cdec = best_csc = 0.0
+    best = dict(plain=[0.0, 0.0], reader=[0.0, 0.0], scored=[0.0, 0.0])  # frames/s: wall, per CPU-second
     frames = 0
     for _ in range(args.repeat):
-        td = ts = cd = cs = 0.0
+        spent = {k: [0.0, 0.0] for k in best}
         frames = 0
-        for e in eps:  # alternate per episode so machine noise hits both alike
-            t, c = time.perf_counter(), time.process_time()
-            frames += decode_only(e, analysis)
-            td += time.perf_counter() - t
-            cd += time.process_time() - c
-            t, c = time.perf_counter(), time.process_time()
-            rec = measure_episode(e, analysis, lowdim.get(e["episode_id"], (None, None)))
-            ts += time.perf_counter() - t
-            cs += time.process_time() - c
-            assert rec["error"] is None, rec["error"]
-        best_dec, best_sc = max(best_dec, frames / td), max(best_sc, frames / ts)
-        best_cdec, best_csc = max(best_cdec, frames / cd), max(best_csc, frames / cs)
+        for e in eps:  # alternate per episode so machine noise hits all three alike
+            for k in best:
+                t, c = time.perf_counter(), time.process_time()
+                if k == "plain":
+                    frames += decode_only(e, analysis)
+                elif k == "reader":
+                    decode_reader(e, analysis)
+                else:
+                    rec = measure_episode(e, analysis, lowdim.get(e["episode_id"], (None, None)))
+                    assert rec["error"] is None, rec["error"]
+                spent[k][0] += time.perf_counter() - t
+                spent[k][1] += time.process_time() - c
+        for k, (wall, cpu) in spent.items():
+            best[k] = [max(best[k][0], frames / wall), max(best[k][1], frames / cpu)]
+    # decode-only = the faster of the two ways to decode the same frames (per measure): the baseline is
+    # never the slower one, whichever a machine (or its malloc) favours
+    best_dec, best_cdec = max(best["plain"][0], best["reader"][0]), max(best["plain"][1], best["reader"][1])
+    best_sc, best_csc = best["scored"]
     size = args.robot_size if ds == "bench_robot" else args.human_size
     return dict(
         episodes=len(eps),
@@ -195,6 +221,10 @@ def bench_dataset(b: dict, ds: str, cfg: QualityConfig, args: argparse.Namespace
         decode_fps_per_cpu_s=round(best_cdec, 1),
         scored_fps_per_cpu_s=round(best_csc, 1),
         cpu_ratio=round(best_csc / best_cdec, 3),
+        decode_plain_fps=round(best["plain"][0], 1),
+        decode_reader_fps=round(best["reader"][0], 1),
+        decode_plain_fps_per_cpu_s=round(best["plain"][1], 1),
+        decode_reader_fps_per_cpu_s=round(best["reader"][1], 1),
     )
 
 
@@ -247,6 +277,13 @@ def _print(results: dict) -> None:
         f"ratio scored/decode-only (all files, wall clock): {results['all']['ratio']}  (goal >= 0.8); "
         f"per CPU-second: {results['all']['cpu_ratio']}"
     )
+    for ds in ("bench_robot", "bench_human"):
+        r = results[ds]
+        print(
+            f"{ds}: decode-only fr/s in this thread {r['decode_plain_fps']}"
+            f" ({r['decode_plain_fps_per_cpu_s']} per CPU-s), through the stage's reader thread"
+            f" {r['decode_reader_fps']} ({r['decode_reader_fps_per_cpu_s']} per CPU-s)"
+        )
     if "stage" in results:
         print("stage under Ray:", json.dumps(results["stage"]))
 
@@ -261,7 +298,9 @@ def main() -> None:
     ap.add_argument("--human-size", type=int, nargs=2, default=[480, 640], metavar=("H", "W"))
     ap.add_argument("--repeat", type=int, default=3, help="rounds; best round is reported")
     ap.add_argument("--stage", action="store_true", help="also run the quality stage under Ray")
-    ap.add_argument("--json", action="store_true", help="print the result as JSON only")
+    ap.add_argument(
+        "--json", metavar="PATH", default=None, help="also write the report here (benchmarks/report.py's shape)"
+    )
     ap.add_argument(
         "--analysis",
         action="append",
@@ -289,10 +328,14 @@ def main() -> None:
         if args.stage:
             results["stage"] = run_stage(b, d, results["all"]["frames"])
         results["build_s"] = round(build_s, 1)
-    if args.json:
-        print(json.dumps(results, indent=1))
-    else:
-        _print(results)
+    _print(results)
+    write_json(
+        args.json,
+        "quality",
+        {"scored_over_decode": results["all"]["ratio"], "scored_over_decode_cpu": results["all"]["cpu_ratio"]},
+        {"scored_over_decode": 0.8},
+        details=results,
+    )
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ BENCHMARKS: dict[str, list[str]] = {
     "quality": ["benchmarks/quality.py"],
     "shards": ["benchmarks/shards.py"],
     "ingest": ["benchmarks/ingest.py"],
-    "query": ["benchmarks/query.py", "--sections", "hist,join"],
+    "query": ["benchmarks/query.py", "--sections", "hist,join,reader", "--keep"],
     "idm": ["benchmarks/idm.py"],
 }
 

@@ -3,6 +3,7 @@ memory with 10x the input.
 
     .venv/bin/python benchmarks/shards.py                 # defaults below, ~2-4 min on 2 busy cores
     .venv/bin/python benchmarks/shards.py --episodes 24 --scale 10 --ray
+    .venv/bin/python benchmarks/shards.py --json /tmp/bench/shards.json   # also the report (benchmarks/report.py)
 
 Input: two robot datasets (kuka 10 Hz -> K=3, bridge 5 Hz -> K=2) of ``--episodes`` episodes each,
 ``--steps`` steps, 240x320 textured moving frames (H.264, as ingest encodes them), states/actions;
@@ -15,11 +16,13 @@ Measured (each in a fresh subprocess, so RSS and caches do not leak between runs
   (the exact frame reads the build does); decode and build passes alternate (4 decode, 3 build) and
   the best of each counts, because the machine is shared;
 * build: the shard-writing phase of ``build_mixture`` in process (decode + resize + JPEG + steps + tar +
-  sha256 + member index, through the engine's units), single process like decode-only; ratio = build
+  sha256 + member index, through the engine's units), single process like decode-only (decoding in the
+  calling thread, as decode-only does; JPEG, tar and sha256 in the writer's second thread); ratio = build
   clips/s / decode clips/s;
 * paired: per shard, decode-only then ``write_shard`` of the same samples back to back, 3 rounds;
   the ratio of the sums per round (robust to other users' load, which drifts slower than a shard);
-* memory: peak RSS (``ru_maxrss``) of a build of the 1x and the 10x store; goal 10x <= 1.2 x 1x.
+* memory: peak RSS (``VmHWM``, the child's own: see ``_rss_mb``) of a build of the 1x and the 10x store;
+  goal 10x <= 1.2 x 1x.
 """
 
 from __future__ import annotations
@@ -38,7 +41,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from pipeline import video  # noqa: E402  (after the path: the benchmark runs from a checkout)
+from benchmarks.report import write_json  # noqa: E402  (after the path: the benchmark runs from a checkout)
+from pipeline import video  # noqa: E402
 from pipeline.engine import RunContext  # noqa: E402
 from pipeline.frames import read_episode_frames  # noqa: E402
 from pipeline.ingest.base import RawEpisode, VideoRef  # noqa: E402
@@ -115,6 +119,17 @@ datasets:
 
 
 def _rss_mb() -> float:
+    """Peak RSS of this process so far, MB: ``VmHWM`` where Linux has it. Not ``ru_maxrss``: on Linux a child
+    inherits its parent's across fork + exec (measured: a child of a 413 MB parent reports 413 MB, VmHWM
+    13 MB), so every measuring child reported the parent's peak after writing the stores, the same for 1x
+    and 10x."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
@@ -247,6 +262,7 @@ def main() -> None:
     ap.add_argument("--shard-samples", type=int, default=64)
     ap.add_argument("--ray", action="store_true", help="also time a Ray build (tasks per shard)")
     ap.add_argument("--workdir", default=None, help="keep stores here (default: a temporary folder)")
+    ap.add_argument("--json", metavar="PATH", default=None, help="also write the report here (benchmarks/report.py)")
     ap.add_argument("--child", nargs=5, metavar=("MODE", "ROOT", "OUT", "SHARD_SAMPLES", "RAY"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
@@ -297,6 +313,28 @@ def main() -> None:
             f"{rr['build_clips_per_s']:.1f} clips/s"
         )
     print(json.dumps(dict(throughput=tp, memory_1x=m1, memory_scaled=m10), default=str))
+    write_json(
+        a.json,
+        "shards",
+        {
+            "build_over_decode": tp["ratio"],
+            "build_over_decode_cpu": tp["ratio_cpu"],
+            "build_over_decode_paired": pr[len(pr) // 2],
+            "memory_10x_over_1x": m10["peak_rss_mb"] / m1["peak_rss_mb"],
+        },
+        {"build_over_decode": 0.8, "memory_10x_over_1x": 1.2},
+        at_most=["memory_10x_over_1x"],
+        details=dict(
+            scale=a.scale,
+            episodes=a.episodes,
+            steps=a.steps,
+            shard_samples=a.shard_samples,
+            throughput=tp,
+            memory_1x=m1,
+            memory_scaled=m10,
+            ray=rr if a.ray else None,
+        ),
+    )
 
 
 if __name__ == "__main__":

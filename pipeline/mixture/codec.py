@@ -20,6 +20,7 @@ byte range per sample.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import re
@@ -103,6 +104,12 @@ class ShardTarWriter:
 
     def close(self) -> None:
         self.tar.close()
+
+    def abort(self) -> None:
+        """Give up the tar (its file is being discarded): closed now, errors ignored, so that nothing is
+        written later, when the garbage collector would otherwise close the stream into a closed file."""
+        with contextlib.suppress(Exception):
+            self.tar.close()
 
 
 # ------------------------------------------------------------------------------------------ decoding

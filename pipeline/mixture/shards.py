@@ -11,18 +11,21 @@ both files, lists them with the shard's sha256 and counts.
 Requests per shard on an object store do not grow with its samples: each steps part a shard needs is
 read once (only its episodes' rows), each video once (:func:`pipeline.storage.local_copy`, held while
 the shard needs it, within half the cache's budget), and the shard, its index and its marker are one
-upload each. Memory: one
-sample's frames at a time plus the shard's step rows. A sample whose steps or video are bad (content)
-is left out and reported; a storage failure fails the shard (and the build) loudly.
+upload each. Samples are decoded in the calling thread and encoded (JPEG), appended and hashed by a
+second one, in order, so the two overlap; memory: a few samples' frames (``ENCODE_AHEAD`` + 1) plus the
+shard's step rows. A sample whose steps or video are bad (content) is left out and reported; a storage
+failure fails the shard (and the build) loudly.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import os
 import sys
-from collections import Counter, OrderedDict, defaultdict
+from collections import Counter, OrderedDict, defaultdict, deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -189,12 +192,21 @@ def sample_record(s: dict[str, Any], mixture: str, split: str) -> dict[str, Any]
     return schema.validate_record(rec, "shard_sample", f"sample {s['key']}")
 
 
-def sample_members(
-    s: dict[str, Any], steps: Steps, image: dict[str, Any], mixture: str, split: str
+def sample_frames(s: dict[str, Any], image: dict[str, Any]) -> np.ndarray:
+    """The sample's clip frames, decoded from its episode's video at the spec's size."""
+    return read_episode_frames(
+        s["episode"],
+        frame_indices(int(s["t0"]), s["clip_frames"], s["stride"]),
+        camera=s["camera"],
+        size=tuple(image["size"]),
+    )
+
+
+def encode_sample(
+    s: dict[str, Any], frames: np.ndarray, steps: Steps, image: dict[str, Any], mixture: str, split: str
 ) -> dict[str, bytes | str]:
-    """One sample's tar members (frames decoded from its episode's video at the spec's size)."""
+    """One sample's tar members from its decoded ``frames`` (:func:`sample_frames`) and its episode's steps."""
     d, K, t0 = s["clip_frames"], s["stride"], int(s["t0"])
-    frames = read_episode_frames(s["episode"], frame_indices(t0, d, K), camera=s["camera"], size=tuple(image["size"]))
     span = (d - 1) * K + 1
     got = steps.get((s["dataset_id"], s["episode_id"]))
     if isinstance(got, BadInput):
@@ -221,7 +233,73 @@ def sample_members(
         raise BadInput("encode_failed", str(exc), "", s["episode_id"]) from exc
 
 
+def sample_members(
+    s: dict[str, Any], steps: Steps, image: dict[str, Any], mixture: str, split: str
+) -> dict[str, bytes | str]:
+    """One sample's tar members (frames decoded from its episode's video at the spec's size)."""
+    return encode_sample(s, sample_frames(s, image), steps, image, mixture, split)
+
+
 # ------------------------------------------------------------------------------------------ one shard
+ENCODE_AHEAD = 2  # decoded samples waiting for the encoding thread (memory: a few clips' frames)
+
+
+class _Appender:
+    """Samples encoded and appended to the tar by one thread of its own, in the order they are given, while
+    the calling thread decodes the next ones (decord and OpenCV's JPEG encoder release the GIL, so the two
+    overlap wherever a core is free; the tar's bytes are those of a single thread: one writer, FIFO).
+
+    ``add`` hands over a decoded sample (or the error that kept it from being decoded) and returns the
+    outcomes of the samples now done, oldest first, at most ``ENCODE_AHEAD`` pending: each ``(s, None)``
+    when written, ``(s, exc)`` when left out (content: BadInput, IndexError); any other exception (a bug, a
+    storage failure) is raised here. ``finish`` waits for the rest."""
+
+    def __init__(self, tw: codec.ShardTarWriter, encode):
+        self.tw, self.encode = tw, encode
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="shard-encode")
+        self.pending: deque[tuple[dict[str, Any], Future | Exception]] = deque()
+        self.failed: BaseException | None = None  # read and written by the encoding thread only
+
+    def _append(self, s: dict[str, Any], frames: np.ndarray) -> None:
+        if self.failed is not None:  # the shard has failed (raised where its sample is collected): stop writing
+            raise self.failed
+        try:
+            self.tw.write(self.encode(s, frames))
+            faults.point("mixture.sample")  # a shard half written (to its temporary file)
+        except (BadInput, IndexError):  # content, found before anything of the sample was written
+            raise
+        except BaseException as exc:
+            self.failed = exc
+            raise
+
+    def add(self, s: dict[str, Any], frames: np.ndarray | Exception) -> list[tuple[dict[str, Any], Exception | None]]:
+        if isinstance(frames, Exception):
+            self.pending.append((s, frames))
+        else:
+            self.pending.append((s, self.pool.submit(self._append, s, frames)))
+        done = []
+        while self.pending and (len(self.pending) > ENCODE_AHEAD or not isinstance(self.pending[0][1], Future)):
+            done.append(self._outcome(*self.pending.popleft()))
+        return done
+
+    def finish(self) -> list[tuple[dict[str, Any], Exception | None]]:
+        return [self._outcome(*self.pending.popleft()) for _ in range(len(self.pending))]
+
+    @staticmethod
+    def _outcome(s: dict[str, Any], job: Future | Exception) -> tuple[dict[str, Any], Exception | None]:
+        if not isinstance(job, Future):
+            return s, job
+        try:
+            job.result()
+        except (BadInput, IndexError) as exc:
+            return s, exc
+        return s, None
+
+    def close(self) -> None:
+        """Stop: samples not started are dropped, the one being encoded is waited for."""
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
 def write_shard(
     uri: str,
     index_uri: str,
@@ -233,27 +311,39 @@ def write_shard(
     split: str,
 ) -> dict[str, Any]:
     """Write one tar and its member index; a sample that cannot be read is left out and reported (never a
-    half-written tar). Returns the shard's facts (samples, bytes, sha256, per-dataset counts, errors)."""
+    half-written tar). Returns the shard's facts (samples, bytes, sha256, per-dataset counts, errors).
+
+    Samples are decoded in this thread and encoded + appended by a second one (:class:`_Appender`), in order."""
     steps = load_steps(root, samples)
     errors: list[str] = []
     per_dataset: Counter = Counter()
     videos = _ShardVideos()
+
+    def count(outcomes: list[tuple[dict[str, Any], Exception | None]]) -> None:
+        for s, exc in outcomes:
+            if exc is None:
+                per_dataset[s["dataset_id"]] += 1
+            else:
+                errors.append(f"{s['dataset_id']}/{s['episode_id']}@{s['t0']}: {videos.named(str(exc))}")
+
     with contextlib.closing(videos):
         with storage.atomic_local_path(uri) as tmp:
             with open(tmp, "wb") as raw:
                 hw = _HashingWriter(raw)
                 tw = codec.ShardTarWriter(hw, user=TAR_USER)
-                for s in samples:
-                    try:
-                        member = sample_members(
-                            dict(s, episode=videos.episode(s["episode"])), steps, image, mixture, split
-                        )
-                    except (BadInput, IndexError) as exc:
-                        errors.append(f"{s['dataset_id']}/{s['episode_id']}@{s['t0']}: {videos.named(str(exc))}")
-                        continue
-                    tw.write(member)
-                    faults.point("mixture.sample")  # a shard half written (to its temporary file)
-                    per_dataset[s["dataset_id"]] += 1
+                encode = functools.partial(encode_sample, steps=steps, image=image, mixture=mixture, split=split)
+                try:
+                    with contextlib.closing(_Appender(tw, encode)) as appender:
+                        for s in samples:
+                            try:
+                                frames = sample_frames(dict(s, episode=videos.episode(s["episode"])), image)
+                            except (BadInput, IndexError) as exc:
+                                frames = exc
+                            count(appender.add(s, frames))
+                        count(appender.finish())
+                except BaseException:
+                    tw.abort()
+                    raise
                 tw.close()
             sha256 = hw.sha.hexdigest()
             index = codec.member_index(tmp, uri, hw.bytes, sha256)

@@ -12,8 +12,9 @@ source resolution:
 * global motion: translation between consecutive frames by phase correlation (``cv2.phaseCorrelate``)
   on a smaller copy (short side ``motion_short_side``), in percent of the frame's short side; camera
   *shake* is the high-frequency part of it (motion minus its 5-frame running mean);
-* scene cuts: PySceneDetect's AdaptiveDetector or ContentDetector fed the frames we decode anyway
-  (no second decode), at short side ``cut_short_side``;
+* scene cuts: PySceneDetect's AdaptiveDetector (its rule restated over the same frame scores,
+  :class:`AdaptiveRule`) or ContentDetector fed the frames we decode anyway (no second decode), at short
+  side ``cut_short_side``;
 * perceptual hashes: ``imagehash.phash`` (64-bit DCT hash) of a few evenly spaced frames.
 
 Per-frame values are kept as float32 arrays (tens of bytes per frame); decisions are made later from
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import cache
 from typing import Any
 
 import cv2
@@ -119,7 +121,8 @@ class MotionEstimator:
 
 
 class CutDetector:
-    """Scene cuts with PySceneDetect, fed frames one by one (the frames we decode anyway).
+    """Scene cuts with PySceneDetect's rules, fed frames one by one (the frames we decode anyway): "adaptive"
+    through :class:`AdaptiveRule`, "content" through the library's ContentDetector (RGB-fed, same scores).
 
     With ``every`` > 1 the detector sees every n-th frame (its cost is mostly per call) at fps / n, and
     each cut it reports is placed on the exact frame by :meth:`cuts`: the frame, among the n it may be,
@@ -138,18 +141,20 @@ class CutDetector:
     ):
         # local: PySceneDetect costs 0.3 s to import (measured), and only measuring workers need it
         from scenedetect.common import FrameTimecode
-        from scenedetect.detectors import AdaptiveDetector, ContentDetector
+        from scenedetect.detectors import ContentDetector
 
         self._timecode = FrameTimecode
         self.every = max(1, int(every))
         self.fps = (float(fps) if fps and fps > 0 else 30.0) / self.every
         min_len = max(1, int(round(min_scene_s * self.fps)))
+        self._rule: AdaptiveRule | None = None
         if kind == "adaptive":
-            self.detector = AdaptiveDetector(
+            self._rule = AdaptiveRule(
                 adaptive_threshold=adaptive_threshold, min_content_val=threshold, min_scene_len=min_len
             )
+            self.detector = None
         elif kind == "content":
-            self.detector = ContentDetector(threshold=threshold, min_scene_len=min_len)
+            self.detector = _rgb_detector(ContentDetector)(threshold=threshold, min_scene_len=min_len)
         else:
             raise ValueError(f"unknown cut detector '{kind}'")
         self.short_side = short_side
@@ -164,13 +169,18 @@ class CutDetector:
             self._size = analysis_size(frame_rgb.shape[0], frame_rgb.shape[1], self.short_side)
         h, w = self._size
         small = frame_rgb if frame_rgb.shape[:2] == (h, w) else downscale(frame_rgb, (h, w))
-        bgr = cv2.cvtColor(small, cv2.COLOR_RGB2BGR)
         j = index // self.every
-        self._cuts.extend(int(c.frame_num) for c in self.detector.process_frame(self._timecode(j, fps=self.fps), bgr))
+        if self._rule is not None:
+            cut = self._rule.add(j, small)
+            if cut is not None:
+                self._cuts.append(cut)
+        else:
+            tc = self._timecode(j, fps=self.fps)
+            self._cuts.extend(int(c.frame_num) for c in self.detector.process_frame(tc, small))
         self._last = j
 
     def cuts(self, diff: np.ndarray | None = None) -> list[int]:
-        if self._last >= 0:
+        if self._last >= 0 and self.detector is not None:  # the adaptive rule has nothing pending at the end
             last = self._timecode(self._last, fps=self.fps)
             self._cuts.extend(int(c.frame_num) for c in self.detector.post_process(last))
         out = set()
@@ -186,6 +196,87 @@ class CutDetector:
         return sorted(out)
 
 
+def hsv_content_score(hsv: np.ndarray, last: np.ndarray) -> float:
+    """PySceneDetect's ContentDetector frame score with its default weights (hue, saturation, luma 1 each,
+    edges 0), bit for bit: per HSV channel the mean absolute difference (an exact integer sum over the
+    pixel count, as its ``_mean_pixel_distance``), summed in its order and divided by the weights' sum 3.0
+    (``c * 1.0`` is ``c`` and adding ``0.0 * 0.0`` changes no non-negative sum)."""
+    n = float(hsv.shape[0] * hsv.shape[1])
+    dh, ds, dl, _ = cv2.sumElems(cv2.absdiff(hsv, last))
+    return (0 + dh / n + ds / n + dl / n + 0.0) / 3.0
+
+
+class AdaptiveRule:
+    """PySceneDetect 0.7's AdaptiveDetector (window_width 2, default weights) restated over plain frame
+    numbers: the same frame scores (:func:`hsv_content_score` of RGB frames) and the same decision, step
+    by step, without its per-frame timecode objects (~3 us a frame beyond the OpenCV work instead of ~11
+    here). ``add`` returns the frame number of a cut, or None. Tested against the library on frames and
+    on scripted score sequences (tests/pipeline/quality/test_metrics.py)."""
+
+    def __init__(self, adaptive_threshold: float, min_content_val: float, min_scene_len: int, window_width: int = 2):
+        self.adaptive_threshold, self.min_content_val = adaptive_threshold, min_content_val
+        self.min_scene_len, self.window_width = int(min_scene_len), window_width
+        self._buffer: list[tuple[int, float]] = []
+        self._last_cut: int | None = None
+        self._last_hsv: np.ndarray | None = None
+
+    def add(self, j: int, frame_rgb: np.ndarray) -> int | None:
+        hsv = cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2HSV)
+        last, self._last_hsv = self._last_hsv, hsv
+        return self.add_score(j, 0.0 if last is None else hsv_content_score(hsv, last))
+
+    def add_score(self, j: int, score: float) -> int | None:
+        w = self.window_width
+        if self._last_cut is None:
+            self._last_cut = j
+        required = 1 + 2 * w
+        self._buffer.append((j, score))
+        if len(self._buffer) < required:
+            return None
+        self._buffer = self._buffer[-required:]
+        target, target_score = self._buffer[w]
+        average = sum(sc for i, (_f, sc) in enumerate(self._buffer) if i != w) / (2.0 * w)
+        ratio = 0.0
+        if not abs(average) < 0.00001:
+            ratio = min(target_score / average, 255.0)
+        elif target_score >= self.min_content_val:
+            ratio = 255.0
+        met = ratio >= self.adaptive_threshold and target_score >= self.min_content_val
+        if met and max(0, target - self._last_cut) >= self.min_scene_len:
+            self._last_cut = target
+            return target
+        return None
+
+
+@cache
+def _rgb_detector(base: type) -> type:
+    """``base`` (PySceneDetect's ContentDetector or AdaptiveDetector, which subclasses it) fed RGB frames, with
+    its frame score computed in two OpenCV calls instead of a colour swap, an HSV split and three numpy
+    passes per channel (its downscale included, 22-27 us instead of 120-135 us a 64x86 frame here).
+
+    The score is the library's, bit for bit: per HSV channel the mean absolute difference to the previous
+    frame (an exact integer sum, ``cv2.sumElems`` of ``cv2.absdiff``, over the pixel count, as
+    ``_mean_pixel_distance`` computes it), weighted and averaged by the same expression; RGB->HSV of the
+    RGB frame is OpenCV's BGR->HSV of the swapped one. Edge scores (``delta_edges`` weight > 0) and a
+    stats manager go to the library's own code. Tested against the stock detectors
+    (tests/pipeline/quality/test_metrics.py)."""
+    from scenedetect.detectors import ContentDetector
+
+    def _calculate_frame_score(self, timecode, frame_img: np.ndarray) -> float:
+        if self._weights.delta_edges > 0.0 or self.stats_manager is not None:
+            return base._calculate_frame_score(self, timecode, cv2.cvtColor(frame_img, cv2.COLOR_RGB2BGR))
+        hsv = cv2.cvtColor(frame_img, cv2.COLOR_RGB2HSV)
+        last, self._last_frame = self._last_frame, hsv
+        if last is None:
+            return 0.0
+        n = float(hsv.shape[0] * hsv.shape[1])
+        dh, ds, dl, _ = cv2.sumElems(cv2.absdiff(hsv, last))
+        components = ContentDetector.Components(delta_hue=dh / n, delta_sat=ds / n, delta_lum=dl / n, delta_edges=0.0)
+        return sum(c * w for c, w in zip(components, self._weights, strict=True)) / sum(abs(w) for w in self._weights)
+
+    return type(f"Rgb{base.__name__}", (base,), {"_calculate_frame_score": _calculate_frame_score})
+
+
 def detect_cuts(frames: Sequence[np.ndarray] | np.ndarray, fps: float, **kwargs: Any) -> list[int]:
     """Cut frame indices of a frame sequence (RGB uint8); see :class:`CutDetector`."""
     det = CutDetector(fps, **kwargs)
@@ -199,15 +290,22 @@ def detect_cuts(frames: Sequence[np.ndarray] | np.ndarray, fps: float, **kwargs:
 
 # --- perceptual hashes --------------------------------------------------------------------------
 def phash(gray: np.ndarray) -> int:
-    """64-bit imagehash.phash of a luma frame, as a signed int64-compatible Python int."""
-    # local: imagehash (with PIL and scipy) costs 0.13 s to import (measured); only measuring workers need it
-    import imagehash
-    from PIL import Image
+    """64-bit ``imagehash.phash`` of a luma frame, as a signed int64-compatible Python int.
+
+    The same arithmetic as imagehash 4.3's ``phash`` (hash_size 8, highfreq_factor 4): a 32x32 copy, a
+    2-D type-II DCT (``scipy.fftpack.dct`` along rows then columns, float64), the top-left 8x8 block
+    compared with its median; bit-identical to ``imagehash.phash(Image.fromarray(small))`` (tested),
+    whose PIL round trip (``convert``, a same-size ``resize``: copies) is left out: 27 us instead of
+    137 us per hash here."""
+    # local: only measuring workers need it. scipy comes with imagehash (a declared dependency), whose
+    # phash uses this very function
+    import scipy.fftpack
 
     # phash resizes to 32x32 itself; doing it with cv2 first is faster and gives the same kind of hash
     small = cv2.resize(gray, (32, 32), interpolation=cv2.INTER_AREA)
-    h = imagehash.phash(Image.fromarray(small))
-    v = int.from_bytes(np.packbits(h.hash.flatten()).tobytes(), "big")
+    dct = scipy.fftpack.dct(scipy.fftpack.dct(small, axis=0), axis=1)[:8, :8]
+    bits = dct > np.median(dct)
+    v = int.from_bytes(np.packbits(bits.flatten()).tobytes(), "big")
     return v - (1 << 64) if v >= (1 << 63) else v
 
 

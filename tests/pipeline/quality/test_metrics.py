@@ -129,3 +129,83 @@ def test_subsampled_cut_detection_places_the_cut_exactly(every):
             ]
         )
         assert M.detect_cuts(frames, 15.0, every=every, kind="content") == [cut]
+
+
+def test_phash_is_imagehash_phash_bit_for_bit():
+    imagehash = pytest.importorskip("imagehash")
+    from PIL import Image
+
+    rng = np.random.default_rng(3)
+    for k in range(40):
+        g = M.to_luma(texture(20 + k, 96 + k, 128 + 3 * k, octaves=bool(k % 2)))
+        if k % 5 == 0:
+            g = np.clip(g + rng.normal(0, 30, g.shape), 0, 255).astype(np.uint8)
+        h = imagehash.phash(Image.fromarray(cv2.resize(g, (32, 32), interpolation=cv2.INTER_AREA)))
+        want = int.from_bytes(np.packbits(h.hash.flatten()).tobytes(), "big")
+        assert M.phash(g) == (want - (1 << 64) if want >= (1 << 63) else want)
+
+
+@pytest.mark.parametrize("kind", ["content", "adaptive"])
+def test_rgb_detectors_score_exactly_as_pyscenedetect(kind):
+    from scenedetect.common import FrameTimecode
+    from scenedetect.detectors import AdaptiveDetector, ContentDetector
+
+    base = ContentDetector if kind == "content" else AdaptiveDetector
+    stock, fast = base(min_scene_len=3), M._rgb_detector(base)(min_scene_len=3)
+    rng = np.random.default_rng(0)
+    frames = np.concatenate(
+        [
+            human_pan(texture(5, 160, 320, octaves=True), 20, h=64, w=86),
+            human_pan(texture(6, 160, 320, octaves=True), 20, h=64, w=86),
+            rng.integers(0, 256, (4, 64, 86, 3), dtype=np.uint8),  # noise: large scores
+        ]
+    )
+    cuts = [[], []]
+    for i, f in enumerate(frames):
+        tc = FrameTimecode(i, fps=15.0)
+        cuts[0] += stock.process_frame(tc, cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+        cuts[1] += fast.process_frame(tc, f)
+        assert fast._frame_score == stock._frame_score  # bit for bit, every frame
+    assert cuts[0] == cuts[1] and cuts[0][0].frame_num == 20
+
+
+def test_adaptive_rule_cuts_exactly_as_pyscenedetect():
+    from scenedetect.common import FrameTimecode
+    from scenedetect.detectors import AdaptiveDetector
+
+    class Scripted(AdaptiveDetector):  # the library's decision over given frame scores
+        def _calculate_frame_score(self, timecode, frame_img):
+            return frame_img
+
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        at, mcv, min_len = rng.choice([1.5, 3.0, 5.0]), rng.choice([5.0, 15.0, 27.0]), int(rng.integers(1, 12))
+        n = int(rng.integers(1, 120))
+        scores = rng.choice([0.0, 0.0, 3.0, 8.0, 15.0, 27.0, 60.0], n) if trial % 3 == 0 else rng.gamma(2.0, 6.0, n)
+        if trial % 5 == 0:
+            scores[rng.integers(0, n, 3)] = 255.0  # spikes, ties with the thresholds
+        stock = Scripted(adaptive_threshold=at, min_content_val=mcv, min_scene_len=min_len)
+        rule = M.AdaptiveRule(adaptive_threshold=at, min_content_val=mcv, min_scene_len=min_len)
+        want = [c.frame_num for j, s in enumerate(scores) for c in stock.process_frame(FrameTimecode(j, fps=15.0), s)]
+        want += [c.frame_num for c in stock.post_process(FrameTimecode(n - 1, fps=15.0))]
+        got = [c for j, s in enumerate(scores) if (c := rule.add_score(j, float(s))) is not None]
+        assert got == want, (trial, at, mcv, min_len)
+
+    # on frames: scores bit for bit, and the same cuts as the stock detector fed BGR frames
+    frames = np.concatenate(
+        [
+            human_pan(texture(5, 160, 320, octaves=True), 20, h=64, w=86),
+            human_pan(texture(6, 160, 320, octaves=True), 17, h=64, w=86),
+            human_pan(texture(7, 160, 320, octaves=True), 20, h=64, w=86),
+        ]
+    )
+    stock, rule = AdaptiveDetector(min_scene_len=3), M.AdaptiveRule(3.0, 15.0, 3)
+    want, got, last = [], [], None
+    for j, f in enumerate(frames):
+        want += [c.frame_num for c in stock.process_frame(FrameTimecode(j, fps=15.0), f[..., ::-1].copy())]
+        hsv = cv2.cvtColor(f, cv2.COLOR_RGB2HSV)
+        assert (0.0 if last is None else M.hsv_content_score(hsv, last)) == stock._frame_score  # bit for bit
+        last = hsv
+        if (c := rule.add(j, f)) is not None:
+            got.append(c)
+    assert got == want == [20, 37]

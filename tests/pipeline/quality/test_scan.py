@@ -4,12 +4,16 @@ test_quality_stage.py runs a whole stage through an outage)."""
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 
 from pipeline import storage, video
+from pipeline.errors import BadInput
 from pipeline.quality.config import load_config
 from pipeline.quality.scan import measure_episode
+from pipeline.quality.scorer import FrameScorer
 from tests.pipeline.quality.helpers import human_pan, texture
 
 
@@ -45,3 +49,61 @@ def test_object_store_video_measured_junk_is_undecodable_unreachable_raises(s3_r
     monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")  # nothing listens there: the store is down
     with pytest.raises(storage.StorageError, match="clip.mp4"):
         measure_episode(_episode(good), analysis)
+
+
+class _FakeStream:
+    """``video.iter_frames`` stand-in: ``n`` frames, then ``error`` (if any); records that it was closed."""
+
+    closed = 0
+
+    def __init__(self, frames, error=None):
+        self.frames, self.error = frames, error
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        _FakeStream.closed += 1
+
+    def __iter__(self):
+        yield from enumerate(self.frames)
+        if self.error is not None:
+            raise self.error
+
+
+def _decode_threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name == "quality-decode"]
+
+
+def test_frames_decoded_before_an_error_are_scored_then_the_error_recorded(monkeypatch):
+    analysis = load_config().resolve("d", "human").analysis
+    frames = human_pan(texture(2, 200, 400, octaves=True), 21, h=120, w=160)  # a full batch and a part
+    err = BadInput("undecodable_video", "clip.mp4: decoding failed after 21 clip frames", "clip.mp4")
+    monkeypatch.setattr(video, "iter_frames", lambda *a, **k: _FakeStream(frames, err))
+    rec = measure_episode(_episode("clip.mp4", n=40), analysis)
+    assert rec["error"].startswith("undecodable_video: ") and rec["num_frames"] == 21
+    scorer = FrameScorer(40, 15.0, analysis)  # the same frames scored in one thread, for an episode of 40
+    for f in frames:
+        scorer.add(f)
+    want = scorer.finish()
+    for k, v in want.frames.items():
+        np.testing.assert_array_equal(rec[k], v)
+    assert rec["hashes"] == want.hashes and rec["hash_pos"] == want.hash_positions and not _decode_threads()
+
+
+def test_a_scoring_failure_stops_the_decoding_thread(monkeypatch):
+    analysis = load_config().resolve("d", "human").analysis
+    frames = np.zeros((500, 120, 160, 3), np.uint8)  # far more than the decoder may run ahead
+    monkeypatch.setattr(video, "iter_frames", lambda *a, **k: _FakeStream(frames))
+    calls = []
+
+    def add(self, f):
+        calls.append(1)
+        if len(calls) == 20:
+            raise RuntimeError("metric bug")
+
+    monkeypatch.setattr(FrameScorer, "add", add)
+    closed = _FakeStream.closed
+    rec = measure_episode(_episode("clip.mp4", n=500), analysis)
+    assert rec["error"].startswith("unexpected: RuntimeError: metric bug") and len(calls) == 20
+    assert _FakeStream.closed == closed + 1 and not _decode_threads()
