@@ -22,7 +22,8 @@ starts, with the work dealt round-robin; wall = first start to last end, CPU = a
     printed separately as wall1 - rows1 / rate; the end-to-end rate of the 10x run is printed too;
 (d) the README loop, one process: per segment ``read_episode_frames`` (strided indices, full
     resolution) -> ``model.idm`` -> append row dicts; one Parquet file at the end. Torch's default
-    threads (all cores) and one thread are both timed; the faster counts.
+    threads (all cores) and one thread are both timed: the faster counts on the wall clock, the
+    cheaper per CPU-second.
 
 The bound: 1/(1/a + 1/b), the rate at which the cores could decode and run the model if nothing else
 cost anything (= a when the model dominates, b when decoding does). Goals: c / d >= 1.5 on the wall
@@ -310,6 +311,10 @@ def run_rounds(args: argparse.Namespace, info: dict, d_t: int, jobs: list, extra
     def keep(name: str, wall: float, cpu: float, n: int, **kw) -> None:
         if name not in best or wall < best[name][0]:
             best[name] = (wall, cpu, n, kw)
+        if name == "d" and ("d_cpu" not in best or cpu < best["d_cpu"][1]):  # the per-CPU-s baseline
+            best["d_cpu"] = (wall, cpu, n, kw)
+        if name == "d" and kw.get("threads") == 1 and ("d1" not in best or wall < best["d1"][0]):
+            best["d1"] = (wall, cpu, n, kw)
         print(
             f"  round {r + 1}: ({name}) {n:6d} rows {wall:7.2f}s wall = {n / wall:7.1f} frames/s, "
             f"{cpu:7.2f} CPU-s = {n / cpu:7.1f} frames/CPU-s",
@@ -355,15 +360,17 @@ def report(args: argparse.Namespace, best: dict[str, tuple]) -> dict:
     print(f"    end to end     {r10 / w10:8.1f} frames/s  ({r10 / cpu10:7.1f} per CPU-s; one process of {w10:.1f}s)")
     print(f"    start-up       {startup:8.1f} s         ({startup_cpu:7.1f} CPU-s) per villax label process")
     print(
-        f"(d) README loop    {d:8.1f} frames/s  ({cpu_rate('d'):7.1f} per CPU-s; {best['d'][3]['threads']} thread(s))"
+        f"(d) README loop    {d:8.1f} frames/s  ({best['d'][3]['threads']} torch thread(s): the faster); "
+        f"{cpu_rate('d_cpu'):.1f} per CPU-s ({best['d_cpu'][3]['threads']} thread(s): the cheaper)"
     )
     print(f"bound 1/(1/a+1/b)  {bound:8.1f} frames/s")
     ratios = dict(
         c_over_d=c / d,
-        c_over_d_per_cpu_s=c_cpu / cpu_rate("d"),
+        c_over_d_per_cpu_s=c_cpu / cpu_rate("d_cpu"),
         c_over_bound=c / bound,
         memory_10x_over_1x=run10["peak"] / run1["peak"],
         c_end_to_end_over_d=(r10 / w10) / d,
+        c_over_d_one_thread=c / rate("d1"),  # the README loop as the issue timed it: one torch thread
     )
     goals = dict(c_over_d=1.5, c_over_d_per_cpu_s=1.0, c_over_bound=0.9, memory_10x_over_1x=1.2)
     pending = {}
@@ -387,7 +394,7 @@ def report(args: argparse.Namespace, best: dict[str, tuple]) -> dict:
         rows_10x=r10,
         rows_1x=r1,
         frames_per_s=dict(a=a, b=b, c=c, c_end_to_end=r10 / w10, d=d, bound=bound),
-        frames_per_cpu_s=dict(a=cpu_rate("a"), b=cpu_rate("b"), c=c_cpu, d=cpu_rate("d")),
+        frames_per_cpu_s=dict(a=cpu_rate("a"), b=cpu_rate("b"), c=c_cpu, d=cpu_rate("d_cpu")),
         wall_s=dict(x10=w10, x1=w1),
         cpu_s=dict(x10=cpu10, x1=cpu1),
         cores=cores,
@@ -425,6 +432,7 @@ def main() -> None:
         rep["ratios"],
         rep["goals"],
         at_most=["memory_10x_over_1x"],
+        pending=rep["pending"],
         details=rep["details"],
     )
 

@@ -50,7 +50,7 @@ def rows(name: str, rep: dict) -> list[tuple[str, str, str, str, str]]:
         goal = rep["goals"].get(k)
         ok = met(rep, k)
         if goal is None:
-            status, g = "", ""
+            status, g = ("pending" if k in rep.get("pending", {}) else ""), ""
         else:
             g = f"{'<=' if k in rep.get('at_most', ()) else '>='} {goal:g}"
             status = "pending" if ok is None else ("met" if ok else "MISSED")
