@@ -9,7 +9,7 @@ human clips referencing source MP4s), then, per episode and alternating to share
 
 * decode-only: ``pipeline.video.iter_frames`` plus :func:`pipeline.quality.metrics.downscale` to the
   analysis size (exactly the frames the scorer consumes, made the same way), nothing else, measured two
-  ways: in this thread ("plain"), and through the stage's own reader (``scan.DecodeAhead``: the same
+  ways: in this thread ("plain"), and in a thread of its own (``DecodeAhead`` here: the same
   decode and downscale in a thread of its own, batches dropped unscored); the faster of the two, per
   measure, is the baseline;
 * scored: ``pipeline.quality.scan.measure_episode`` (the stage's pass-1 work: same decode plus every
@@ -26,10 +26,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import queue
 import sys
 import tempfile
+import threading
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -46,7 +51,7 @@ from pipeline.ingest.writer import EpisodeWriter  # noqa: E402
 from pipeline.quality.config import Analysis, QualityConfig, load_config  # noqa: E402
 from pipeline.quality.job import plan_dataset  # noqa: E402
 from pipeline.quality.metrics import analysis_size, downscale  # noqa: E402
-from pipeline.quality.scan import DecodeAhead, measure_episode, read_lowdim  # noqa: E402
+from pipeline.quality.scan import SCORE_BATCH, measure_episode, read_lowdim  # noqa: E402
 from pipeline.registry import load_registry  # noqa: E402
 from pipeline.stages.quality import QualityStage, QualityStageConfig  # noqa: E402
 from pipeline.store import EpisodeStore  # noqa: E402
@@ -151,8 +156,88 @@ def decode_only(ep: dict, analysis) -> int:
     return n
 
 
+DECODE_AHEAD = 2  # batches the decoding thread may be ahead
+
+
+class DecodeAhead:
+    """A decode-only baseline variant, no longer the stage's path (the stage decoding in a thread of its own
+    outlived its lease when the object store stopped answering): an episode's clip decoded in a thread,
+    handed over as batches of frames already at the analysis size (``SCORE_BATCH`` each, at most
+    ``DECODE_AHEAD`` batches waiting). A side effect, measured here: the full-size RGB
+    frame of every step is allocated and freed in this thread's malloc arena; in the main thread glibc
+    trims the heap after nearly every 640x480 frame, ~140 page faults per frame and ~30% more decoding CPU.
+
+    Iterating yields the batches in order; then the error that ended decoding, if any, is raised in the
+    iterating thread (every frame decoded before it has been handed over and is scored, as in a single
+    thread). :meth:`close` stops the thread early (the consumer failed) and waits for it."""
+
+    def __init__(self, ref: dict[str, Any], num_steps: int, short_side: int):
+        self.native: tuple[int, int] | None = None  # (h, w) of the video, set before the first batch
+        self._q: queue.Queue = queue.Queue(maxsize=DECODE_AHEAD)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run, args=(ref, num_steps, short_side), name="quality-decode", daemon=True
+        )
+        self._thread.start()
+
+    @classmethod
+    def of_episode(cls, ep: dict[str, Any], analysis: Analysis) -> DecodeAhead:
+        """The frames the scorer measures: the episode's first ``num_steps`` frames of ``analysis.camera``."""
+        return cls(F.video_ref(ep, analysis.camera), int(ep["num_steps"]), analysis.short_side)
+
+    def _put(self, item: Any) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _run(self, ref: dict[str, Any], num_steps: int, short_side: int) -> None:
+        buf: list[np.ndarray] = []
+        error: BaseException | None = None
+        try:
+            with video.iter_frames(ref["uri"], start_s=float(ref["start_s"]), end_s=ref["end_s"]) as stream:
+                hw = None
+                for i, frame in stream:
+                    if i >= num_steps:
+                        break
+                    if hw is None:
+                        self.native = (int(frame.shape[0]), int(frame.shape[1]))
+                        hw = analysis_size(frame.shape[0], frame.shape[1], short_side)
+                    buf.append(downscale(frame, hw))
+                    if len(buf) == SCORE_BATCH:
+                        if not self._put(buf):
+                            return
+                        buf = []
+        except BaseException as exc:  # handed to the scoring thread, which raises it
+            error = exc
+        if buf and not self._put(buf):  # frames decoded before an error are scored too
+            return
+        self._put(_Ended(error))
+
+    def __iter__(self) -> Iterator[list[np.ndarray]]:
+        while True:
+            item = self._q.get()
+            if isinstance(item, _Ended):
+                if item.error is not None:
+                    raise item.error
+                return
+            yield item
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+@dataclass(frozen=True)
+class _Ended:
+    error: BaseException | None
+
+
 def decode_reader(ep: dict, analysis) -> int:
-    """Decode-only through the stage's own reader (:class:`pipeline.quality.scan.DecodeAhead`: the same
+    """Decode-only through the stage's own reader (:class:`DecodeAhead`: the same
     decoding and downscale in a thread of its own), every batch taken and dropped unscored."""
     feed = DecodeAhead.of_episode(ep, analysis)
     n = 0
@@ -281,7 +366,7 @@ def _print(results: dict) -> None:
         r = results[ds]
         print(
             f"{ds}: decode-only fr/s in this thread {r['decode_plain_fps']}"
-            f" ({r['decode_plain_fps_per_cpu_s']} per CPU-s), through the stage's reader thread"
+            f" ({r['decode_plain_fps_per_cpu_s']} per CPU-s), through a reader thread"
             f" {r['decode_reader_fps']} ({r['decode_reader_fps_per_cpu_s']} per CPU-s)"
         )
     if "stage" in results:

@@ -1,8 +1,7 @@
 """Pass 1: decode each episode once at the analysis size and measure it (one work unit per group of episodes).
 
-Streams frames (:func:`pipeline.video.iter_frames`, local paths and object-store URIs alike), decoded in
-a second thread (:class:`DecodeAhead`): one full-size frame in memory at a time plus a few batches of
-analysis-size ones, whatever the episode length. Each unit writes one measurement part
+Streams frames (:func:`pipeline.video.iter_frames`, local paths and object-store URIs alike): one
+decoded frame in memory at a time, whatever the episode length. Each unit writes one measurement part
 (per-frame measurements, perceptual hashes, small samples of the low-dimensional data); its marker
 (:mod:`pipeline.engine.ledger`) holds the unit's fingerprint, so a rerun skips units whose settings
 and episodes are unchanged.
@@ -15,11 +14,8 @@ part that cannot be *downloaded*, :func:`pipeline.storage.is_infrastructure`) ra
 from __future__ import annotations
 
 import io
-import queue
-import threading
 import time
 import traceback
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,7 +38,6 @@ from pipeline.quality.scorer import FrameScorer
 
 STATE_SIG_POINTS = 4
 SCORE_BATCH = 16  # downscaled frames handed from the decoding thread to the scoring one at a time (~16 x 60 kB)
-DECODE_AHEAD = 2  # batches the decoding thread may be ahead of the scoring one (memory stays bounded)
 
 MEASURE_SCHEMA = pa.schema(
     [
@@ -129,95 +124,33 @@ def _lowdim_record(lowdim: LowDim, analysis: Analysis) -> dict[str, Any]:
     )
 
 
-class DecodeAhead:
-    """An episode's clip decoded in a thread of its own, handed over as batches of frames already at the
-    analysis size (``SCORE_BATCH`` each, at most ``DECODE_AHEAD`` batches waiting): the scoring thread
-    measures one batch while this one decodes the next, so where a core is free the metrics cost little
-    beyond decoding (FFmpeg and OpenCV release the GIL). A side effect, measured here: the full-size RGB
-    frame of every step is allocated and freed in this thread's malloc arena; in the main thread glibc
-    trims the heap after nearly every 640x480 frame, ~140 page faults per frame and ~30% more decoding CPU.
-
-    Iterating yields the batches in order; then the error that ended decoding, if any, is raised in the
-    iterating thread (every frame decoded before it has been handed over and is scored, as in a single
-    thread). :meth:`close` stops the thread early (the consumer failed) and waits for it."""
-
-    def __init__(self, ref: dict[str, Any], num_steps: int, short_side: int):
-        self.native: tuple[int, int] | None = None  # (h, w) of the video, set before the first batch
-        self._q: queue.Queue = queue.Queue(maxsize=DECODE_AHEAD)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(
-            target=self._run, args=(ref, num_steps, short_side), name="quality-decode", daemon=True
-        )
-        self._thread.start()
-
-    @classmethod
-    def of_episode(cls, ep: dict[str, Any], analysis: Analysis) -> DecodeAhead:
-        """The frames the scorer measures: the episode's first ``num_steps`` frames of ``analysis.camera``."""
-        return cls(F.video_ref(ep, analysis.camera), int(ep["num_steps"]), analysis.short_side)
-
-    def _put(self, item: Any) -> bool:
-        while not self._stop.is_set():
-            try:
-                self._q.put(item, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def _run(self, ref: dict[str, Any], num_steps: int, short_side: int) -> None:
-        buf: list[np.ndarray] = []
-        error: BaseException | None = None
-        try:
-            with video.iter_frames(ref["uri"], start_s=float(ref["start_s"]), end_s=ref["end_s"]) as stream:
-                hw = None
-                for i, frame in stream:
-                    if i >= num_steps:
-                        break
-                    if hw is None:
-                        self.native = (int(frame.shape[0]), int(frame.shape[1]))
-                        hw = M.analysis_size(frame.shape[0], frame.shape[1], short_side)
-                    buf.append(M.downscale(frame, hw))
-                    if len(buf) == SCORE_BATCH:
-                        if not self._put(buf):
-                            return
-                        buf = []
-        except BaseException as exc:  # handed to the scoring thread, which raises it
-            error = exc
-        if buf and not self._put(buf):  # frames decoded before an error are scored too
-            return
-        self._put(_Ended(error))
-
-    def __iter__(self) -> Iterator[list[np.ndarray]]:
-        while True:
-            item = self._q.get()
-            if isinstance(item, _Ended):
-                if item.error is not None:
-                    raise item.error
-                return
-            yield item
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join()
-
-
-@dataclass(frozen=True)
-class _Ended:
-    error: BaseException | None
-
-
 def _score_video(ep: dict[str, Any], analysis: Analysis, scorer: FrameScorer) -> None:
-    """Stream the episode's video into ``scorer``: decoded and downscaled in a second thread
-    (:class:`DecodeAhead`), scored here batch by batch while the next one is decoded."""
-    feed = DecodeAhead.of_episode(ep, analysis)
+    """Stream the episode's video into ``scorer``: downscaled at once, scored in small batches (the
+    decoder and the metrics then take turns on warm caches instead of evicting each other per frame).
+
+    In this thread: decoding in a second one was faster where a core is free, but a fetch that the
+    object store never answers then outlived the stage's lease (the fault suite's outage test) instead
+    of failing with the storage error."""
+    n = int(ep["num_steps"])
+    ref = F.video_ref(ep, analysis.camera)
+    hw = None
+    buf: list[np.ndarray] = []
     try:
-        for batch in feed:
-            if scorer.analysis_hw is None:
-                scorer.set_native_size(*feed.native)
-            for f in batch:
-                scorer.add(f)
+        with video.iter_frames(ref["uri"], start_s=float(ref["start_s"]), end_s=ref["end_s"]) as stream:
+            for i, frame in stream:
+                if i >= n:
+                    break
+                if hw is None:
+                    scorer.set_native_size(frame.shape[0], frame.shape[1])
+                    hw = scorer.analysis_hw
+                buf.append(M.downscale(frame, hw))
+                if len(buf) == SCORE_BATCH:
+                    batch, buf = buf, []  # a scoring failure leaves nothing to score twice below
+                    for f in batch:
+                        scorer.add(f)
     finally:
-        feed.close()
+        for f in buf:  # frames decoded before a decoding error are scored too
+            scorer.add(f)
 
 
 def measure_episode(ep: dict[str, Any], analysis: Analysis, lowdim: LowDim = (None, None)) -> dict[str, Any]:

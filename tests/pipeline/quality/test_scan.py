@@ -4,8 +4,6 @@ test_quality_stage.py runs a whole stage through an outage)."""
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 import pytest
 
@@ -71,10 +69,6 @@ class _FakeStream:
             raise self.error
 
 
-def _decode_threads() -> list[threading.Thread]:
-    return [t for t in threading.enumerate() if t.name == "quality-decode"]
-
-
 def test_frames_decoded_before_an_error_are_scored_then_the_error_recorded(monkeypatch):
     analysis = load_config().resolve("d", "human").analysis
     frames = human_pan(texture(2, 200, 400, octaves=True), 21, h=120, w=160)  # a full batch and a part
@@ -88,10 +82,10 @@ def test_frames_decoded_before_an_error_are_scored_then_the_error_recorded(monke
     want = scorer.finish()
     for k, v in want.frames.items():
         np.testing.assert_array_equal(rec[k], v)
-    assert rec["hashes"] == want.hashes and rec["hash_pos"] == want.hash_positions and not _decode_threads()
+    assert rec["hashes"] == want.hashes and rec["hash_pos"] == want.hash_positions
 
 
-def test_a_scoring_failure_stops_the_decoding_thread(monkeypatch):
+def test_a_scoring_failure_is_recorded_once_and_closes_the_stream(monkeypatch):
     analysis = load_config().resolve("d", "human").analysis
     frames = np.zeros((500, 120, 160, 3), np.uint8)  # far more than the decoder may run ahead
     monkeypatch.setattr(video, "iter_frames", lambda *a, **k: _FakeStream(frames))
@@ -106,4 +100,4 @@ def test_a_scoring_failure_stops_the_decoding_thread(monkeypatch):
     closed = _FakeStream.closed
     rec = measure_episode(_episode("clip.mp4", n=500), analysis)
     assert rec["error"].startswith("unexpected: RuntimeError: metric bug") and len(calls) == 20
-    assert _FakeStream.closed == closed + 1 and not _decode_threads()
+    assert _FakeStream.closed == closed + 1
