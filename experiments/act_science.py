@@ -23,8 +23,8 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from experiments.act.report import comparisons, format_table
-from experiments.act.science import SMOKE, ActExperimentConfig, run_experiment
+from experiments.act.report import comparisons, format_table, learns
+from experiments.act.science import SMOKE, ActExperimentConfig, run_experiment, saved_results
 from experiments.hardware import hardware, hardware_line
 from pipeline.ray_env import ensure_ray
 
@@ -35,15 +35,21 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--smoke", action="store_true", help="the seconds-scale configuration of the test suite")
     ap.add_argument("--seeds", default=None, help="comma list of seeds (default 0,1,2; --smoke: 0)")
     ap.add_argument("--distractors", action="store_true", help="whole-frame distractors: texture, shake, light")
+    ap.add_argument("--hidden-goal", action="store_true", help="the first full run's world: waypoints not drawn")
     ap.add_argument("--lam-steps", type=int, default=None)
     ap.add_argument("--pretrain-steps", type=int, default=None)
     ap.add_argument("--finetune-steps", type=int, default=None)
     ap.add_argument("--conditions", default=None, help="comma list of rows (experiments/act/science.py CONDITIONS)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the in-process training loops")
     ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument(
+        "--from-results",
+        action="store_true",
+        help="run nothing: the table and claims of the seeds' saved <out>/seed-<s>/result.json (seeds run apart)",
+    )
     args = ap.parse_args(argv)
     kw = dict(SMOKE) if args.smoke else {}
-    kw.update(out=args.out, threads=args.threads, distractors=args.distractors)
+    kw.update(out=args.out, threads=args.threads, distractors=args.distractors, show_goal=not args.hidden_goal)
     if args.seeds:
         kw["seeds"] = tuple(int(s) for s in args.seeds.split(","))
     for name in ("lam_steps", "pretrain_steps", "finetune_steps"):
@@ -52,18 +58,25 @@ def main(argv: list[str] | None = None) -> dict:
     if args.conditions:
         kw["conditions"] = tuple(args.conditions.split(","))
     cfg = ActExperimentConfig(**kw)
-    ensure_ray()
     t0 = time.monotonic()
-    results = run_experiment(cfg, log=lambda m: print(m, flush=True))
-    print(f"\n{format_table(results)}\n")
+    if args.from_results:
+        cfg, results = saved_results(cfg)
+    else:
+        ensure_ray()
+        results = run_experiment(cfg, log=lambda m: print(m, flush=True))
+    print(f"\n{format_table(results)}\n\n{format_table(results, 'action_l1')}\n")
     print(
         f"(ACT {cfg.act_preset} + {cfg.act_overrides}: pretrain {cfg.pretrain_steps} / finetune {cfg.finetune_steps} "
         f"steps x batch {cfg.act_batch}; LAM {cfg.lam_steps} steps x {cfg.lam_batch}; finetune set "
         f"{cfg.finetune_dataset}, {1 - cfg.finetune_val_ratio:.0%} of {cfg.episodes[cfg.finetune_dataset]} episodes; "
-        f"distractors {cfg.distractors}; total {time.monotonic() - t0:.0f} s)"
+        f"distractors {cfg.distractors}; goal shown {cfg.show_goal}; point estimate of {cfg.eval_draws} draws; "
+        f"total {time.monotonic() - t0:.0f} s)"
     )
     print(hardware_line())
     claims = comparisons(results)
+    first = learns(results)
+    if first:  # printed first: where it fails, no claim below says anything about the labels
+        claims.insert(0, first)
     for claim, holds, numbers in claims:
         print(f"- {'HOLDS' if holds else 'does NOT hold'}: {claim} ({numbers})")
     if args.json:
@@ -81,4 +94,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
+    from pipeline.cli.console import filter_native_lines
+
+    filter_native_lines()  # Ray's native core-worker lines off the console, as in every villax command
     main()

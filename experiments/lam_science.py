@@ -96,4 +96,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
+    from pipeline.cli.console import filter_native_lines
+
+    filter_native_lines()  # Ray's native core-worker lines off the console, as in every villax command
     main()

@@ -59,10 +59,12 @@ def run_condition(
     finetune_steps: int,
     val_ratio: float,
     eval_samples: int,
+    eval_draws: int = 8,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Pretrain on ``mixture`` (``pretrain_steps`` None: not at all), finetune on ``dataset``'s train split,
-    evaluate on its held-out split. Returns the eval's ``action_l1`` / ``zero_l1`` and each run's facts."""
+    evaluate on its held-out split. Returns the eval's ``point_l1`` (mean of ``eval_draws`` draws) /
+    ``action_l1`` (one draw) / ``zero_l1`` and each run's facts."""
     res: dict[str, Any] = {}
     init = None
     if pretrain_steps:
@@ -80,10 +82,18 @@ def run_condition(
         steps=base.sample_steps,
         limit=eval_samples,
         seed=0,
+        draws=eval_draws,
     )
-    res.update(action_l1=ev["action_l1"], zero_l1=ev["zero_l1"], eval_samples=ev["samples"])
+    res.update(
+        point_l1=ev["point_l1"],
+        action_l1=ev["action_l1"],
+        zero_l1=ev["zero_l1"],
+        per_dim_l1=ev["per_dim_l1"],
+        eval_samples=ev["samples"],
+    )
     log(
-        f"  {os.path.basename(out)}: held-out action L1 {ev['action_l1']:.4f} (predict-the-mean {ev['zero_l1']:.4f}, "
-        f"{ev['samples']} samples; finetune on {res['finetune']['train_samples']} samples)"
+        f"  {os.path.basename(out)}: held-out action L1 {ev['point_l1']:.4f} point, {ev['action_l1']:.4f} one draw "
+        f"(predict-the-mean {ev['zero_l1']:.4f}, {ev['samples']} samples; finetune on "
+        f"{res['finetune']['train_samples']} samples)"
     )
     return res

@@ -28,6 +28,7 @@ from typing import Any
 
 import torch
 
+from experiments.hardware import hardware
 from villax_models.act.train_config import ActTrainConfig
 from villax_models.lam.train import TrainConfig
 
@@ -61,20 +62,26 @@ class ActExperimentConfig:
     finetune_dataset: str = "synth_arm_c"
     finetune_val_ratio: float = 0.75  # of synth_arm_c's episodes held out: ~10 left to finetune on
     distractors: bool = False  # whole-frame distractor motion (experiments/lam/distractors.py)
+    # Every frame shows the waypoint the motion heads to. Without it the next actions depend on a hidden
+    # waypoint and velocity: seed 0 of the first full run (hidden goal) had no condition beat the mean.
+    show_goal: bool = True
     clip_frames: int = 4  # the tiny LAM's d_t
     lam_steps: int = 3000
     lam_batch: int = 32
     lam_lr: float = 1e-3
     act_preset: str = "tiny"
     act_overrides: dict[str, Any] = field(default_factory=dict)
-    pretrain_steps: int = 2000
-    finetune_steps: int = 500
+    pretrain_steps: int = 1500
+    finetune_steps: int = 1000  # 500 (the first full run) left the scratch finetune at the mean's level
     act_batch: int = 16
     act_lr: float = 5e-4
     eval_samples: int = 512
+    eval_draws: int = 8  # draws averaged into the point estimate (point_l1)
     sample_steps: int = 10
     threads: int = 1
-    conditions: tuple[str, ...] = tuple(CONDITIONS)
+    # "no pretraining" once (constant latents): the labels of a finetune from scratch are its own auxiliary
+    # targets, not pretraining; --conditions adds scratch_untrained / scratch_trained (~5 min each)
+    conditions: tuple[str, ...] = ("scratch_none", "pretrain_none", "pretrain_untrained", "pretrain_trained")
 
 
 # The seconds-scale configuration of the test suite (tests/experiments/test_act_science.py).
@@ -90,7 +97,9 @@ SMOKE: dict[str, Any] = dict(
     finetune_steps=4,
     act_batch=4,
     eval_samples=8,
+    eval_draws=2,
     sample_steps=2,
+    conditions=tuple(CONDITIONS),  # every row the script can print
 )
 
 
@@ -128,7 +137,7 @@ def run_seed(cfg: ActExperimentConfig, seed: int, log: Callable[[str], None] = p
     base = os.path.join(cfg.out, f"seed-{seed}")
     root = os.path.join(base, "store")
     t0 = time.monotonic()
-    world = write_world(root, cfg.episodes, seed, cfg.episode_frames, cfg.size, cfg.distractors)
+    world = write_world(root, cfg.episodes, seed, cfg.episode_frames, cfg.size, cfg.distractors, cfg.show_goal)
     mixture = build_world_mixture(root, list(PRETRAIN_DATASETS), cfg.size, cfg.clip_frames, seed)
     log(f"seed {seed}: world {world['datasets']}, mixture {mixture['samples']} clips, {time.monotonic() - t0:.0f} s")
     checkpoints, lam = lam_checkpoints(root, MIXTURE, os.path.join(base, "lam"), lam_settings(cfg, seed), log)
@@ -148,6 +157,7 @@ def run_seed(cfg: ActExperimentConfig, seed: int, log: Callable[[str], None] = p
             finetune_steps=cfg.finetune_steps,
             val_ratio=cfg.finetune_val_ratio,
             eval_samples=cfg.eval_samples,
+            eval_draws=cfg.eval_draws,
             log=log,
         )
     return dict(world=world, mixture=mixture, lam=lam, labels=labels, conditions=rows)
@@ -162,6 +172,26 @@ def run_experiment(cfg: ActExperimentConfig, log: Callable[[str], None] = print)
         out[seed] = run_seed(cfg, seed, log)
         path = os.path.join(cfg.out, f"seed-{seed}", "result.json")
         with open(path + ".tmp", "w") as f:
-            json.dump(dict(config=asdict(cfg), result=out[seed]), f, indent=1, default=str)
+            json.dump(dict(config=asdict(cfg), hardware=hardware(), result=out[seed]), f, indent=1, default=str)
         os.replace(path + ".tmp", path)
     return out
+
+
+def saved_results(cfg: ActExperimentConfig) -> tuple[ActExperimentConfig, dict[int, dict[str, Any]]]:
+    """The config and results of ``cfg.seeds`` from their ``result.json`` (each seed may have run in a process
+    of its own). Refuses seeds whose settings differ but for the seed list: their rows would not compare."""
+    results, first = {}, None
+    for seed in cfg.seeds:
+        path = os.path.join(cfg.out, f"seed-{seed}", "result.json")
+        if not os.path.exists(path):
+            raise FileNotFoundError(f"{path}: seed {seed} has no saved result (run it without --from-results)")
+        with open(path) as f:
+            doc = json.load(f)
+        settings = {k: v for k, v in doc["config"].items() if k not in ("seeds", "out", "threads")}
+        if first is not None and settings != first:
+            diff = sorted(k for k in settings if settings[k] != first.get(k))
+            raise ValueError(f"{path}: settings differ from seed {cfg.seeds[0]}'s in {diff}")
+        first = first or settings
+        results[seed] = doc["result"]
+    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in first.items()}
+    return ActExperimentConfig(out=cfg.out, seeds=cfg.seeds, threads=cfg.threads, **kw), results

@@ -38,14 +38,16 @@ CAMERA = "top"
 MIXTURE = "synth_world"
 
 
-def _episode(dataset_id: str, seed: int, e: int, frames: int, size: int, distractors: bool) -> RawEpisode:
+def _episode(
+    dataset_id: str, seed: int, e: int, frames: int, size: int, distractors: bool, show_goal: bool
+) -> RawEpisode:
     emb = EMBODIMENTS[dataset_id]
     rng = np.random.default_rng(np.random.SeedSequence([seed, emb.dataset_index, e, STORE_STREAM]))
     nuisance = None
     if distractors:
         nrng = np.random.default_rng(np.random.SeedSequence([seed, emb.dataset_index, e, STORE_STREAM, 7]))
         nuisance = Distractors.random(size, nrng)
-    ep = simulate(emb, frames, rng, size, nuisance=nuisance, every_step=True)
+    ep = simulate(emb, frames, rng, size, nuisance=nuisance, every_step=True, show_goal=show_goal)
     n = len(ep["action"])  # native steps; the last state (after the last action) is not a step
     robot = emb.has_proprio
     return RawEpisode(
@@ -58,9 +60,20 @@ def _episode(dataset_id: str, seed: int, e: int, frames: int, size: int, distrac
     )
 
 
-def write_world(root: str, episodes: dict[str, int], seed: int, frames: int, size: int, distractors: bool) -> dict:
-    """Write the world into the store at ``root`` (once: a rerun with the same settings returns its record)."""
+def write_world(
+    root: str,
+    episodes: dict[str, int],
+    seed: int,
+    frames: int,
+    size: int,
+    distractors: bool,
+    show_goal: bool = True,
+) -> dict:
+    """Write the world into the store at ``root`` (once: a rerun with the same settings returns its record).
+    ``show_goal``: every frame shows the waypoint the motion heads to (synthetic.simulate)."""
     record = dict(episodes=episodes, seed=seed, frames=frames, size=size, distractors=distractors)
+    if show_goal:  # absent when off: a store written before the option existed still matches its record
+        record["show_goal"] = True
     marker = os.path.join(root, "synthetic_world.json")
     if os.path.exists(marker) and json.load(open(marker))["settings"] == record:
         return json.load(open(marker))
@@ -70,7 +83,7 @@ def write_world(root: str, episodes: dict[str, int], seed: int, frames: int, siz
         unit = f"{ds}/s{seed}"
         writer = EpisodeWriter(store, reg.get(ds), unit)
         for e in range(count):
-            writer.add(_episode(ds, seed, e, frames, size, distractors))
+            writer.add(_episode(ds, seed, e, frames, size, distractors, show_goal))
         store.commit_unit(ds, unit, writer.episodes, writer.steps, [], dict(written=count), videos=writer.videos)
         scores = [
             dict(dataset_id=ds, episode_id=ep["episode_id"], num_steps=ep["num_steps"], decision="keep", reason="")

@@ -80,6 +80,7 @@ EMBODIMENTS: dict[str, Embodiment] = {
 LAM_DATASETS = ("synth_arm_a", "synth_arm_b", "synth_human")
 FRAME_DT = 0.2  # seconds between recorded frames, for every embodiment (K / Hz)
 MAX_SPEED = 1.2  # world units (scene widths) per second: up to ~8 px per frame at 32 px
+GOAL_RGB = (255, 40, 220)  # the waypoint marker (simulate's show_goal): a colour no body or background has
 
 
 def _soft_box(xx, yy, cx, cy, hx, hy):
@@ -125,8 +126,10 @@ class Scene:
         distractor: np.ndarray,
         nuisance: Distractors | None = None,
         tau: float = 0.0,
+        goal: np.ndarray | None = None,
     ) -> np.ndarray:
-        """The frame at world time ``tau`` s (which only ``nuisance``, the whole-frame distractors, reads)."""
+        """The frame at world time ``tau`` s (which only ``nuisance``, the whole-frame distractors, reads);
+        ``goal``: the waypoint the body is heading to, drawn as a small marker (None: not drawn)."""
         s = self.size
         yy, xx = np.mgrid[0:s, 0:s].astype(np.float32)
         img = self.background.copy() if nuisance is None else nuisance.background(self.background, tau)
@@ -137,8 +140,10 @@ class Scene:
 
         if self.distractor:
             paint(_soft_disc(xx, yy, distractor[0] * s, distractor[1] * s, self.distractor_r), self.distractor_rgb)
-        cx, cy = pos[0] * s, pos[1] * s
         u = s / 32.0  # sizes below are in pixels of a 32 px frame
+        if goal is not None:  # under the body: the body hides it once it arrives
+            paint(_soft_disc(xx, yy, goal[0] * s, goal[1] * s, 1.6 * u), GOAL_RGB)
+        cx, cy = pos[0] * s, pos[1] * s
         if emb.hand:
             paint(_soft_disc(xx, yy, cx, cy, 4.5 * u, 3.6 * u), emb.body_rgb)
         else:
@@ -160,12 +165,15 @@ def simulate(
     distractor: bool = True,
     nuisance: Distractors | None = None,
     every_step: bool = False,
+    show_goal: bool = False,
 ) -> dict[str, Any]:
     """One episode of ``n_frames`` recorded frames: frames [F, H, W, 3] uint8 and, per native step,
     world positions, apertures and the commanded deltas / gripper commands (plus the embodiment's
     recorded state [(F-1)K+1, 3] and action [(F-1)K, 3], empty for proprio-free embodiments).
     ``every_step``: a frame at every native step instead ([(F-1)K+1, H, W, 3]: a video at the control
-    rate, as a store holds it). ``nuisance``: the whole-frame distractors (distractors.py)."""
+    rate, as a store holds it). ``nuisance``: the whole-frame distractors (distractors.py). ``show_goal``: draw
+    the current waypoint, which the commanded motion heads to: without it the next actions depend on a hidden
+    waypoint and velocity, and no policy that sees one frame can predict them (the ACT experiment needs it)."""
     K, hz = emb.stride, emb.control_hz
     n_steps = (n_frames - 1) * K + 1
     scene = Scene.random(size, rng, objects, distractor)
@@ -176,7 +184,7 @@ def simulate(
     aperture = grip_cmd
     dpos = rng.uniform(0.2, 0.8, 2)
     dvel = rng.normal(0, MAX_SPEED / 2, 2)
-    P, A, D, G, DIS = [], [], [], [], []
+    P, A, D, G, DIS, W = [], [], [], [], [], []
     for t in range(n_steps):
         P.append(pos.copy())
         A.append(aperture)
@@ -187,6 +195,7 @@ def simulate(
             way = rng.uniform(0.15, 0.85, 2)
             if rng.random() < 0.6:
                 grip_cmd = 1.0 - grip_cmd
+        W.append(way.copy())  # the waypoint the step's command heads to, shown in the frame before it
         want = way - pos
         want = want / max(np.linalg.norm(want), 1e-6) * min(MAX_SPEED, 3.0 * np.linalg.norm(want))
         a = math.exp(-4.0 / hz)  # velocity smoothing, same time constant at every rate
@@ -205,9 +214,12 @@ def simulate(
             if not 0.1 < dpos[i] < 0.9:
                 dvel[i] = -dvel[i]
                 dpos[i] = float(np.clip(dpos[i], 0.1, 0.9))
+    W.append(way.copy())
     P, A, D, G, DIS = map(np.asarray, (P, A, D, G, DIS))
     shown = range(n_steps) if every_step else range(0, n_steps, K)
-    frames = np.stack([scene.render(emb, P[t], float(A[t]), DIS[t], nuisance, t / hz) for t in shown])
+    frames = np.stack(
+        [scene.render(emb, P[t], float(A[t]), DIS[t], nuisance, t / hz, W[t] if show_goal else None) for t in shown]
+    )
     R = np.asarray(emb.rotate, np.float64)
     g_act = (1 - G) if emb.gripper_close_is_one else G
     g_state = (1 - A) if emb.gripper_close_is_one else A

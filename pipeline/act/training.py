@@ -19,15 +19,14 @@ the same way.
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Callable
 from typing import Any
 
 from pipeline import storage
 from pipeline.act.dataset import ActConfig, ActDataset
 from pipeline.engine import StageResult
+from pipeline.engine.training import train_run
 from pipeline.errors import ConfigError
-from pipeline.progress import StepWatch, progress
 from pipeline.registry import Registry, load_registry
 from villax_models.act.checkpoint import CONFIG_FILE, parse_model_config
 from villax_models.act.config import ActModelConfig
@@ -170,6 +169,7 @@ def evaluate(
     limit: int | None = 256,
     batch_size: int = 16,
     seed: int = 0,
+    draws: int = 1,
     registry: Registry | None = None,
 ) -> dict[str, Any]:
     """Held-out action L1 of ``checkpoint`` (a local folder or a URI, e.g. a finetuning run's final/) on
@@ -198,7 +198,7 @@ def evaluate(
     )
     if len(ds) == 0:
         raise ConfigError(f"dataset '{dataset_id}'", "split", f"no '{split}' samples (val_ratio {val_ratio})")
-    out = action_l1(model, ds, steps=steps, limit=limit, batch_size=batch_size, seed=seed)
+    out = action_l1(model, ds, steps=steps, limit=limit, batch_size=batch_size, seed=seed, draws=draws)
     return {**out, "dataset_id": dataset_id, "split": split, "checkpoint": checkpoint}
 
 
@@ -219,8 +219,7 @@ def run_training(
     verbose: bool = False,
 ) -> StageResult:
     """Build the samples, join/start Ray, train (or resume) into ``out``, evaluate (a dataset run), summarise."""
-    from pipeline.ray_env import ensure_ray
-    from villax_models.act.train import checkpoint_step, fit, latest_checkpoint, read_metrics
+    from villax_models.act import train as act_train
 
     settings, data, facts = training_data(
         settings,
@@ -231,40 +230,32 @@ def run_training(
         val_ratio=val_ratio,
         registry=registry,
     )
-    fs = storage.filesystem(out)[0] if storage.is_remote(out) else None  # the pipeline's S3 settings
-    ensure_ray(ray_address, verbose=verbose)
-    t0 = time.monotonic()
-    resumed = latest_checkpoint(out, fs)
-    start = checkpoint_step(resumed, fs) if resumed else 0
-    per_step = settings.batch_size * settings.num_workers
-    try:
-        with (
-            progress(f"act {settings.mode}", max(settings.steps - start, 0), "samples", quiet) as bar,
-            StepWatch(lambda: read_metrics(out, fs), bar, start, per_step, 10.0 if storage.is_remote(out) else 1.0),
-        ):
-            final = fit(settings, data, out, fs, guard)
-    except Exception as exc:
-        cause = storage.infrastructure_cause(exc)
-        if cause is None:
-            raise
-        raise storage.StorageError(out, "training", cause) from exc  # one line, not Ray Train's tracebacks
-    wall = time.monotonic() - t0
-    rows = read_metrics(out, fs)
-    seen = max(settings.steps - start, 0) * per_step
-    first, last = (rows[0], rows[-1]) if rows else ({}, {})
+    run = train_run(
+        act_train,
+        settings,
+        data,
+        out,
+        label=f"act {settings.mode}",
+        unit="samples",
+        guard=guard,
+        ray_address=ray_address,
+        quiet=quiet,
+        verbose=verbose,
+    )
+    final, first, last = run.final, run.first, run.last
     details: dict[str, Any] = dict(
         checkpoint=final,
         metrics=storage.join(storage.parent(final), METRICS_FILE),
         mode=settings.mode,
         init=settings.init,
-        steps=len(rows),
+        steps=len(run.rows),
         samples_seen=last.get("samples", 0),
         first_loss=first.get("loss"),
         final_loss=last.get("loss"),
         final_latent_loss=last.get("latent_loss"),
         final_action_loss=last.get("action_loss"),
-        resumed_from_step=start,
-        wall_s=round(wall, 2),
+        resumed_from_step=run.start,
+        wall_s=round(run.wall_s, 2),
         **facts,
     )
     if dataset and eval_samples:
@@ -272,7 +263,7 @@ def run_training(
     return StageResult(
         count_in=facts["train_samples"],
         count_out=1,
-        throughput=seen / wall if seen and wall else None,
+        throughput=run.seen / run.wall_s if run.seen and run.wall_s else None,
         throughput_unit="samples/s",
         details=details,
     )
@@ -298,6 +289,7 @@ def _held_out(
             steps=settings.sample_steps,
             limit=limit,
             seed=0,
+            draws=4,  # point_l1 beside the single draw's: only it can be held against zero_l1 (evaluate.py)
             registry=registry,
         )
     except (ConfigError, ValueError) as exc:  # no val split, or only human video: say so, the run itself is fine

@@ -17,21 +17,20 @@ rerun when complete: returns at once.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from typing import Any
 
 from pipeline import storage
 from pipeline.engine import StageResult
+from pipeline.engine.training import train_run
 from pipeline.errors import ConfigError
 from pipeline.layout import MixtureLayout, StoreLayout
 from pipeline.mixture.codec import ShardIndex
 from pipeline.mixture.manifest import train_inputs
-from pipeline.progress import StepWatch, progress
-from pipeline.ray_env import ensure_ray
 from villax_models.lam import LamConfig
+from villax_models.lam import train as lam_train
 from villax_models.lam.run_folder import METRICS_FILE
-from villax_models.lam.train import TrainConfig, TrainData, checkpoint_step, fit, latest_checkpoint, read_metrics
+from villax_models.lam.train import TrainConfig, TrainData
 
 
 def training_data(root: str, mixture: str, settings: TrainConfig) -> tuple[TrainConfig, TrainData, dict[str, Any]]:
@@ -104,44 +103,36 @@ def run_training(
     ``guard`` (the stage's lease on ``out``, :class:`pipeline.engine.lease.LeaseGuard`) is checked by the
     training worker before each checkpoint is persisted. A progress bar follows the steps (``quiet``: none)."""
     settings, data, facts = training_data(root, mixture, settings)
-    fs = storage.filesystem(out)[0] if storage.is_remote(out) else None  # the pipeline's S3 settings
-    ensure_ray(ray_address, verbose=verbose)
-    t0 = time.monotonic()
-    resumed = latest_checkpoint(out, fs)
-    start = checkpoint_step(resumed, fs) if resumed else 0
-    per_step = settings.batch_size * settings.num_workers
-    try:
-        with (
-            progress(f"lam train {mixture}", max(settings.steps - start, 0), "clips", quiet) as bar,
-            StepWatch(lambda: read_metrics(out, fs), bar, start, per_step, 10.0 if storage.is_remote(out) else 1.0),
-        ):
-            final = fit(settings, data, out, fs, guard)
-    except Exception as exc:
-        cause = storage.infrastructure_cause(exc)
-        if cause is None:
-            raise
-        raise storage.StorageError(out, "training", cause) from exc  # one line, not Ray Train's tracebacks
-    wall = time.monotonic() - t0
-    rows = read_metrics(out, fs)
-    clips = max(settings.steps - start, 0) * per_step
-    first, last = (rows[0], rows[-1]) if rows else ({}, {})
+    run = train_run(
+        lam_train,
+        settings,
+        data,
+        out,
+        label=f"lam train {mixture}",
+        unit="clips",
+        guard=guard,
+        ray_address=ray_address,
+        quiet=quiet,
+        verbose=verbose,
+    )
+    last = run.last
     return StageResult(
         count_in=facts["train_samples"],
         count_out=1,
-        throughput=clips / wall if clips and wall else None,
+        throughput=run.seen / run.wall_s if run.seen and run.wall_s else None,
         throughput_unit="clips/s",
         details=dict(
-            checkpoint=final,
-            metrics=storage.join(storage.parent(final), METRICS_FILE),
-            steps=len(rows),
+            checkpoint=run.final,
+            metrics=storage.join(storage.parent(run.final), METRICS_FILE),
+            steps=len(run.rows),
             samples_seen=last.get("samples", 0),
-            first_loss=first.get("loss"),
+            first_loss=run.first.get("loss"),
             final_loss=last.get("loss"),
             final_image_loss=last.get("image_loss"),
             final_proprio_loss=last.get("proprio_loss"),
             codes_used=last.get("codes_used"),
-            resumed_from_step=start,
-            wall_s=round(wall, 2),
+            resumed_from_step=run.start,
+            wall_s=round(run.wall_s, 2),
             **facts,
         ),
     )

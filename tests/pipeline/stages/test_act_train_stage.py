@@ -73,8 +73,8 @@ def test_pretrain_then_finetune_with_held_out_l1(store, tmp_path, ray_cluster):
     assert any(not torch.equal(start[k], tuned[k]) for k in start)
     ev = d["eval"]
     assert ev["split"] == "val" and ev["samples"] == 8 and 0 < ev["elements"] <= 8 * 4 * 3  # 8 of its 11 samples
-    assert ev["action_l1"] > 0 and ev["zero_l1"] > 0
-    again = evaluate(store, "jaco_play", "v1", d["checkpoint"], val_ratio=0.3, limit=8)  # the function issue 17 uses
+    assert ev["action_l1"] > 0 and ev["zero_l1"] > 0 and ev["point_l1"] > 0 and ev["draws"] == 4
+    again = evaluate(store, "jaco_play", "v1", d["checkpoint"], val_ratio=0.3, limit=8, draws=4)  # issue 17's
     assert again == ev
 
 

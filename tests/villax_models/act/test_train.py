@@ -119,7 +119,15 @@ def test_action_l1_of_a_trained_model(data, tmp_path):
     assert res["samples"] == 9 and res["elements"] == 9 * 4 * 2 and res["per_dim_l1"][2] is None
     assert res["action_l1"] < 0.5 * res["zero_l1"], res  # well below predicting the mean
     assert action_l1(model, robot, steps=8, limit=9, batch_size=4) == res  # seeded
-    untrained = action_l1(ActModel(model.config), robot, steps=8, limit=9, batch_size=4)
+    random_init = ActModel(model.config)
+    untrained = action_l1(random_init, robot, steps=8, limit=9, batch_size=4)
     assert untrained["action_l1"] > res["action_l1"]
+    assert res["point_l1"] == res["action_l1"] and res["draws"] == 1  # one draw is its own point estimate
+    # the mean of draws: closer to the truth than one draw of an untrained model's wide samples
+    eight = action_l1(random_init, robot, steps=8, limit=9, batch_size=4, draws=8)
+    assert eight["action_l1"] == untrained["action_l1"]  # draw 0 is the one-draw run's noise
+    assert eight["point_l1"] < 0.9 * eight["action_l1"], eight
+    with pytest.raises(ValueError, match="draws must be >= 1"):
+        action_l1(model, robot, draws=0)
     with pytest.raises(ValueError, match="no actions"):
         action_l1(model, SampleList([make_sample(0, human=True)]))
