@@ -59,8 +59,9 @@ def main(argv: list[str] | None = None) -> dict:
         kw["conditions"] = tuple(args.conditions.split(","))
     cfg = ActExperimentConfig(**kw)
     t0 = time.monotonic()
+    machines: dict[int, dict | None] = {}
     if args.from_results:
-        cfg, results = saved_results(cfg)
+        cfg, results, machines = saved_results(cfg)
     else:
         ensure_ray()
         results = run_experiment(cfg, log=lambda m: print(m, flush=True))
@@ -70,9 +71,13 @@ def main(argv: list[str] | None = None) -> dict:
         f"steps x batch {cfg.act_batch}; LAM {cfg.lam_steps} steps x {cfg.lam_batch}; finetune set "
         f"{cfg.finetune_dataset}, {1 - cfg.finetune_val_ratio:.0%} of {cfg.episodes[cfg.finetune_dataset]} episodes; "
         f"distractors {cfg.distractors}; goal shown {cfg.show_goal}; point estimate of {cfg.eval_draws} draws; "
-        f"total {time.monotonic() - t0:.0f} s)"
+        + ("from the seeds' saved results)" if args.from_results else f"total {time.monotonic() - t0:.0f} s)")
     )
-    print(hardware_line())
+    if args.from_results:  # where each seed ran, as it saved it
+        for seed, h in machines.items():
+            print(f"seed {seed}: " + (hardware_line(h) if h else "hardware not saved with this seed's result"))
+    else:
+        print(hardware_line())
     claims = comparisons(results)
     first = learns(results)
     if first:  # printed first: where it fails, no claim below says anything about the labels
@@ -82,7 +87,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.json:
         doc = dict(
             command=" ".join(["experiments/act_science.py", *(argv if argv is not None else sys.argv[1:])]),
-            hardware=hardware(),
+            hardware={str(k): v for k, v in machines.items()} if args.from_results else hardware(),
             config={k: v for k, v in vars(cfg).items() if k != "out"},
             results={str(s): r for s, r in results.items()},
             claims=[dict(claim=c, holds=h, numbers=n) for c, h, n in claims],

@@ -41,8 +41,9 @@ def hardware() -> dict[str, object]:
     )
 
 
-def hardware_line() -> str:
-    h = hardware()
+def hardware_line(h: dict[str, object] | None = None) -> str:
+    """The line printed beside a table: of this process, or ``h`` (a run's saved ``hardware()``)."""
+    h = h or hardware()
     return (
         f"hardware: {h['cpu']} ({h['cores']} cores, {h['machine']}), torch {h['torch']} with "
         f"{h['torch_threads']} thread(s); results are {DETERMINISM}"

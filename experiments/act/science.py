@@ -177,10 +177,13 @@ def run_experiment(cfg: ActExperimentConfig, log: Callable[[str], None] = print)
     return out
 
 
-def saved_results(cfg: ActExperimentConfig) -> tuple[ActExperimentConfig, dict[int, dict[str, Any]]]:
-    """The config and results of ``cfg.seeds`` from their ``result.json`` (each seed may have run in a process
-    of its own). Refuses seeds whose settings differ but for the seed list: their rows would not compare."""
-    results, first = {}, None
+def saved_results(
+    cfg: ActExperimentConfig,
+) -> tuple[ActExperimentConfig, dict[int, dict[str, Any]], dict[int, dict[str, Any] | None]]:
+    """The config, results and hardware (None: not saved) of ``cfg.seeds`` from their ``result.json`` (each
+    seed may have run in a process of its own). Refuses seeds whose settings differ but for the seed list:
+    their rows would not compare."""
+    results, machines, first = {}, {}, None
     for seed in cfg.seeds:
         path = os.path.join(cfg.out, f"seed-{seed}", "result.json")
         if not os.path.exists(path):
@@ -192,6 +195,6 @@ def saved_results(cfg: ActExperimentConfig) -> tuple[ActExperimentConfig, dict[i
             diff = sorted(k for k in settings if settings[k] != first.get(k))
             raise ValueError(f"{path}: settings differ from seed {cfg.seeds[0]}'s in {diff}")
         first = first or settings
-        results[seed] = doc["result"]
+        results[seed], machines[seed] = doc["result"], doc.get("hardware")
     kw = {k: tuple(v) if isinstance(v, list) else v for k, v in first.items()}
-    return ActExperimentConfig(out=cfg.out, seeds=cfg.seeds, threads=cfg.threads, **kw), results
+    return ActExperimentConfig(out=cfg.out, seeds=cfg.seeds, threads=cfg.threads, **kw), results, machines
