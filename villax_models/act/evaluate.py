@@ -70,7 +70,7 @@ def action_l1(
             mean = torch.stack(chunks).double().cpu().mean(0)
             point += float(((mean - truth).abs() * mask).sum())
             err += float(diff.sum())
-            zero += float((inputs.actions.double().cpu().abs() * mask).sum())
+            zero += float((truth.abs() * mask).sum())
             count += float(mask.sum())
             per_dim += diff.sum((0, 1))
             per_dim_n += mask.sum((0, 1))
@@ -83,7 +83,8 @@ def action_l1(
         "point_l1": point / count,
         "draws": draws,
         "zero_l1": zero / count,
-        "per_dim_l1": [float(e / c) if c else None for e, c in zip(per_dim, per_dim_n)],  # None: dim never set
+        # of one draw, as action_l1; None: the dimension is never set
+        "per_dim_l1": [float(e / c) if c else None for e, c in zip(per_dim, per_dim_n)],
         "samples": int(len(idx)),
         "elements": int(count),
         "sample_steps": steps,
