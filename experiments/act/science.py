@@ -192,7 +192,7 @@ def saved_results(
             doc = json.load(f)
         settings = {k: v for k, v in doc["config"].items() if k not in ("seeds", "out", "threads")}
         if first is not None and settings != first:
-            diff = sorted(k for k in settings if settings[k] != first.get(k))
+            diff = sorted(k for k in set(settings) | set(first) if settings.get(k) != first.get(k))
             raise ValueError(f"{path}: settings differ from seed {cfg.seeds[0]}'s in {diff}")
         first = first or settings
         results[seed], machines[seed] = doc["result"], doc.get("hardware")
